@@ -1,0 +1,57 @@
+"""What the policy sees: the model-facing observation and the guidance targets of one batch.
+
+Axis alphabet used throughout the package: B batch, V cameras, C channels, H/W pixels, L language tokens,
+P image patches per camera, K skill classes. Images are channels-first floats in [-1, 1] (the pi0 convention);
+state is padded to the model's action dim (32) and normalised outside the model.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+
+
+@dataclasses.dataclass
+class Observation:
+    """A batch of model inputs. A camera with `image_masks[b, v] == False` is ignored by the model (pi0 pads
+    missing cameras this way); language is right-padded and `token_masks` is False on padding."""
+
+    images: torch.Tensor  # [B, V, C, H, W] float in [-1, 1]
+    image_masks: torch.Tensor  # [B, V] bool
+    tokens: torch.Tensor  # [B, L] int64
+    token_masks: torch.Tensor  # [B, L] bool
+    state: torch.Tensor  # [B, 32] float
+
+    @property
+    def batch_size(self) -> int:
+        return self.images.shape[0]
+
+    def to(self, device: torch.device | str) -> Observation:
+        return Observation(**{f.name: getattr(self, f.name).to(device) for f in dataclasses.fields(self)})
+
+    def index(self, rows: slice | torch.Tensor) -> Observation:
+        return Observation(**{f.name: getattr(self, f.name)[rows] for f in dataclasses.fields(self)})
+
+
+@dataclasses.dataclass
+class GuidanceTargets:
+    """Per-sample supervision for the guided heads.
+
+    object_maps: [B, V, P] patch-level object target in [0, 1] (mean mask coverage >= tau, already thresholded
+      or soft), camera-major, patch raster order. object_valid: [B, V] True where that view has a labelled,
+      non-empty mask; an unlabelled view is excluded from the loss, never treated as a zero target.
+    skill_soft: [B, K] soft skill label (histogram of skill ids over the action chunk, sums to 1).
+    """
+
+    object_maps: torch.Tensor | None = None
+    object_valid: torch.Tensor | None = None
+    skill_soft: torch.Tensor | None = None
+
+    def to(self, device: torch.device | str) -> GuidanceTargets:
+        return GuidanceTargets(
+            **{
+                f.name: (None if getattr(self, f.name) is None else getattr(self, f.name).to(device))
+                for f in dataclasses.fields(self)
+            }
+        )
