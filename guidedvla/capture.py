@@ -1,0 +1,242 @@
+"""The seam every probe, sweep and workbench panel uses: captures (what to record) and interventions (what to edit).
+
+Places have canonical names, the same in the model, probes, session cache, UI and report:
+
+    expert.{l}.attn     the pretrained (main) attention of expert layer l
+    expert.{l}.branch   the factor branch of a guided layer l (GuidedVLA's specified heads live here)
+    skill               the skill head's logits
+
+A place records, for the captured heads:
+    pattern        attention probabilities of the suffix queries over the joint keys   [B, n, Q, S]
+    depth_pattern  depth heads' probabilities over the depth tokens                    [B, n, Q, Td]
+    head_out       per-head attention outputs before o_proj                             [B, n, Q, H]
+Q = 1 + action_horizon suffix queries (row 0 is the state token, rows 1.. are the actions); S = prefix_len +
+suffix_len joint keys, addressed by name through `KeyLayout` (camera v patch p, language token i, state,
+action j), never by magic offsets. `Record.stack` gives the documented `[layer, batch, head, query, key]` view.
+
+Heads that are neither captured nor intervened on stay on the fused SDPA path; a captured head's probabilities
+are computed beside it, so a capture never changes the model's output.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import Literal
+
+import torch
+
+HeadSel = str | Sequence[int]
+Path = Literal["auto", "attn", "branch"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Capture:
+    """What to record.
+
+    layers: expert layers (None: the guided layers of a GuidedVLA model, every layer of a plain pi0).
+    heads: a head group ("object", "skill", "depth", "free", "all") or explicit indices.
+    path: "auto" = the branch in guided layers and the main attention elsewhere; or "attn" / "branch".
+    patterns / head_outputs / depth_patterns / skill: which records to keep.
+    steps: for sample_actions, which denoising steps to record ("first" = t=1, "all", or indices).
+    """
+
+    layers: Sequence[int] | None = None
+    heads: HeadSel = "all"
+    path: Path = "auto"
+    patterns: bool = True
+    head_outputs: bool = False
+    depth_patterns: bool = True
+    skill: bool = True
+    steps: str | Sequence[int] = "first"
+
+    def wants_step(self, k: int, num_steps: int) -> bool:
+        if self.steps == "first":
+            return k == 0
+        if self.steps == "all":
+            return True
+        return k in tuple(self.steps)
+
+
+# --- interventions ---------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class ScaleHeads:
+    """Multiply the per-head outputs (before o_proj) of a head group by `scale` (0 zeroes the heads)."""
+
+    heads: HeadSel
+    scale: float = 0.0
+    layers: Sequence[int] | None = None
+    path: Path = "auto"
+
+
+@dataclasses.dataclass(frozen=True)
+class ClampObjectMass:
+    """Rescale the action queries' attention of the chosen heads so that the mass inside the object mask is
+    exactly `alpha` (inside and outside are each rescaled proportionally, so rows still sum to 1).
+
+    object_maps: [B, V, P] patch mask over the image keys (camera-major, patch raster); rows with an empty
+    mask are left unchanged."""
+
+    alpha: float
+    object_maps: torch.Tensor
+    heads: HeadSel = "object"
+    layers: Sequence[int] | None = None
+    path: Path = "auto"
+
+
+@dataclasses.dataclass(frozen=True)
+class MixDepth:
+    """Replace the depth encoder's features f by d*f + (1-d)*eps (paper appendix, factor-quality ablation), with
+    eps ~ N(mean, std^2) per feature channel. mean/std: the features' statistics, given (e.g. over a dataset,
+    so that d=0 carries no trace of the input) or, if None, measured on the batch."""
+
+    delta: float
+    seed: int = 0
+    mean: torch.Tensor | None = None
+    std: torch.Tensor | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class ControlOff:
+    """Switch the factor branch off: guided layers output the main attention only."""
+
+    layers: Sequence[int] | None = None
+
+
+Intervention = ScaleHeads | ClampObjectMass | MixDepth | ControlOff
+
+
+# --- records ---------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class KeyLayout:
+    """Names of the joint key axis [prefix | suffix] = [cam0 patches, ..., language, state, actions]."""
+
+    num_cameras: int
+    tokens_per_view: int
+    num_language: int
+    action_horizon: int
+    num_depth_tokens: int = 0
+
+    @property
+    def prefix_len(self) -> int:
+        return self.num_cameras * self.tokens_per_view + self.num_language
+
+    @property
+    def num_keys(self) -> int:
+        return self.prefix_len + 1 + self.action_horizon
+
+    def camera(self, v: int) -> slice:
+        if not 0 <= v < self.num_cameras:
+            raise IndexError(f"camera {v} out of range 0..{self.num_cameras - 1}")
+        return slice(v * self.tokens_per_view, (v + 1) * self.tokens_per_view)
+
+    @property
+    def images(self) -> slice:
+        return slice(0, self.num_cameras * self.tokens_per_view)
+
+    @property
+    def language(self) -> slice:
+        start = self.num_cameras * self.tokens_per_view
+        return slice(start, start + self.num_language)
+
+    @property
+    def state(self) -> int:
+        return self.prefix_len
+
+    @property
+    def actions(self) -> slice:
+        return slice(self.prefix_len + 1, self.prefix_len + 1 + self.action_horizon)
+
+    def name(self, j: int) -> str:
+        if j < self.num_cameras * self.tokens_per_view:
+            return f"cam{j // self.tokens_per_view}/patch{j % self.tokens_per_view}"
+        if j < self.prefix_len:
+            return f"lang{j - self.num_cameras * self.tokens_per_view}"
+        if j == self.prefix_len:
+            return "state"
+        if j < self.num_keys:
+            return f"action{j - self.prefix_len - 1}"
+        raise IndexError(f"key {j} out of range 0..{self.num_keys - 1}")
+
+    def index(self, name: str) -> int:
+        if name == "state":
+            return self.state
+        if name.startswith("cam"):
+            cam, patch = name[3:].split("/patch")
+            return self.camera(int(cam)).start + int(patch)
+        if name.startswith("lang"):
+            return self.language.start + int(name[4:])
+        if name.startswith("action"):
+            return self.actions.start + int(name[6:])
+        raise KeyError(f"unknown key name {name!r}")
+
+    @staticmethod
+    def query_name(i: int) -> str:
+        return "state" if i == 0 else f"action{i - 1}"
+
+
+@dataclasses.dataclass
+class Record:
+    """What one forward (or one denoising step) recorded: place name -> field -> tensor, plus the head indices
+    each place holds and the key layout."""
+
+    layout: KeyLayout
+    places: dict[str, dict[str, torch.Tensor]] = dataclasses.field(default_factory=dict)
+    heads: dict[str, tuple[int, ...]] = dataclasses.field(default_factory=dict)
+    time: float | None = None
+
+    def put(self, place: str, field: str, value: torch.Tensor, heads: Sequence[int] | None = None) -> None:
+        self.places.setdefault(place, {})[field] = value
+        if heads is not None:
+            self.heads[f"{place}.{field}"] = tuple(heads)
+
+    def get(self, place: str, field: str) -> torch.Tensor:
+        try:
+            return self.places[place][field]
+        except KeyError:
+            raise KeyError(f"nothing recorded at {place}.{field}; recorded: {self.names()}") from None
+
+    def names(self) -> list[str]:
+        return [f"{p}.{f}" for p, fs in self.places.items() for f in fs]
+
+    def layers(self, field: str = "pattern", path: str = "auto") -> list[int]:
+        found = set()
+        for place, fields in self.places.items():
+            parts = place.split(".")
+            if parts[0] == "expert" and field in fields and (path == "auto" or parts[2] == path):
+                found.add(int(parts[1]))
+        return sorted(found)
+
+    def place_for(self, layer: int, field: str, path: str = "auto") -> str:
+        candidates = ["branch", "attn"] if path == "auto" else [path]
+        for p in candidates:
+            name = f"expert.{layer}.{p}"
+            if field in self.places.get(name, {}):
+                return name
+        raise KeyError(f"nothing recorded for {field} at expert layer {layer} (path {path}); have {self.names()}")
+
+    def stack(self, field: str = "pattern", path: str = "auto") -> tuple[torch.Tensor, list[int], tuple[int, ...]]:
+        """[layer, batch, head, query, key] over the recorded layers, with the layer and head indices."""
+        layers = self.layers(field, path)
+        if not layers:
+            raise KeyError(f"no {field} recorded; recorded: {self.names()}")
+        places = [self.place_for(layer, field, path) for layer in layers]
+        heads = {self.heads[f"{p}.{field}"] for p in places}
+        if len(heads) != 1:
+            raise ValueError(f"{field} was recorded with different heads per layer: {heads}")
+        return torch.stack([self.places[p][field] for p in places]), layers, heads.pop()
+
+
+@dataclasses.dataclass
+class Trace:
+    """Records of a sample_actions call, one per captured denoising step (in step order)."""
+
+    steps: list[Record]
+
+    @property
+    def first(self) -> Record:
+        return self.steps[0]

@@ -1,0 +1,258 @@
+"""Configuration: model sizes (presets `tiny` ... `pi0`) and GuidedVLA guidance (layers, head sets, weights, variant).
+
+Frozen dataclasses validated in `__post_init__`; everything derivable (tokens per view, prefix length, guided
+layers) is derived, not stored twice. Sizes follow openpi `models/gemma.py: get_config` and the So400m/14 SigLIP
+tower (notes/pi0-reference.md §1).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from typing import Any, Literal
+
+HEAD_GROUPS = ("object", "skill", "depth", "free")
+Variant = Literal["pi0", "object", "skill", "depth", "all", "mixture"]
+Fusion = Literal["zero_linear", "tanh_gate", "add"]
+
+
+@dataclasses.dataclass(frozen=True)
+class GemmaConfig:
+    """One Gemma stream (the PaliGemma LM or the action expert)."""
+
+    width: int
+    depth: int
+    mlp_dim: int
+    num_heads: int = 8
+    num_kv_heads: int = 1
+    head_dim: int = 256
+    rms_eps: float = 1e-6
+    rope_theta: float = 10000.0
+
+    def __post_init__(self):
+        if self.num_heads % self.num_kv_heads:
+            raise ValueError(f"num_heads={self.num_heads} is not a multiple of num_kv_heads={self.num_kv_heads}")
+
+
+@dataclasses.dataclass(frozen=True)
+class SiglipConfig:
+    """SigLIP vision tower (pre-LN ViT, learned absolute positions, no class token, no pooling head)."""
+
+    width: int
+    depth: int
+    mlp_dim: int
+    num_heads: int
+    patch_size: int = 14
+    image_size: int = 224
+    layer_norm_eps: float = 1e-6
+
+    def __post_init__(self):
+        if self.image_size % self.patch_size:
+            raise ValueError(f"image_size={self.image_size} is not a multiple of patch_size={self.patch_size}")
+        if self.width % self.num_heads:
+            raise ValueError(f"vision width={self.width} is not a multiple of num_heads={self.num_heads}")
+
+    @property
+    def grid(self) -> int:
+        return self.image_size // self.patch_size
+
+    @property
+    def tokens_per_view(self) -> int:
+        return self.grid**2
+
+
+@dataclasses.dataclass(frozen=True)
+class Pi0Config:
+    """pi0: PaliGemma (SigLIP + Gemma LM) prefix stream and an action-expert suffix stream sharing one softmax per
+    layer. The prefix is [camera 0 patches, ..., camera V-1 patches, language]; the suffix [state, action_0..H-1]."""
+
+    lm: GemmaConfig
+    expert: GemmaConfig
+    vision: SiglipConfig
+    vocab_size: int = 257152
+    num_cameras: int = 3
+    max_token_len: int = 48
+    action_dim: int = 32
+    action_horizon: int = 50
+    num_steps: int = 10
+    min_period: float = 4e-3
+    max_period: float = 4.0
+
+    def __post_init__(self):
+        lm, ex = self.lm, self.expert
+        # The streams share one attention per layer (openpi gemma.py asserts equal depth and head geometry).
+        if (lm.depth, lm.num_heads, lm.num_kv_heads, lm.head_dim) != (
+            ex.depth,
+            ex.num_heads,
+            ex.num_kv_heads,
+            ex.head_dim,
+        ):
+            raise ValueError("LM and expert must share depth, num_heads, num_kv_heads and head_dim")
+        if ex.width % 2:
+            raise ValueError("expert width must be even (sin/cos time embedding)")
+
+    @property
+    def tokens_per_view(self) -> int:
+        return self.vision.tokens_per_view
+
+    @property
+    def prefix_len(self) -> int:
+        return self.num_cameras * self.tokens_per_view + self.max_token_len
+
+    @property
+    def suffix_len(self) -> int:
+        return 1 + self.action_horizon
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Pi0Config:
+        d = dict(d)
+        return cls(
+            lm=GemmaConfig(**d.pop("lm")),
+            expert=GemmaConfig(**d.pop("expert")),
+            vision=SiglipConfig(**d.pop("vision")),
+            **d,
+        )
+
+
+def third_quartile_layers(depth: int) -> tuple[int, ...]:
+    """The paper's default guided layers: the third quartile of expert layers (18 layers -> 9..12)."""
+    start, stop = depth // 2, (3 * depth) // 4
+    return tuple(range(start, max(stop, start + 1)))
+
+
+@dataclasses.dataclass(frozen=True)
+class GuidanceConfig:
+    """GuidedVLA's guided heads in the action expert (paper Algorithm 1 and appendix).
+
+    variant: "pi0" (no guidance), single factor ("object", "skill", "depth"), "all" (GuidedVLA) or "mixture"
+      (the paper's control: all objectives on all heads, no specialisation).
+    guided_layers: None -> third quartile of expert layers.
+    fusion: how the factor branch joins the pretrained attention: "zero_linear" (ControlNet zero-init linear,
+      the paper's), "tanh_gate" (scalar tanh gate, zero-init) or "add" (direct sum, the ablation without a gate).
+    object_loss: "nll" (paper eq. grounding_loss) or "clamped" (smooth-L1 to target mass alpha, beta=0.05).
+    skill_control_gamma: if set, adds the soft-accuracy control loss (target gamma, beta=0.02) with weight
+      skill_control_weight (paper appendix, factor-quality ablation).
+    """
+
+    variant: Variant = "all"
+    guided_layers: tuple[int, ...] | None = None
+    object_heads: tuple[int, ...] = (0, 1)
+    depth_heads: tuple[int, ...] = (4, 5)
+    skill_heads: tuple[int, ...] = (6, 7)
+    skill_num_classes: int = 4
+    object_weight: float = 0.001
+    skill_weight: float = 0.001
+    fusion: Fusion = "zero_linear"
+    headwise_gate: bool = True
+    object_loss: Literal["nll", "clamped"] = "nll"
+    object_alpha: float = 1.0
+    object_eps: float = 1e-6
+    skill_control_gamma: float | None = None
+    skill_control_weight: float = 1.0
+    depth_grid: int = 4
+    depth_feature_dim: int = 64
+
+    def __post_init__(self):
+        sets = [set(self.object_heads), set(self.depth_heads), set(self.skill_heads)]
+        if self.variant != "mixture" and any(a & b for i, a in enumerate(sets) for b in sets[i + 1 :]):
+            raise ValueError("object, depth and skill head sets must be disjoint")
+        if self.guided_layers is not None:
+            object.__setattr__(self, "guided_layers", tuple(self.guided_layers))
+        for f in ("object_heads", "depth_heads", "skill_heads"):
+            object.__setattr__(self, f, tuple(getattr(self, f)))
+
+    @property
+    def enabled(self) -> bool:
+        return self.variant != "pi0"
+
+    @property
+    def uses_object(self) -> bool:
+        return self.variant in ("object", "all", "mixture")
+
+    @property
+    def uses_skill(self) -> bool:
+        return self.variant in ("skill", "all", "mixture")
+
+    @property
+    def uses_depth(self) -> bool:
+        return self.variant in ("depth", "all", "mixture")
+
+    def layers(self, depth: int) -> tuple[int, ...]:
+        if not self.enabled:
+            return ()
+        layers = self.guided_layers if self.guided_layers is not None else third_quartile_layers(depth)
+        bad = [i for i in layers if not 0 <= i < depth]
+        if bad:
+            raise ValueError(f"guided layers {bad} are outside the expert's {depth} layers")
+        return tuple(layers)
+
+    def heads(self, group: str, num_heads: int) -> tuple[int, ...]:
+        """Head indices of a group. In the mixture control every factor uses every head."""
+        if group not in HEAD_GROUPS:
+            raise ValueError(f"unknown head group {group!r}; expected one of {HEAD_GROUPS}")
+        if self.variant == "mixture" and group != "free":
+            return tuple(range(num_heads))
+        if group == "free":
+            used = set(self.object_heads) | set(self.depth_heads) | set(self.skill_heads)
+            return tuple(h for h in range(num_heads) if h not in used)
+        return getattr(self, f"{group}_heads")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> GuidanceConfig:
+        return cls(**d)
+
+
+PRESETS: dict[str, Pi0Config] = {
+    # Trains on a 2-core CPU: 112 px images with patch 14 give 64 tokens per view (an 8x8 grid that object masks
+    # map onto exactly); ViT 128x4, LM 128x4, expert 64x4 are the sizes measured at ~280 ms per fwd+bwd step at
+    # batch 16 with 2 cameras (notes/cpu-training.md). 8 heads of 16 with 1 KV head keep pi0's head geometry, so
+    # the default head sets {0,1}/{4,5}/{6,7} apply unchanged. 3 camera slots as pi0; the suite fills 2.
+    "tiny": Pi0Config(
+        lm=GemmaConfig(width=128, depth=4, mlp_dim=256, head_dim=16),
+        expert=GemmaConfig(width=64, depth=4, mlp_dim=128, head_dim=16),
+        vision=SiglipConfig(width=128, depth=4, mlp_dim=256, num_heads=4, patch_size=14, image_size=112),
+        vocab_size=512,
+        num_cameras=3,
+        max_token_len=16,
+    ),
+    # A mid size for benchmarks (LM width 512, 8 layers).
+    "small": Pi0Config(
+        lm=GemmaConfig(width=512, depth=8, mlp_dim=2048, head_dim=64),
+        expert=GemmaConfig(width=256, depth=8, mlp_dim=1024, head_dim=64),
+        vision=SiglipConfig(width=384, depth=6, mlp_dim=1536, num_heads=6, patch_size=14, image_size=224),
+        vocab_size=1024,
+        num_cameras=3,
+        max_token_len=48,
+    ),
+    # pi0: gemma_2b + gemma_300m + SigLIP So400m/14 at 224, 3 cameras, 48 tokens (openpi Pi0Config).
+    "pi0": Pi0Config(
+        lm=GemmaConfig(width=2048, depth=18, mlp_dim=16384, head_dim=256),
+        expert=GemmaConfig(width=1024, depth=18, mlp_dim=4096, head_dim=256),
+        vision=SiglipConfig(width=1152, depth=27, mlp_dim=4304, num_heads=16, patch_size=14, image_size=224),
+        vocab_size=257152,
+        num_cameras=3,
+        max_token_len=48,
+    ),
+}
+
+
+def preset(name: str) -> Pi0Config:
+    if name not in PRESETS:
+        raise ValueError(f"unknown model preset {name!r}; choose one of {sorted(PRESETS)}")
+    return PRESETS[name]
+
+
+def dumps(model: Pi0Config, guidance: GuidanceConfig | None) -> str:
+    return json.dumps({"model": model.to_dict(), "guidance": None if guidance is None else guidance.to_dict()})
+
+
+def loads(text: str) -> tuple[Pi0Config, GuidanceConfig | None]:
+    d = json.loads(text)
+    g = d.get("guidance")
+    return Pi0Config.from_dict(d["model"]), (None if g is None else GuidanceConfig.from_dict(g))

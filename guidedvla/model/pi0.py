@@ -1,0 +1,444 @@
+"""pi0 in plain PyTorch, with GuidedVLA's guided heads and the capture/intervention seam.
+
+Numerics follow notes/pi0-reference.md and reproduce fixtures/pi0_reference (lerobot 0.6.1 `PI0Pytorch`).
+Because the prefix (images + language) never attends to the suffix (state + actions), the training forward is
+computed exactly like inference: the PaliGemma LM runs over the prefix once, keeping its post-RoPE K/V per layer,
+and the action expert runs over the suffix with those K/V prepended, one softmax over [prefix | suffix] keys.
+
+Axes: B batch, V cameras, P prefix tokens, Q suffix tokens (1 state + A actions), A action horizon, D width,
+N heads, H head dim, Td depth tokens.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from guidedvla.capture import Capture, Intervention, KeyLayout, Record, Trace
+from guidedvla.config import GuidanceConfig, Pi0Config
+from guidedvla.model.depth import DepthBranch, TinyDepthNet, mix_with_noise
+from guidedvla.model.gemma import (
+    MASK_VALUE,
+    GemmaForCausalLM,
+    GemmaModel,
+    embed_scale,
+    expand_kv,
+    lm_prefix_forward,
+    rope_tables,
+)
+from guidedvla.model.guidance import ControlAttention, attend
+from guidedvla.model.siglip import SiglipVisionTower
+from guidedvla.model.tap import Tap
+from guidedvla.observation import Observation
+
+# --- pure helpers ----------------------------------------------------------------------------------------------
+
+
+def create_sinusoidal_pos_embedding(
+    time: torch.Tensor, dim: int, min_period: float, max_period: float
+) -> torch.Tensor:
+    """[B] -> [B, dim]: sin half then cos half, periods log-spaced in [min, max], computed in float64
+    (openpi `create_sinusoidal_pos_embedding`)."""
+    fraction = torch.linspace(0.0, 1.0, dim // 2, dtype=torch.float64)
+    period = min_period * (max_period / min_period) ** fraction
+    scaling = 1.0 / period * 2 * math.pi
+    x = scaling[None, :] * time[:, None].to(torch.float64)
+    return torch.cat([torch.sin(x), torch.cos(x)], dim=1).to(time.dtype)
+
+
+def sample_time(batch_size: int) -> torch.Tensor:
+    """t = Beta(1.5, 1) * 0.999 + 0.001, leaning towards t=1 (noise) (openpi `sample_time`)."""
+    return torch.distributions.Beta(1.5, 1.0).sample((batch_size,)) * 0.999 + 0.001
+
+
+def additive_mask(allowed: torch.Tensor) -> torch.Tensor:
+    """bool [B, T, S] -> additive [B, 1, T, S] with 0 where allowed and MASK_VALUE elsewhere."""
+    return torch.where(allowed[:, None], 0.0, MASK_VALUE).to(torch.float32)
+
+
+def prefix_attention_mask(prefix_pad: torch.Tensor) -> torch.Tensor:
+    """Prefix tokens attend bidirectionally among valid prefix tokens (ar flags all 0)."""
+    return additive_mask(prefix_pad[:, None, :] & prefix_pad[:, :, None])
+
+
+def suffix_attention_mask(prefix_pad: torch.Tensor, suffix_ar: torch.Tensor) -> torch.Tensor:
+    """Rows of the suffix queries over [prefix | suffix] keys (big_vision make_attn_mask with c = cumsum(ar)):
+    query i sees key j iff c[j] <= c[i] and both are valid. Suffix tokens are always valid."""
+    B, P = prefix_pad.shape
+    Q = suffix_ar.shape[0]
+    pad = torch.cat([prefix_pad, torch.ones(B, Q, dtype=torch.bool)], dim=1)
+    ar = torch.cat([torch.zeros(P, dtype=torch.long), suffix_ar.long()])
+    c = torch.cumsum(ar, 0)
+    allowed = (c[None, :] <= c[P:, None])[None] & pad[:, None, :]
+    return additive_mask(allowed)
+
+
+# --- containers whose only job is the state-dict path ------------------------------------------------------------
+
+
+class _Projector(nn.Module):
+    def __init__(self, in_dim: int, out_dim: int):
+        super().__init__()
+        self.linear = nn.Linear(in_dim, out_dim)
+
+
+class _PaliGemmaModel(nn.Module):
+    def __init__(self, cfg: Pi0Config):
+        super().__init__()
+        self.vision_tower = SiglipVisionTower(cfg.vision)
+        self.multi_modal_projector = _Projector(cfg.vision.width, cfg.lm.width)
+        self.language_model = GemmaModel(cfg.lm, cfg.vocab_size)
+
+
+class _PaliGemma(nn.Module):
+    def __init__(self, cfg: Pi0Config):
+        super().__init__()
+        self.model = _PaliGemmaModel(cfg)
+        self.lm_head = nn.Linear(cfg.lm.width, cfg.vocab_size, bias=False)
+        self.lm_head.weight = self.model.language_model.embed_tokens.weight  # tied, as in openpi
+
+
+class PaliGemmaWithExpert(nn.Module):
+    def __init__(self, cfg: Pi0Config):
+        super().__init__()
+        self.paligemma = _PaliGemma(cfg)
+        self.gemma_expert = GemmaForCausalLM(cfg.expert, cfg.vocab_size)
+
+
+@dataclasses.dataclass
+class PrefixCache:
+    """What the suffix needs from the prefix: per-layer post-RoPE K/V [B, G, P, H], validity, depth K/V."""
+
+    kv: list[tuple[torch.Tensor, torch.Tensor]]
+    pad: torch.Tensor  # [B, P]
+    depth_kv: list[tuple[torch.Tensor, torch.Tensor]] | None
+    prefix_embs: torch.Tensor | None = None
+
+
+@dataclasses.dataclass
+class ForwardOutput:
+    v_t: torch.Tensor  # [B, A, 32] predicted velocity
+    suffix_out: torch.Tensor  # [B, Q, D] expert stream after its final norm
+    loss: torch.Tensor | None  # [B, A, 32] per-element flow-matching loss
+    object_probs: dict[int, torch.Tensor]  # guided layer -> object heads' probs [B, n_obj, Q, S] (with grad)
+    skill_logits: torch.Tensor | None  # [B, K]
+    record: Record | None
+
+
+class Pi0Model(nn.Module):
+    """pi0 (openpi / lerobot state-dict names), optionally with GuidedVLA guidance."""
+
+    def __init__(
+        self,
+        config: Pi0Config,
+        guidance: GuidanceConfig | None = None,
+        depth_encoder: nn.Module | None = None,
+    ):
+        super().__init__()
+        self.config = config
+        self.guidance = guidance if guidance is not None else GuidanceConfig(variant="pi0")
+        self.attn_impl = "sdpa"  # or "eager": every softmax explicit, as the reference computes it
+        we = config.expert.width
+        self.paligemma_with_expert = PaliGemmaWithExpert(config)
+        self.action_in_proj = nn.Linear(config.action_dim, we)
+        self.action_out_proj = nn.Linear(we, config.action_dim)
+        self.state_proj = nn.Linear(config.action_dim, we)
+        self.action_time_mlp_in = nn.Linear(2 * we, we)
+        self.action_time_mlp_out = nn.Linear(we, we)
+        if self.guidance.enabled:
+            self._add_guidance(depth_encoder)
+
+    # --- construction --------------------------------------------------------------------------------------
+
+    @property
+    def guided_layers(self) -> tuple[int, ...]:
+        return self.guidance.layers(self.config.expert.depth)
+
+    @property
+    def expert_layers(self) -> nn.ModuleList:
+        return self.paligemma_with_expert.gemma_expert.model.layers
+
+    def _add_guidance(self, depth_encoder: nn.Module | None) -> None:
+        g, ex = self.guidance, self.config.expert
+        for layer_idx in self.guided_layers:
+            layer = self.expert_layers[layer_idx]
+            layer.self_attn = ControlAttention(layer.self_attn, ex, g.fusion, g.headwise_gate)
+        if g.uses_skill:
+            self.skill_head = nn.Linear(ex.head_dim, g.skill_num_classes)
+        if g.uses_depth:
+            if depth_encoder is None:
+                depth_encoder = TinyDepthNet(g.depth_feature_dim)
+            self.depth_encoder = depth_encoder.requires_grad_(False).eval()  # frozen, like the paper's DA3
+            self.depth_branch = DepthBranch(
+                depth_encoder.feature_dim, ex.width, len(self.guided_layers), ex.num_heads, ex.head_dim, g.depth_grid
+            )
+
+    @classmethod
+    def from_pi0(
+        cls, base: Pi0Model, guidance: GuidanceConfig, depth_encoder: nn.Module | None = None
+    ) -> Pi0Model:
+        """A GuidedVLA model whose main branch is `base` (weights copied); it samples base's actions exactly
+        until its branch is trained, because the fusion starts at zero."""
+        model = cls(base.config, None)
+        model.load_state_dict(base.state_dict())
+        model.guidance = guidance
+        model.attn_impl = base.attn_impl
+        if guidance.enabled:
+            model._add_guidance(depth_encoder)
+        return model
+
+    def train(self, mode: bool = True) -> Pi0Model:
+        super().train(mode)
+        if hasattr(self, "depth_encoder"):
+            self.depth_encoder.eval()  # stays frozen in eval mode
+        return self
+
+    def key_layout(self) -> KeyLayout:
+        cfg = self.config
+        td = self.guidance.depth_grid**2 if self.guidance.uses_depth else 0
+        return KeyLayout(cfg.num_cameras, cfg.tokens_per_view, cfg.max_token_len, cfg.action_horizon, td)
+
+    # --- prefix --------------------------------------------------------------------------------------------
+
+    def embed_prefix(self, obs: Observation) -> tuple[torch.Tensor, torch.Tensor]:
+        """[camera 0 tokens, ..., camera V-1 tokens, language tokens] -> embeddings [B, P, D] and validity [B, P].
+        Image tokens are SigLIP + projector with no scaling; language tokens are embed * sqrt(width). A camera
+        masked for the whole batch is not encoded (its tokens are never attended)."""
+        cfg = self.config
+        B, V = obs.images.shape[:2]
+        if V != cfg.num_cameras:
+            raise ValueError(f"observation has {V} cameras, the model expects {cfg.num_cameras}")
+        pali = self.paligemma_with_expert.paligemma.model
+        tokens, pads = [], []
+        for v in range(V):
+            present = obs.image_masks[:, v]
+            if present.any():
+                img = pali.multi_modal_projector.linear(pali.vision_tower(obs.images[:, v]))
+            else:
+                img = torch.zeros(B, cfg.tokens_per_view, cfg.lm.width, dtype=obs.images.dtype)
+            tokens.append(img)
+            pads.append(present[:, None].expand(B, cfg.tokens_per_view))
+        lm = pali.language_model
+        lang = lm.embed_tokens(obs.tokens)
+        tokens.append(lang * embed_scale(cfg.lm.width, lang.dtype))
+        pads.append(obs.token_masks)
+        return torch.cat(tokens, dim=1), torch.cat(pads, dim=1)
+
+    def encode_prefix(self, obs: Observation, intervene: Sequence[Intervention] = ()) -> PrefixCache:
+        """Prefix K/V of every layer (computed once per observation) and the depth heads' K/V."""
+        embs, pad = self.embed_prefix(obs)
+        positions = torch.cumsum(pad.long(), dim=1) - 1
+        _, kv = lm_prefix_forward(
+            self.paligemma_with_expert.paligemma.model.language_model,
+            self.config.lm,
+            embs,
+            prefix_attention_mask(pad),
+            positions,
+            eager=self.attn_impl == "eager",
+        )
+        return PrefixCache(kv=kv, pad=pad, depth_kv=self.depth_kv(obs, intervene), prefix_embs=embs)
+
+    def depth_features(self, obs: Observation) -> torch.Tensor:
+        """Frozen depth encoder on the primary camera (camera 0): [B, C, h, w]."""
+        with torch.no_grad():
+            return self.depth_encoder.features(obs.images[:, 0])
+
+    def depth_kv(self, obs: Observation, intervene: Sequence[Intervention] = ()):
+        if not self.guidance.uses_depth:
+            return None
+        from guidedvla.capture import MixDepth
+
+        feats = self.depth_features(obs)
+        mix = next((i for i in intervene if isinstance(i, MixDepth)), None)
+        if mix is not None:
+            feats = mix_with_noise(feats, mix.delta, mix.seed, mix.mean, mix.std)
+        return self.depth_branch(feats)
+
+    # --- suffix --------------------------------------------------------------------------------------------
+
+    def embed_suffix(self, state: torch.Tensor, x_t: torch.Tensor, time: torch.Tensor):
+        """[state token, action tokens fused with the time embedding] -> [B, Q, D] and the ar flags [Q]."""
+        cfg = self.config
+        state_emb = self.state_proj(state)[:, None]
+        action_emb = self.action_in_proj(x_t)
+        time_emb = create_sinusoidal_pos_embedding(time, cfg.expert.width, cfg.min_period, cfg.max_period)
+        time_emb = time_emb.to(action_emb.dtype)[:, None].expand_as(action_emb)
+        action_time = self.action_time_mlp_out(F.silu(self.action_time_mlp_in(torch.cat([action_emb, time_emb], -1))))
+        # the state token and the first action token open new blocks: prefix | state | actions
+        ar = torch.zeros(1 + cfg.action_horizon, dtype=torch.bool)
+        ar[:2] = True
+        return torch.cat([state_emb, action_time], dim=1), ar
+
+    def expert_forward(self, suffix: torch.Tensor, ar: torch.Tensor, cache: PrefixCache, tap: Tap) -> torch.Tensor:
+        """The action expert over the suffix with the cached prefix K/V; returns its final-normed stream."""
+        cfg = self.config.expert
+        B, Q, _ = suffix.shape
+        mask = suffix_attention_mask(cache.pad, ar)
+        positions = cache.pad.long().sum(-1, keepdim=True) + torch.arange(Q)[None]  # suffix always valid
+        rope = rope_tables(positions, cfg.head_dim, cfg.rope_theta)
+        x = suffix
+        for layer_idx, layer in enumerate(self.expert_layers):
+            x = x + self._expert_attention(layer_idx, layer, layer.input_layernorm(x), cache, mask, rope, tap)
+            x = x + layer.mlp(layer.post_attention_layernorm(x))
+        return self.paligemma_with_expert.gemma_expert.model.norm(x)
+
+    def _expert_attention(self, layer_idx, layer, h, cache: PrefixCache, mask, rope, tap: Tap) -> torch.Tensor:
+        cfg = self.config.expert
+        N, scale, eager = cfg.num_heads, cfg.head_dim**-0.5, self.attn_impl == "eager"
+        all_heads = tuple(range(N))
+        k_pre, v_pre = cache.kv[layer_idx]
+        attn = layer.self_attn
+        guided = isinstance(attn, ControlAttention)
+        main = attn.origin if guided else attn
+
+        q, k, v, _ = main.qkv(h, rope)
+        site = tap.site(layer_idx, "attn")
+        heads_out = attend(q, torch.cat([k_pre, k], 2), torch.cat([v_pre, v], 2), mask, scale, site, all_heads, eager)
+        if site is not None:
+            heads_out = site.finish_heads(heads_out)
+        out = main.out(heads_out)
+        if not guided or layer_idx in tap.control_off:
+            return out
+
+        branch = attn.object_branch
+        bq, bk, bv, gate_logits = branch.qkv(h, rope)
+        bk, bv = torch.cat([k_pre, bk], 2), torch.cat([v_pre, bv], 2)
+        bsite = tap.site(layer_idx, "branch")
+        g = self.guided_layers.index(layer_idx)
+        if cache.depth_kv is None:
+            bheads = attend(bq, bk, bv, mask, scale, bsite, all_heads, eager)
+        elif self.guidance.variant == "mixture":
+            kd, vd = cache.depth_kv[g]
+            S = bk.shape[2]
+            keys, values = torch.cat([expand_kv(bk, N), kd], 2), torch.cat([expand_kv(bv, N), vd], 2)
+            full_mask = torch.cat([mask, torch.zeros(*mask.shape[:3], kd.shape[2])], -1)
+            bheads = attend(bq, keys, values, full_mask, scale, bsite, all_heads, eager, split_at=S)
+        else:
+            kd, vd = cache.depth_kv[g]
+            dh = self.guidance.heads("depth", N)
+            jh = tuple(i for i in all_heads if i not in dh)
+            joint = attend(bq[:, list(jh)], bk, bv, mask, scale, bsite, jh, eager)
+            depth = attend(bq[:, list(dh)], kd[:, list(dh)], vd[:, list(dh)], None, scale, bsite, dh, eager,
+                           field="depth_pattern")
+            order = torch.tensor([(jh + dh).index(i) for i in all_heads])
+            bheads = torch.cat([joint, depth], 1)[:, order]
+        if bsite is not None:
+            bheads = bsite.finish_heads(bheads)
+        return attn.fuse(out, branch.out(attn.gate_heads(bheads, gate_logits)))
+
+    # --- stages ----------------------------------------------------------------------------------------------
+
+    def _tap(self, capture, intervene, training_losses: bool, record: bool = True) -> Tap:
+        g, N = self.guidance, self.config.expert.num_heads
+        want_skill = hasattr(self, "skill_head") and (training_losses or (capture is not None and capture.skill))
+        return Tap(
+            self.key_layout(),
+            g,
+            self.guided_layers,
+            self.config.expert.depth,
+            N,
+            capture=capture,
+            intervene=intervene,
+            loss_object_heads=g.heads("object", N) if (training_losses and g.uses_object) else (),
+            loss_skill_heads=g.heads("skill", N) if want_skill else (),
+            record_this_step=record,
+        )
+
+    def _skill_logits(self, tap: Tap) -> torch.Tensor | None:
+        feats = [s.skill_feature for s in tap.sites.values() if s.skill_feature is not None]
+        if not feats:
+            return None
+        # paper eq. skill pooling: mean over guided layers of the (heads, action queries)-pooled outputs
+        return self.skill_head(torch.stack(feats).mean(0))
+
+    def forward(
+        self,
+        obs: Observation,
+        actions: torch.Tensor,
+        noise: torch.Tensor | None = None,
+        time: torch.Tensor | None = None,
+        capture: Capture | None = None,
+        intervene: Sequence[Intervention] = (),
+        guidance_losses: bool = False,
+    ) -> ForwardOutput:
+        """Training forward: x_t = t*noise + (1-t)*actions, target u = noise - actions (openpi: t=1 is noise)."""
+        B = actions.shape[0]
+        if noise is None:
+            noise = torch.randn_like(actions)
+        if time is None:
+            time = sample_time(B)
+        t = time[:, None, None]
+        x_t = t * noise + (1 - t) * actions
+        u_t = noise - actions
+        cache = self.encode_prefix(obs, intervene)
+        tap = self._tap(capture, intervene, training_losses=guidance_losses)
+        suffix, ar = self.embed_suffix(obs.state, x_t, time)
+        suffix_out = self.expert_forward(suffix, ar, cache, tap)
+        v_t = self.action_out_proj(suffix_out[:, -self.config.action_horizon :].float())
+        skill_logits = self._skill_logits(tap)
+        if tap.record is not None and skill_logits is not None:
+            tap.record.put("skill", "logits", skill_logits.detach())
+        object_probs = {
+            int(name.split(".")[1]): s.loss_probs for name, s in tap.sites.items() if s.loss_probs is not None
+        }
+        return ForwardOutput(
+            v_t=v_t,
+            suffix_out=suffix_out,
+            loss=F.mse_loss(u_t, v_t, reduction="none"),
+            object_probs=object_probs,
+            skill_logits=skill_logits,
+            record=tap.record,
+        )
+
+    def compute_loss(self, obs: Observation, actions: torch.Tensor, noise=None, time=None) -> torch.Tensor:
+        """Per-element flow-matching loss [B, A, 32] (the reference's `PI0Pytorch.forward`)."""
+        return self.forward(obs, actions, noise, time).loss
+
+    @torch.no_grad()
+    def sample_actions(
+        self,
+        obs: Observation,
+        noise: torch.Tensor | None = None,
+        num_steps: int | None = None,
+        capture: Capture | None = None,
+        intervene: Sequence[Intervention] = (),
+    ) -> torch.Tensor | tuple[torch.Tensor, Trace]:
+        """Euler from t=1 (noise) to t=0 in `num_steps` steps with t_k = float32(1 + k*dt); the prefix K/V are
+        computed once. With `capture`, returns (actions, Trace) with one Record per captured step."""
+        cfg = self.config
+        num_steps = num_steps or cfg.num_steps
+        B = obs.batch_size
+        if noise is None:
+            noise = torch.randn(B, cfg.action_horizon, cfg.action_dim)
+        cache = self.encode_prefix(obs, intervene)
+        dt = -1.0 / num_steps
+        x = noise
+        records = []
+        for k in range(num_steps):
+            time = torch.tensor(1.0 + k * dt, dtype=torch.float32).expand(B)
+            record = capture is not None and capture.wants_step(k, num_steps)
+            v, rec = self.denoise_step(obs.state, cache, x, time, capture if record else None, intervene)
+            if rec is not None:
+                rec.time = float(time[0])
+                records.append(rec)
+            x = x + dt * v
+        if capture is None:
+            return x
+        return x, Trace(records)
+
+    def denoise_step(self, state, cache: PrefixCache, x_t, time, capture=None, intervene=()):
+        """One velocity evaluation v(x_t, t) against the cached prefix; returns (v [B, A, 32], Record | None)."""
+        tap = self._tap(capture, intervene, training_losses=False)
+        suffix, ar = self.embed_suffix(state, x_t, time)
+        suffix_out = self.expert_forward(suffix, ar, cache, tap)
+        v = self.action_out_proj(suffix_out[:, -self.config.action_horizon :].float())
+        if tap.record is not None:
+            logits = self._skill_logits(tap)
+            if logits is not None:
+                tap.record.put("skill", "logits", logits)
+        return v, tap.record

@@ -1,0 +1,205 @@
+"""Runtime side of captures and interventions: which heads of which place need eager probabilities, how they are
+edited, and where records go. Built once per forward pass; a place with nothing to do gets no Site, so it runs
+exactly the fused path of an uninstrumented model."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import torch
+
+from guidedvla.capture import (
+    Capture,
+    ClampObjectMass,
+    ControlOff,
+    HeadSel,
+    Intervention,
+    KeyLayout,
+    MixDepth,
+    Record,
+    ScaleHeads,
+)
+from guidedvla.config import GuidanceConfig
+from guidedvla.model.gemma import MASK_VALUE
+
+
+def resolve_heads(sel: HeadSel, guidance: GuidanceConfig, num_heads: int) -> tuple[int, ...]:
+    if isinstance(sel, str):
+        if sel == "all":
+            return tuple(range(num_heads))
+        return guidance.heads(sel, num_heads)
+    heads = tuple(int(h) for h in sel)
+    bad = [h for h in heads if not 0 <= h < num_heads]
+    if bad:
+        raise ValueError(f"head indices {bad} out of range 0..{num_heads - 1}")
+    return heads
+
+
+def _layers_match(layers: Sequence[int] | None, layer: int, default: Sequence[int]) -> bool:
+    return layer in (default if layers is None else tuple(layers))
+
+
+def _path_match(path: str, place_path: str, guided: bool) -> bool:
+    if path == "auto":
+        return place_path == ("branch" if guided else "attn")
+    return path == place_path
+
+
+@dataclasses.dataclass
+class Site:
+    """What one place (expert.{l}.attn or expert.{l}.branch) must do in this forward."""
+
+    name: str
+    layout: KeyLayout
+    record: Record | None
+    capture_heads: tuple[int, ...] = ()
+    record_patterns: bool = False
+    record_depth: bool = False
+    head_out_heads: tuple[int, ...] = ()
+    clamps: list[tuple[tuple[int, ...], ClampObjectMass]] = dataclasses.field(default_factory=list)
+    scales: list[tuple[tuple[int, ...], float]] = dataclasses.field(default_factory=list)
+    loss_heads: tuple[int, ...] = ()  # heads whose probabilities a loss needs, with gradient
+    skill_heads: tuple[int, ...] = ()  # heads whose outputs feed the skill classifier
+    loss_probs: torch.Tensor | None = None
+    skill_feature: torch.Tensor | None = None
+
+    def prob_heads(self, allowed: Sequence[int], joint: bool = True, depth: bool = False) -> tuple[int, ...]:
+        """Heads (among `allowed`) whose probabilities must be computed over joint keys and/or depth keys."""
+        wanted = set()
+        if joint:
+            wanted |= set(self.loss_heads) | (set(self.capture_heads) if self.record_patterns else set())
+            for heads, _ in self.clamps:
+                wanted |= set(heads)
+        if depth and self.record_depth:
+            wanted |= set(self.capture_heads)
+        return tuple(sorted(wanted & set(allowed)))
+
+    def edit_probs(self, probs: torch.Tensor, heads: tuple[int, ...], mask: torch.Tensor | None) -> bool:
+        """Apply mass clamps in place on probs [B, n, Q, S] (rows for `heads`). Returns whether anything changed."""
+        changed = False
+        for clamp_heads, clamp in self.clamps:
+            rows = [i for i, h in enumerate(heads) if h in clamp_heads]
+            if rows:
+                probs[:, rows] = clamp_mass(probs[:, rows], clamp, self.layout, mask)
+                changed = True
+        return changed
+
+    def put_pattern(self, probs: torch.Tensor, heads: tuple[int, ...], field: str = "pattern") -> None:
+        """Hand probabilities [B, n, Q, S] of `heads` to the losses and the record."""
+        if self.loss_heads and field == "pattern":
+            rows = [heads.index(h) for h in self.loss_heads if h in heads]
+            if rows:
+                self.loss_probs = probs[:, rows]
+        wanted = self.record_patterns if field == "pattern" else self.record_depth
+        if self.record is None or not wanted:
+            return
+        rows = [i for i, h in enumerate(heads) if h in self.capture_heads]
+        if rows:
+            self.record.put(self.name, field, probs[:, rows].detach(), [heads[r] for r in rows])
+
+    def finish_heads(self, heads_out: torch.Tensor) -> torch.Tensor:
+        """Head-output interventions and records on [B, N, Q, H] (suffix queries)."""
+        for heads, scale in self.scales:
+            factor = torch.ones(heads_out.shape[1], dtype=heads_out.dtype)
+            factor[list(heads)] = scale
+            heads_out = heads_out * factor[None, :, None, None]
+        if self.skill_heads:
+            actions = self.layout.actions
+            rows = slice(actions.start - self.layout.prefix_len, actions.stop - self.layout.prefix_len)
+            self.skill_feature = heads_out[:, list(self.skill_heads), rows].mean(dim=(1, 2))  # [B, H]
+        if self.record is not None and self.head_out_heads:
+            self.record.put(self.name, "head_out", heads_out[:, list(self.head_out_heads)].detach(), self.head_out_heads)
+        return heads_out
+
+
+def clamp_mass(probs: torch.Tensor, clamp: ClampObjectMass, layout: KeyLayout, mask: torch.Tensor | None):
+    """probs [B, n, Q, S]: set the action rows' mass inside the object mask to alpha, keeping each row's shape
+    inside and outside the mask. A row with (almost) no mass on one side spreads that side's share uniformly
+    over its attendable keys. Rows of samples with an empty mask are left as they are."""
+    B, n, Q, S = probs.shape
+    maps = clamp.object_maps.to(probs.dtype).reshape(B, -1)
+    inside = torch.zeros(B, S, dtype=probs.dtype)
+    inside[:, : maps.shape[1]] = (maps > 0).to(probs.dtype)
+    inside = inside[:, None, None, :]  # [B, 1, 1, S]
+    attendable = torch.ones_like(probs) if mask is None else (mask > MASK_VALUE / 2).to(probs.dtype).expand_as(probs)
+    m = (probs * inside).sum(-1, keepdim=True)
+    alpha = float(clamp.alpha)
+    in_keys, out_keys = attendable * inside, attendable * (1 - inside)
+    uniform_in = in_keys / in_keys.sum(-1, keepdim=True).clamp_min(1)
+    uniform_out = out_keys / out_keys.sum(-1, keepdim=True).clamp_min(1)
+    eps = 1e-12
+    new_in = torch.where(m > eps, probs * inside * (alpha / m.clamp_min(eps)), alpha * uniform_in)
+    new_out = torch.where(
+        (1 - m) > eps, probs * (1 - inside) * ((1 - alpha) / (1 - m).clamp_min(eps)), (1 - alpha) * uniform_out
+    )
+    clamped = new_in + new_out
+    rows = torch.zeros(1, 1, Q, 1, dtype=torch.bool)
+    rows[:, :, layout.actions.start - layout.prefix_len : layout.actions.stop - layout.prefix_len] = True
+    has_mask = (maps.sum(-1) > 0)[:, None, None, None]
+    return torch.where(rows & has_mask, clamped, probs)
+
+
+class Tap:
+    """Per-forward plan built from a Capture, a list of interventions and the losses' needs."""
+
+    def __init__(
+        self,
+        layout: KeyLayout,
+        guidance: GuidanceConfig,
+        guided_layers: tuple[int, ...],
+        num_layers: int,
+        num_heads: int,
+        capture: Capture | None = None,
+        intervene: Sequence[Intervention] = (),
+        loss_object_heads: tuple[int, ...] = (),
+        loss_skill_heads: tuple[int, ...] = (),
+        record_this_step: bool = True,
+    ):
+        self.layout, self.guidance, self.guided_layers = layout, guidance, guided_layers
+        self.num_heads = num_heads
+        self.capture = capture if record_this_step else None
+        self.record = Record(layout) if self.capture is not None else None
+        self.interventions = list(intervene)
+        self.sites: dict[str, Site] = {}
+        default_layers = guided_layers if guided_layers else tuple(range(num_layers))
+        self._default_layers = default_layers
+        self.control_off = {
+            layer
+            for i in self.interventions
+            if isinstance(i, ControlOff)
+            for layer in (guided_layers if i.layers is None else i.layers)
+        }
+        self.mix_depth = next((i for i in self.interventions if isinstance(i, MixDepth)), None)
+        self._loss_object_heads, self._loss_skill_heads = loss_object_heads, loss_skill_heads
+        for i in self.interventions:
+            if not isinstance(i, ScaleHeads | ClampObjectMass | MixDepth | ControlOff):
+                raise TypeError(f"unknown intervention {i!r}")
+
+    def site(self, layer: int, path: str) -> Site | None:
+        guided = layer in self.guided_layers
+        name = f"expert.{layer}.{path}"
+        s = Site(name=name, layout=self.layout, record=self.record)
+        c = self.capture
+        if c is not None and _layers_match(c.layers, layer, self._default_layers) and _path_match(c.path, path, guided):
+            heads = resolve_heads(c.heads, self.guidance, self.num_heads)
+            s.capture_heads = heads
+            s.record_patterns, s.record_depth = c.patterns, c.depth_patterns
+            s.head_out_heads = heads if c.head_outputs else ()
+        for i in self.interventions:
+            if isinstance(i, ScaleHeads | ClampObjectMass) and not (
+                _layers_match(i.layers, layer, self._default_layers) and _path_match(i.path, path, guided)
+            ):
+                continue
+            if isinstance(i, ScaleHeads):
+                s.scales.append((resolve_heads(i.heads, self.guidance, self.num_heads), float(i.scale)))
+            elif isinstance(i, ClampObjectMass):
+                s.clamps.append((resolve_heads(i.heads, self.guidance, self.num_heads), i))
+        if guided and path == "branch":
+            s.loss_heads = self._loss_object_heads
+            s.skill_heads = self._loss_skill_heads
+        active = (s.record_patterns or s.record_depth) and s.capture_heads
+        if not (active or s.head_out_heads or s.clamps or s.scales or s.loss_heads or s.skill_heads):
+            return None
+        self.sites[name] = s
+        return s
