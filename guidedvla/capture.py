@@ -217,9 +217,13 @@ class Record:
             name = f"expert.{layer}.{p}"
             if field in self.places.get(name, {}):
                 return name
-        raise KeyError(f"nothing recorded for {field} at expert layer {layer} (path {path}); have {self.names()}")
+        raise KeyError(
+            f"nothing recorded for {field} at expert layer {layer} (path {path}); have {self.names()}"
+        )
 
-    def stack(self, field: str = "pattern", path: str = "auto") -> tuple[torch.Tensor, list[int], tuple[int, ...]]:
+    def stack(
+        self, field: str = "pattern", path: str = "auto"
+    ) -> tuple[torch.Tensor, list[int], tuple[int, ...]]:
         """[layer, batch, head, query, key] over the recorded layers, with the layer and head indices."""
         layers = self.layers(field, path)
         if not layers:

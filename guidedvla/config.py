@@ -31,7 +31,9 @@ class GemmaConfig:
 
     def __post_init__(self):
         if self.num_heads % self.num_kv_heads:
-            raise ValueError(f"num_heads={self.num_heads} is not a multiple of num_kv_heads={self.num_kv_heads}")
+            raise ValueError(
+                f"num_heads={self.num_heads} is not a multiple of num_kv_heads={self.num_kv_heads}"
+            )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,7 +50,9 @@ class SiglipConfig:
 
     def __post_init__(self):
         if self.image_size % self.patch_size:
-            raise ValueError(f"image_size={self.image_size} is not a multiple of patch_size={self.patch_size}")
+            raise ValueError(
+                f"image_size={self.image_size} is not a multiple of patch_size={self.patch_size}"
+            )
         if self.width % self.num_heads:
             raise ValueError(f"vision width={self.width} is not a multiple of num_heads={self.num_heads}")
 
@@ -249,7 +253,9 @@ def preset(name: str) -> Pi0Config:
 
 
 def dumps(model: Pi0Config, guidance: GuidanceConfig | None) -> str:
-    return json.dumps({"model": model.to_dict(), "guidance": None if guidance is None else guidance.to_dict()})
+    return json.dumps(
+        {"model": model.to_dict(), "guidance": None if guidance is None else guidance.to_dict()}
+    )
 
 
 def loads(text: str) -> tuple[Pi0Config, GuidanceConfig | None]:

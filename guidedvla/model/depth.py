@@ -37,7 +37,11 @@ class TinyDepthNet(nn.Module):
         super().__init__()
         self.feature_dim, self.max_depth = feature_dim, max_depth
         self.encoder = nn.Sequential(
-            _conv(3, 32, 2), _conv(32, 32, 1), _conv(32, 48, 2), _conv(48, 48, 1), _conv(48, feature_dim, 2),
+            _conv(3, 32, 2),
+            _conv(32, 32, 1),
+            _conv(32, 48, 2),
+            _conv(48, 48, 1),
+            _conv(48, feature_dim, 2),
             _conv(feature_dim, feature_dim, 1),
         )
         self.decoder = nn.Sequential(_conv(feature_dim, 32, 1), nn.Conv2d(32, 1, 3, 1, 1))
@@ -47,7 +51,9 @@ class TinyDepthNet(nn.Module):
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         coarse = self.decoder(self.features(images))
-        depth = torch.sigmoid(F.interpolate(coarse, size=images.shape[-2:], mode="bilinear", align_corners=False))
+        depth = torch.sigmoid(
+            F.interpolate(coarse, size=images.shape[-2:], mode="bilinear", align_corners=False)
+        )
         return depth[:, 0] * self.max_depth
 
 
@@ -77,8 +83,12 @@ class DepthKVProjector(nn.Module):
         super().__init__()
         self.num_heads, self.head_dim = num_heads, head_dim
         self.norm = RMSNorm(width)
-        self.k_projectors = nn.ModuleList(nn.Linear(width, num_heads * head_dim, bias=False) for _ in range(num_layers))
-        self.v_projectors = nn.ModuleList(nn.Linear(width, num_heads * head_dim, bias=False) for _ in range(num_layers))
+        self.k_projectors = nn.ModuleList(
+            nn.Linear(width, num_heads * head_dim, bias=False) for _ in range(num_layers)
+        )
+        self.v_projectors = nn.ModuleList(
+            nn.Linear(width, num_heads * head_dim, bias=False) for _ in range(num_layers)
+        )
         for lin in [*self.k_projectors, *self.v_projectors]:
             nn.init.xavier_uniform_(lin.weight)
 
@@ -93,7 +103,9 @@ class DepthKVProjector(nn.Module):
 class DepthBranch(nn.Module):
     """Trainable part of the depth pathway: a TokenMerging2D per guided layer and the K/V projector."""
 
-    def __init__(self, feature_dim: int, width: int, num_layers: int, num_heads: int, head_dim: int, grid: int):
+    def __init__(
+        self, feature_dim: int, width: int, num_layers: int, num_heads: int, head_dim: int, grid: int
+    ):
         super().__init__()
         self.mergers = nn.ModuleList(TokenMerging2D(feature_dim, width, grid) for _ in range(num_layers))
         self.kv = DepthKVProjector(width, num_layers, num_heads, head_dim)

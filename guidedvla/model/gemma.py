@@ -122,7 +122,7 @@ def apply_rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.T
 def expand_kv(x: torch.Tensor, num_heads: int) -> torch.Tensor:
     """GQA: [B, G, S, H] -> [B, N, S, H] as a broadcast view (openpi repeat_kv, without the copy)."""
     B, G, S, H = x.shape
-    if G == num_heads:
+    if num_heads == G:
         return x
     return x[:, :, None].expand(B, G, num_heads // G, S, H).reshape(B, num_heads, S, H)
 

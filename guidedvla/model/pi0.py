@@ -175,7 +175,12 @@ class Pi0Model(nn.Module):
                 depth_encoder = TinyDepthNet(g.depth_feature_dim)
             self.depth_encoder = depth_encoder.requires_grad_(False).eval()  # frozen, like the paper's DA3
             self.depth_branch = DepthBranch(
-                depth_encoder.feature_dim, ex.width, len(self.guided_layers), ex.num_heads, ex.head_dim, g.depth_grid
+                depth_encoder.feature_dim,
+                ex.width,
+                len(self.guided_layers),
+                ex.num_heads,
+                ex.head_dim,
+                g.depth_grid,
             )
 
     @classmethod
@@ -211,7 +216,7 @@ class Pi0Model(nn.Module):
         masked for the whole batch is not encoded (its tokens are never attended)."""
         cfg = self.config
         B, V = obs.images.shape[:2]
-        if V != cfg.num_cameras:
+        if cfg.num_cameras != V:
             raise ValueError(f"observation has {V} cameras, the model expects {cfg.num_cameras}")
         pali = self.paligemma_with_expert.paligemma.model
         tokens, pads = [], []
@@ -268,13 +273,17 @@ class Pi0Model(nn.Module):
         action_emb = self.action_in_proj(x_t)
         time_emb = create_sinusoidal_pos_embedding(time, cfg.expert.width, cfg.min_period, cfg.max_period)
         time_emb = time_emb.to(action_emb.dtype)[:, None].expand_as(action_emb)
-        action_time = self.action_time_mlp_out(F.silu(self.action_time_mlp_in(torch.cat([action_emb, time_emb], -1))))
+        action_time = self.action_time_mlp_out(
+            F.silu(self.action_time_mlp_in(torch.cat([action_emb, time_emb], -1)))
+        )
         # the state token and the first action token open new blocks: prefix | state | actions
         ar = torch.zeros(1 + cfg.action_horizon, dtype=torch.bool)
         ar[:2] = True
         return torch.cat([state_emb, action_time], dim=1), ar
 
-    def expert_forward(self, suffix: torch.Tensor, ar: torch.Tensor, cache: PrefixCache, tap: Tap) -> torch.Tensor:
+    def expert_forward(
+        self, suffix: torch.Tensor, ar: torch.Tensor, cache: PrefixCache, tap: Tap
+    ) -> torch.Tensor:
         """The action expert over the suffix with the cached prefix K/V; returns its final-normed stream."""
         cfg = self.config.expert
         B, Q, _ = suffix.shape
@@ -287,7 +296,9 @@ class Pi0Model(nn.Module):
             x = x + layer.mlp(layer.post_attention_layernorm(x))
         return self.paligemma_with_expert.gemma_expert.model.norm(x)
 
-    def _expert_attention(self, layer_idx, layer, h, cache: PrefixCache, mask, rope, tap: Tap) -> torch.Tensor:
+    def _expert_attention(
+        self, layer_idx, layer, h, cache: PrefixCache, mask, rope, tap: Tap
+    ) -> torch.Tensor:
         cfg = self.config.expert
         N, scale, eager = cfg.num_heads, cfg.head_dim**-0.5, self.attn_impl == "eager"
         all_heads = tuple(range(N))
@@ -298,7 +309,9 @@ class Pi0Model(nn.Module):
 
         q, k, v, _ = main.qkv(h, rope)
         site = tap.site(layer_idx, "attn")
-        heads_out = attend(q, torch.cat([k_pre, k], 2), torch.cat([v_pre, v], 2), mask, scale, site, all_heads, eager)
+        heads_out = attend(
+            q, torch.cat([k_pre, k], 2), torch.cat([v_pre, v], 2), mask, scale, site, all_heads, eager
+        )
         if site is not None:
             heads_out = site.finish_heads(heads_out)
         out = main.out(heads_out)
@@ -323,8 +336,17 @@ class Pi0Model(nn.Module):
             dh = self.guidance.heads("depth", N)
             jh = tuple(i for i in all_heads if i not in dh)
             joint = attend(bq[:, list(jh)], bk, bv, mask, scale, bsite, jh, eager)
-            depth = attend(bq[:, list(dh)], kd[:, list(dh)], vd[:, list(dh)], None, scale, bsite, dh, eager,
-                           field="depth_pattern")
+            depth = attend(
+                bq[:, list(dh)],
+                kd[:, list(dh)],
+                vd[:, list(dh)],
+                None,
+                scale,
+                bsite,
+                dh,
+                eager,
+                field="depth_pattern",
+            )
             order = torch.tensor([(jh + dh).index(i) for i in all_heads])
             bheads = torch.cat([joint, depth], 1)[:, order]
         if bsite is not None:
@@ -335,7 +357,9 @@ class Pi0Model(nn.Module):
 
     def _tap(self, capture, intervene, training_losses: bool, record: bool = True) -> Tap:
         g, N = self.guidance, self.config.expert.num_heads
-        want_skill = hasattr(self, "skill_head") and (training_losses or (capture is not None and capture.skill))
+        want_skill = hasattr(self, "skill_head") and (
+            training_losses or (capture is not None and capture.skill)
+        )
         return Tap(
             self.key_layout(),
             g,

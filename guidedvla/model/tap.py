@@ -109,7 +109,9 @@ class Site:
             rows = slice(actions.start - self.layout.prefix_len, actions.stop - self.layout.prefix_len)
             self.skill_feature = heads_out[:, list(self.skill_heads), rows].mean(dim=(1, 2))  # [B, H]
         if self.record is not None and self.head_out_heads:
-            self.record.put(self.name, "head_out", heads_out[:, list(self.head_out_heads)].detach(), self.head_out_heads)
+            self.record.put(
+                self.name, "head_out", heads_out[:, list(self.head_out_heads)].detach(), self.head_out_heads
+            )
         return heads_out
 
 
@@ -122,7 +124,9 @@ def clamp_mass(probs: torch.Tensor, clamp: ClampObjectMass, layout: KeyLayout, m
     inside = torch.zeros(B, S, dtype=probs.dtype)
     inside[:, : maps.shape[1]] = (maps > 0).to(probs.dtype)
     inside = inside[:, None, None, :]  # [B, 1, 1, S]
-    attendable = torch.ones_like(probs) if mask is None else (mask > MASK_VALUE / 2).to(probs.dtype).expand_as(probs)
+    attendable = (
+        torch.ones_like(probs) if mask is None else (mask > MASK_VALUE / 2).to(probs.dtype).expand_as(probs)
+    )
     m = (probs * inside).sum(-1, keepdim=True)
     alpha = float(clamp.alpha)
     in_keys, out_keys = attendable * inside, attendable * (1 - inside)
@@ -131,7 +135,9 @@ def clamp_mass(probs: torch.Tensor, clamp: ClampObjectMass, layout: KeyLayout, m
     eps = 1e-12
     new_in = torch.where(m > eps, probs * inside * (alpha / m.clamp_min(eps)), alpha * uniform_in)
     new_out = torch.where(
-        (1 - m) > eps, probs * (1 - inside) * ((1 - alpha) / (1 - m).clamp_min(eps)), (1 - alpha) * uniform_out
+        (1 - m) > eps,
+        probs * (1 - inside) * ((1 - alpha) / (1 - m).clamp_min(eps)),
+        (1 - alpha) * uniform_out,
     )
     clamped = new_in + new_out
     rows = torch.zeros(1, 1, Q, 1, dtype=torch.bool)
@@ -181,7 +187,11 @@ class Tap:
         name = f"expert.{layer}.{path}"
         s = Site(name=name, layout=self.layout, record=self.record)
         c = self.capture
-        if c is not None and _layers_match(c.layers, layer, self._default_layers) and _path_match(c.path, path, guided):
+        if (
+            c is not None
+            and _layers_match(c.layers, layer, self._default_layers)
+            and _path_match(c.path, path, guided)
+        ):
             heads = resolve_heads(c.heads, self.guidance, self.num_heads)
             s.capture_heads = heads
             s.record_patterns, s.record_depth = c.patterns, c.depth_patterns

@@ -1,0 +1,246 @@
+"""Checkpoints: our own single-file format, and import of openpi / lerobot pi0 checkpoints. safetensors only (no
+pickle anywhere).
+
+Our format: one `.safetensors` file whose metadata holds `guidedvla.format` = "1", `guidedvla.config` (model +
+guidance JSON) and any string extras (tokenizer, normalisation stats, training provenance). Imports:
+  openpi  PyTorch `model.safetensors` with openpi key names (as converted by openpi's convert script);
+  lerobot a checkpoint directory with `model.safetensors` (keys prefixed `model.`) and `config.json`.
+Either may store only one of the tied `lm_head` / `embed_tokens`, and may lack the expert's unused `lm_head`;
+without a config the model dimensions are inferred from the tensor shapes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import re
+import tempfile
+from pathlib import Path
+
+import torch
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import load_file, save_file
+
+from guidedvla import config as _config
+from guidedvla.config import GemmaConfig, Pi0Config, SiglipConfig
+from guidedvla.errors import UserError
+from guidedvla.model import Pi0Model
+
+FORMAT_KEY, CONFIG_KEY = "guidedvla.format", "guidedvla.config"
+PALI = "paligemma_with_expert.paligemma."
+LM = PALI + "model.language_model."
+EMBED, LM_HEAD = LM + "embed_tokens.weight", PALI + "lm_head.weight"
+EXPERT = "paligemma_with_expert.gemma_expert."
+VISION = PALI + "model.vision_tower.vision_model."
+
+
+def atomic_save_file(tensors: dict[str, torch.Tensor], path: str | Path, metadata: dict[str, str]) -> None:
+    """safetensors file written to a temp name in the same folder, fsynced, then renamed into place."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        save_file(tensors, tmp, metadata=metadata)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def save_checkpoint(path: str | Path, model: Pi0Model, extras: dict[str, str] | None = None) -> None:
+    """Write `model` (weights + config) and string `extras` to one safetensors file, atomically."""
+    state = {k: v.detach().contiguous() for k, v in model.state_dict().items() if k != LM_HEAD}  # tied copy
+    meta = {FORMAT_KEY: "1", CONFIG_KEY: _config.dumps(model.config, model.guidance)}
+    for k, v in (extras or {}).items():
+        if not isinstance(v, str):
+            raise TypeError(f"checkpoint extra {k!r} must be a string (JSON-encode it)")
+        meta[k] = v
+    atomic_save_file(state, path, meta)
+
+
+def _read(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    if not path.exists():
+        raise UserError(
+            f"checkpoint {path} does not exist; pass a .safetensors file or a lerobot checkpoint folder"
+        )
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+        return load_file(str(path)), meta
+    except (SafetensorError, OSError, ValueError) as err:
+        raise UserError(
+            f"checkpoint {path} is not a readable safetensors file (truncated or corrupt?): {err}"
+        ) from None
+
+
+def _load_into(model: Pi0Model, state: dict[str, torch.Tensor], source: Path) -> Pi0Model:
+    expected = model.state_dict()
+    for key, tensor in state.items():
+        if key in expected and tuple(expected[key].shape) != tuple(tensor.shape):
+            raise UserError(
+                f"checkpoint {source} does not match its config: {key} has shape {tuple(tensor.shape)}, the model "
+                f"expects {tuple(expected[key].shape)}"
+            )
+    missing = [k for k in expected if k not in state]
+    unexpected = [k for k in state if k not in expected]
+    if missing or unexpected:
+        some = (missing or unexpected)[:3]
+        what = "lacks" if missing else "has unexpected"
+        raise UserError(
+            f"checkpoint {source} {what} {len(missing or unexpected)} tensors for this model (e.g. {some}); "
+            "it was written for a different architecture"
+        )
+    model.load_state_dict(state, strict=True)
+    return model.eval()
+
+
+def _fill_tied(state: dict[str, torch.Tensor]) -> None:
+    """lm_head and embed_tokens are tied in pi0; checkpoints may carry either. The expert lm_head is unused."""
+    if EMBED not in state and LM_HEAD in state:
+        state[EMBED] = state[LM_HEAD]
+    if LM_HEAD not in state and EMBED in state:
+        state[LM_HEAD] = state[EMBED]
+    if EXPERT + "lm_head.weight" not in state and EMBED in state:
+        width = state[EXPERT + "model.norm.weight"].shape[0]
+        state[EXPERT + "lm_head.weight"] = torch.zeros(state[EMBED].shape[0], width)
+
+
+def _count(state: dict, prefix: str) -> int:
+    pattern = re.compile(re.escape(prefix) + r"(\d+)\.")
+    return 1 + max((int(m.group(1)) for k in state if (m := pattern.match(k))), default=-1)
+
+
+def infer_config(
+    state: dict[str, torch.Tensor],
+    num_cameras: int = 3,
+    max_token_len: int = 48,
+    vision_heads: int | None = None,
+) -> Pi0Config:
+    """Model dimensions from tensor shapes (pi0: one KV head; SigLIP head count is not in the shapes: So400m's
+    1152 width means 16 heads, other widths assume 64-wide heads unless `vision_heads` is given)."""
+
+    def gemma(prefix: str, width: int) -> GemmaConfig:
+        layer0 = prefix + "layers.0."
+        head_dim = state[layer0 + "self_attn.k_proj.weight"].shape[0]
+        return GemmaConfig(
+            width=width,
+            depth=_count(state, prefix + "layers."),
+            mlp_dim=state[layer0 + "mlp.gate_proj.weight"].shape[0],
+            num_heads=state[layer0 + "self_attn.o_proj.weight"].shape[1] // head_dim,
+            num_kv_heads=1,
+            head_dim=head_dim,
+        )
+
+    embed = state[EMBED]
+    lm = gemma(LM, embed.shape[1])
+    expert_prefix = EXPERT + "model."
+    expert = gemma(expert_prefix, state[expert_prefix + "norm.weight"].shape[0])
+    patch = state[VISION + "embeddings.patch_embedding.weight"]
+    width = patch.shape[0]
+    tokens = state[VISION + "embeddings.position_embedding.weight"].shape[0]
+    heads = vision_heads or (16 if width == 1152 else width // 64 if width % 64 == 0 else None)
+    if heads is None:
+        raise UserError(
+            f"cannot infer the SigLIP head count for width {width}; pass a config with the checkpoint"
+        )
+    vision = SiglipConfig(
+        width=width,
+        depth=_count(state, VISION + "encoder.layers."),
+        mlp_dim=state[VISION + "encoder.layers.0.mlp.fc1.weight"].shape[0],
+        num_heads=heads,
+        patch_size=patch.shape[-1],
+        image_size=math.isqrt(tokens) * patch.shape[-1],
+    )
+    return Pi0Config(
+        lm=lm,
+        expert=expert,
+        vision=vision,
+        vocab_size=embed.shape[0],
+        num_cameras=num_cameras,
+        max_token_len=max_token_len,
+        action_dim=state["action_in_proj.weight"].shape[1],
+    )
+
+
+def _lerobot_hints(config_path: Path) -> dict:
+    """num_cameras / max_token_len / action_horizon from a lerobot PI0Config config.json, where it says them."""
+    try:
+        cfg = json.loads(config_path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise UserError(f"{config_path} is not valid JSON: {err}") from None
+    hints = {}
+    features = cfg.get("input_features") or {}
+    cams = [k for k, v in features.items() if isinstance(v, dict) and v.get("type") == "VISUAL"]
+    if cams:
+        hints["num_cameras"] = max(len(cams), cfg.get("empty_cameras", 0) + len(cams))
+    if "tokenizer_max_length" in cfg:
+        hints["max_token_len"] = int(cfg["tokenizer_max_length"])
+    if "chunk_size" in cfg:
+        hints["action_horizon"] = int(cfg["chunk_size"])
+    return hints
+
+
+def import_pi0(
+    path: str | Path,
+    config: Pi0Config | None = None,
+    num_cameras: int | None = None,
+    max_token_len: int | None = None,
+    action_horizon: int | None = None,
+    vision_heads: int | None = None,
+) -> Pi0Model:
+    """Load an openpi `model.safetensors` or a lerobot pi0 checkpoint folder into a plain pi0 model. Without a
+    config, dimensions come from the shapes; cameras, token length and horizon (not in the shapes) from the
+    arguments, else the lerobot config.json, else pi0's defaults (3, 48, 50)."""
+    path = Path(path)
+    hints = {}
+    if path.is_dir():
+        if (path / "config.json").exists():
+            hints = _lerobot_hints(path / "config.json")
+        path = path / "model.safetensors"
+    state, _ = _read(path)
+    if state and all(k.startswith("model.") for k in state):
+        state = {k[len("model.") :]: v for k, v in state.items()}  # lerobot PI0Policy prefix
+    # lerobot key fix-up for pi0: time_mlp_* -> action_time_mlp_*
+    state = {("action_" + k if k.startswith("time_mlp_") else k): v for k, v in state.items()}
+    if EMBED not in state and LM_HEAD not in state:
+        raise UserError(
+            f"{path} has no pi0 language-model embedding (embed_tokens / lm_head); is it a pi0 checkpoint?"
+        )
+    _fill_tied(state)
+    if config is None:
+        try:
+            config = infer_config(
+                state,
+                num_cameras=num_cameras or hints.get("num_cameras", 3),
+                max_token_len=max_token_len or hints.get("max_token_len", 48),
+                vision_heads=vision_heads,
+            )
+        except KeyError as err:
+            raise UserError(
+                f"{path} lacks the pi0 tensor {err.args[0]}; is it a pi0 (not pi05) checkpoint?"
+            ) from None
+        config = dataclasses.replace(config, action_horizon=action_horizon or hints.get("action_horizon", 50))
+    return _load_into(Pi0Model(config), state, path)
+
+
+def load_checkpoint(path: str | Path) -> tuple[Pi0Model, dict[str, str]]:
+    """Our checkpoint -> (model, extras); an openpi / lerobot pi0 checkpoint -> (plain pi0 model, {})."""
+    path = Path(path)
+    if path.is_dir():
+        return import_pi0(path), {}
+    state, meta = _read(path)
+    if meta.get(FORMAT_KEY) != "1":
+        return import_pi0(path), {}
+    try:
+        model_cfg, guidance = _config.loads(meta[CONFIG_KEY])
+    except (KeyError, ValueError, TypeError) as err:
+        raise UserError(f"checkpoint {path} has an unreadable config in its metadata: {err}") from None
+    _fill_tied(state)
+    model = _load_into(Pi0Model(model_cfg, guidance), state, path)
+    extras = {k: v for k, v in meta.items() if k not in (FORMAT_KEY, CONFIG_KEY)}
+    return model, extras
