@@ -1,0 +1,293 @@
+"""Training samples from a LeRobot v3.0 dataset: one item per frame, collated into model inputs and targets.
+
+Each episode is decoded and annotated once (videos resized to the model size, state/actions normalised,
+patch coverage and soft skill labels computed for every step) and kept in a bounded LRU cache; `preload()`
+fills it for the whole dataset, and `EpisodeBlockSampler` shuffles in a way the cache can keep up with.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+
+from guidedvla.data import annotate
+from guidedvla.data.lerobot_v3 import LeRobotV3Dataset
+from guidedvla.errors import UserError
+from guidedvla.observation import GuidanceTargets, Observation
+
+DEFAULT_CAMERAS = ("observation.images.front", "observation.images.wrist", "observation.images.extra")
+PRIMARY_DEPTH = "observation.depth"
+
+
+def mask_key(camera: str) -> str:
+    """`observation.images.front` -> `observation.object_mask.front`."""
+    return "observation.object_mask." + camera.rsplit(".", 1)[-1]
+
+
+def split_episodes(
+    num_episodes: int, val_fraction: float = 0.07, seed: int = 0
+) -> tuple[list[int], list[int]]:
+    """Seeded train/val split by episode (93:7 by default; at least one val episode when there are two)."""
+    order = np.random.default_rng(seed).permutation(num_episodes)
+    num_val = min(num_episodes - 1, max(1, round(num_episodes * val_fraction))) if num_episodes > 1 else 0
+    return sorted(order[num_val:].tolist()), sorted(order[:num_val].tolist())
+
+
+def resize_frames(frames: np.ndarray, image_size: int, pad: bool = False) -> np.ndarray:
+    """uint8 [T,H,W,3] -> uint8 [T,S,S,3]: antialiased bilinear resize (PIL), stretched or padded with black
+    (openpi `resize_with_pad`); the geometry is `annotate.resize_geometry`, shared with the patch targets."""
+    T, H, W, _ = frames.shape
+    if H == W == image_size:
+        return frames
+    geometry = annotate.resize_geometry(H, W, image_size, pad)
+    h, w = geometry.resized_hw
+    out = np.zeros((T, image_size, image_size, 3), dtype=np.uint8)
+    for t, frame in enumerate(frames):
+        resized = Image.fromarray(frame).resize((w, h), Image.Resampling.BILINEAR)
+        out[t, geometry.offset_y : geometry.offset_y + h, geometry.offset_x : geometry.offset_x + w] = resized
+    return out
+
+
+@dataclasses.dataclass
+class EpisodeArrays:
+    """One episode, decoded and annotated for the model."""
+
+    images: np.ndarray  # [T, V, 3, S, S] uint8 (a missing camera is zeros)
+    state: np.ndarray  # [T, 32] normalised
+    actions: np.ndarray  # [T, 32] normalised
+    coverage: np.ndarray  # [T, V, P] mean mask coverage
+    labelled: np.ndarray  # [V] the view has a mask feature
+    skill_soft: np.ndarray | None  # [T, K]
+    depth: np.ndarray | None  # [T, H, W] metres
+    task: str
+
+
+class FrameDataset(torch.utils.data.Dataset):
+    """Per frame t of each chosen episode: what the model sees at t and its targets.
+
+    Items are dicts: images [V,3,S,S] float in [-1,1], image_masks [V] (False for a camera the dataset lacks,
+    filled with -1 as pi0 does), prompt (the episode's task), state [32], actions [horizon, 32] and
+    action_is_pad [horizon] (past the episode end the last action repeats and is marked pad), object_maps /
+    object_soft [V,P] and object_valid [V], skill_soft [K] (when num_skills is given), depth [H,W] metres of
+    the primary camera and depth_valid, episode_index, frame_index.
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        cameras: Sequence[str] = DEFAULT_CAMERAS,
+        image_size: int = 112,
+        patch_size: int = 14,
+        horizon: int = 50,
+        num_skills: int | None = None,
+        episodes: Sequence[int] | None = None,
+        tau: float = annotate.DEFAULT_TAU,
+        pad: bool = False,
+        cache_episodes: int = 16,
+        std_floor: float = annotate.DEFAULT_STD_FLOOR,
+        object_targets: bool = True,
+    ):
+        self.source = LeRobotV3Dataset(root, cache_episodes=1)
+        self.cameras = list(cameras)
+        self.image_size, self.patch_size, self.horizon = image_size, patch_size, horizon
+        self.num_skills, self.tau, self.pad = num_skills, tau, pad
+        present = [c for c in self.cameras if c in self.source.camera_keys]
+        if not present:
+            raise UserError(
+                f"{self.source.root} has none of the cameras {self.cameras}; pass some of its camera keys "
+                f"{self.source.camera_keys} as `cameras`."
+            )
+        if object_targets and not any(mask_key(c) in self.source.features for c in present):
+            raise UserError(
+                f"{self.source.root} has no object masks for {present}; collect with masks or pass "
+                "object_targets=False."
+            )
+        if num_skills is not None:
+            self.source.require("observation.skill_id")
+        self.state_norm = annotate.Normalizer.from_stats(
+            self.source.stats, "observation.state", std_floor=std_floor
+        )
+        self.action_norm = annotate.Normalizer.from_stats(self.source.stats, "action", std_floor=std_floor)
+        self.episodes = list(range(self.source.num_episodes)) if episodes is None else list(episodes)
+        for e in self.episodes:
+            self.source.episode(e)
+        lengths = [int(self.source.episode(e)["length"]) for e in self.episodes]
+        self._starts = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+        self._cache: collections.OrderedDict[int, EpisodeArrays] = collections.OrderedDict()
+        self.cache_episodes = cache_episodes
+
+    def __len__(self) -> int:
+        return int(self._starts[-1])
+
+    def locate(self, index: int) -> tuple[int, int]:
+        """Dataset item -> (episode_index, frame_index)."""
+        if not 0 <= index < len(self):
+            raise IndexError(index)
+        slot = int(np.searchsorted(self._starts, index, side="right") - 1)
+        return self.episodes[slot], index - int(self._starts[slot])
+
+    def preload(self) -> None:
+        """Decode and annotate every episode now and keep them all (memory: ~T*V*S*S*3 bytes per episode)."""
+        self.cache_episodes = max(self.cache_episodes, len(self.episodes))
+        for e in self.episodes:
+            self.episode_arrays(e)
+
+    def episode_arrays(self, episode: int) -> EpisodeArrays:
+        if episode in self._cache:
+            self._cache.move_to_end(episode)
+            return self._cache[episode]
+        arrays = self._load(episode)
+        self._cache[episode] = arrays
+        while len(self._cache) > self.cache_episodes:
+            self._cache.popitem(last=False)
+        return arrays
+
+    def _load(self, episode: int) -> EpisodeArrays:
+        source, S = self.source, self.image_size
+        T = int(source.episode(episode)["length"])
+        images = np.zeros((T, len(self.cameras), 3, S, S), dtype=np.uint8)  # channels-first, as served
+        for v, camera in enumerate(self.cameras):
+            if camera in source.camera_keys:
+                images[:, v] = resize_frames(source.read_video(episode, camera), S, self.pad).transpose(
+                    0, 3, 1, 2
+                )
+        keys = ["observation.state", "action"]
+        masks = [mask_key(c) if mask_key(c) in source.features else None for c in self.cameras]
+        keys += [m for m in masks if m is not None]
+        keys += ["observation.skill_id"] if self.num_skills is not None else []
+        keys += [PRIMARY_DEPTH] if PRIMARY_DEPTH in source.features else []
+        columns = source.read_episode(episode, keys)
+        coverage, labelled = annotate.views_coverage(
+            [None if m is None else columns[m] for m in masks], T, S, self.patch_size, self.pad
+        )
+        skill_soft = None
+        if self.num_skills is not None:
+            skill_soft = annotate.soft_skill_labels(
+                columns["observation.skill_id"], self.horizon, self.num_skills
+            )
+        return EpisodeArrays(
+            images=images,
+            state=self.state_norm.normalize(columns["observation.state"]),
+            actions=self.action_norm.normalize(columns["action"]),
+            coverage=coverage,
+            labelled=labelled,
+            skill_soft=skill_soft,
+            depth=columns.get(PRIMARY_DEPTH),
+            task=source.task(episode),
+        )
+
+    def __getitem__(self, index: int) -> dict:
+        episode, t = self.locate(index)
+        arrays = self.episode_arrays(episode)
+        T = len(arrays.state)
+        chunk = np.minimum(np.arange(t, t + self.horizon), T - 1)  # past the end: repeat the last action
+        # numpy, not torch: per-item torch ops on a busy 2-core machine cost milliseconds in thread handoffs
+        images = arrays.images[t].astype(np.float32) * np.float32(1 / 127.5) - np.float32(1.0)
+        present = np.array([c in self.source.camera_keys for c in self.cameras])
+        images[~present] = -1.0
+        object_maps, object_valid = annotate.object_targets(arrays.coverage[t], self.tau, arrays.labelled)
+        item = {
+            "images": torch.from_numpy(images),
+            "image_masks": torch.from_numpy(present),
+            "prompt": arrays.task,
+            "state": torch.from_numpy(arrays.state[t]),
+            "actions": torch.from_numpy(arrays.actions[chunk]),
+            "action_is_pad": torch.from_numpy(np.arange(t, t + self.horizon) >= T),
+            "object_maps": torch.from_numpy(object_maps.astype(np.float32)),
+            "object_soft": torch.from_numpy(arrays.coverage[t]),
+            "object_valid": torch.from_numpy(object_valid),
+            "depth_valid": arrays.depth is not None,
+            "depth": torch.from_numpy(arrays.depth[t]) if arrays.depth is not None else torch.zeros(0, 0),
+            "episode_index": episode,
+            "frame_index": t,
+        }
+        if arrays.skill_soft is not None:
+            item["skill_soft"] = torch.from_numpy(arrays.skill_soft[t])
+        return item
+
+
+class EpisodeBlockSampler(torch.utils.data.Sampler[int]):
+    """Shuffles episodes into blocks of `episodes_per_block` and the frames within each block, so that a
+    per-episode cache of that many episodes decodes each episode once per epoch."""
+
+    def __init__(self, dataset: FrameDataset, episodes_per_block: int = 8, seed: int = 0):
+        self.dataset, self.episodes_per_block, self.seed, self.epoch = dataset, episodes_per_block, seed, 0
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __iter__(self) -> Iterator[int]:
+        rng = np.random.default_rng((self.seed, self.epoch))
+        self.epoch += 1
+        starts = self.dataset._starts
+        slots = rng.permutation(len(self.dataset.episodes))
+        for b in range(0, len(slots), self.episodes_per_block):
+            block = np.concatenate(
+                [np.arange(starts[s], starts[s + 1]) for s in slots[b : b + self.episodes_per_block]]
+            )
+            yield from rng.permutation(block).tolist()
+
+
+@dataclasses.dataclass
+class TrainingBatch:
+    """A collated batch: model inputs, flow-matching targets and guidance targets."""
+
+    observation: Observation
+    actions: torch.Tensor  # [B, horizon, 32] normalised
+    action_is_pad: torch.Tensor  # [B, horizon] bool
+    targets: GuidanceTargets
+    object_soft: torch.Tensor  # [B, V, P] coverage before thresholding
+    depth: torch.Tensor | None  # [B, H, W] metres, primary camera
+    prompts: list[str]
+    episode_index: torch.Tensor  # [B]
+    frame_index: torch.Tensor  # [B]
+
+    def to(self, device: torch.device | str) -> TrainingBatch:
+        moved = {
+            f.name: getattr(self, f.name).to(device)
+            for f in dataclasses.fields(self)
+            if hasattr(getattr(self, f.name), "to")
+        }
+        return dataclasses.replace(self, **moved)
+
+
+class Collate:
+    """Stacks FrameDataset items and tokenises the prompts (e.g. with `guidedvla.tokenizer.WordTokenizer`)."""
+
+    def __init__(self, tokenizer, max_token_len: int):
+        self.tokenizer, self.max_token_len = tokenizer, max_token_len
+
+    def __call__(self, items: list[dict]) -> TrainingBatch:
+        prompts = [item["prompt"] for item in items]
+        tokens, token_masks = self.tokenizer(prompts, self.max_token_len)
+
+        def stack(key: str) -> torch.Tensor:
+            return torch.stack([item[key] for item in items])
+
+        return TrainingBatch(
+            observation=Observation(
+                images=stack("images"),
+                image_masks=stack("image_masks"),
+                tokens=tokens,
+                token_masks=token_masks,
+                state=stack("state"),
+            ),
+            actions=stack("actions"),
+            action_is_pad=stack("action_is_pad"),
+            targets=GuidanceTargets(
+                object_maps=stack("object_maps"),
+                object_valid=stack("object_valid"),
+                skill_soft=stack("skill_soft") if "skill_soft" in items[0] else None,
+            ),
+            object_soft=stack("object_soft"),
+            depth=stack("depth") if all(item["depth_valid"] for item in items) else None,
+            prompts=prompts,
+            episode_index=torch.tensor([item["episode_index"] for item in items]),
+            frame_index=torch.tensor([item["frame_index"] for item in items]),
+        )

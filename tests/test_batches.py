@@ -1,0 +1,139 @@
+"""Training samples: what the model sees at frame t, its action chunk and its guidance targets."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from guidedvla.data.batches import Collate, EpisodeBlockSampler, FrameDataset, split_episodes
+from guidedvla.errors import UserError
+from guidedvla.observation import GuidanceTargets, Observation
+from guidedvla.tokenizer import WordTokenizer
+
+REPO = Path(__file__).resolve().parents[1]
+FIXTURES = next(
+    p / "fixtures" / "lerobot_v3"
+    for p in (REPO / "shared", REPO.parent / "shared")
+    if (p / "fixtures").exists()
+)
+SAMPLE = FIXTURES / "sample_a"
+EXPECTED = json.loads((FIXTURES / "sample_a.expected.json").read_text())
+CAMERAS = ("observation.images.front", "observation.images.wrist", "observation.images.extra")
+
+
+@pytest.fixture(scope="module")
+def frames() -> FrameDataset:
+    return FrameDataset(SAMPLE, cameras=CAMERAS, image_size=112, patch_size=14, horizon=10, num_skills=13)
+
+
+def test_items_index_every_frame_of_every_episode(frames):
+    assert len(frames) == 56
+    assert frames.locate(0) == (0, 0) and frames.locate(24) == (0, 24) and frames.locate(25) == (1, 0)
+    with pytest.raises(IndexError):
+        frames.locate(56)
+
+
+def test_missing_camera_is_filled_and_masked(frames):
+    item = frames[0]
+    assert item["images"].shape == (3, 3, 112, 112) and item["image_masks"].tolist() == [True, True, False]
+    assert (item["images"][2] == -1).all() and item["images"].min() >= -1 and item["images"].max() <= 1
+    # the resized front image keeps the decoded colour (lerobot's mean of frame 0, within codec tolerance)
+    mean_rgb = (item["images"][0].mean((1, 2)) + 1) * 127.5
+    expected = EXPECTED["frame_checks"][0]["cameras"]["observation.images.front"]["lerobot_mean_rgb_0_255"]
+    np.testing.assert_allclose(mean_rgb.numpy(), expected, atol=1.0)
+
+
+def test_state_and_actions_are_normalised_with_stored_stats_and_padded(frames):
+    stats = EXPECTED["stats_json_small_features"]
+    item = frames[3]
+    state = np.float32(EXPECTED["episodes"][0]["observation.state"][3])
+    std = np.maximum(np.float32(stats["observation.state"]["std"]), 1e-2)
+    np.testing.assert_allclose(
+        item["state"][:8], (state - np.float32(stats["observation.state"]["mean"])) / std, rtol=1e-5
+    )
+    assert item["state"].shape == (32,) and not item["state"][8:].any()
+    action = np.float32(EXPECTED["episodes"][0]["action"][3:13])
+    np.testing.assert_allclose(frames.action_norm.unnormalize(item["actions"].numpy()), action, atol=1e-6)
+
+
+def test_action_chunk_past_the_end_repeats_the_last_action_and_is_marked_pad(frames):
+    item = frames[24]  # last frame of episode 0
+    assert item["action_is_pad"].tolist() == [False] + [True] * 9
+    assert (item["actions"] == item["actions"][0]).all()
+    np.testing.assert_allclose(
+        frames.action_norm.unnormalize(item["actions"][0].numpy()),
+        EXPECTED["episodes"][0]["action"][24],
+        atol=1e-6,
+    )
+
+
+def test_object_targets_come_from_the_mask_in_patch_raster_order(frames):
+    # frame 0 of episode 0: a 24x24 square at (y=36, x=0) of 96 px; at 112/14 a patch spans 12 source px
+    item = frames[0]
+    assert item["object_valid"].tolist() == [True, False, False]  # wrist and extra have no mask
+    assert torch.nonzero(item["object_maps"][0]).squeeze(-1).tolist() == [24, 25, 32, 33]
+    assert item["object_soft"][0].sum() == pytest.approx(4.0)
+    assert not item["object_maps"][1:].any()
+
+
+def test_soft_skill_label_over_the_chunk(frames):
+    ids = EXPECTED["episodes"][0]["observation.skill_id"]  # nine 0s, eight 1s, eight 2s
+    item = frames[5]
+    expected = np.bincount(ids[5:15], minlength=13) / 10
+    np.testing.assert_allclose(item["skill_soft"], expected)
+    np.testing.assert_allclose(frames[20]["skill_soft"][2], 1.0)  # only steps 20..24 exist
+
+
+def test_depth_is_metres_of_the_primary_camera(frames):
+    depth = frames[0]["depth"]
+    assert depth.shape == (96, 96) and frames[0]["depth_valid"]
+    assert depth[0, 0].item() == pytest.approx(1.5) and depth[36, 0].item() == pytest.approx(0.8)
+
+
+def test_collate_returns_the_model_dataclasses(frames):
+    tokenizer = WordTokenizer.from_texts(frames.source.tasks)
+    loader = torch.utils.data.DataLoader(
+        frames,
+        batch_size=4,
+        sampler=EpisodeBlockSampler(frames, 1, seed=0),
+        collate_fn=Collate(tokenizer, 16),
+    )
+    batch = next(iter(loader))
+    assert isinstance(batch.observation, Observation) and isinstance(batch.targets, GuidanceTargets)
+    assert batch.observation.images.shape == (4, 3, 3, 112, 112) and batch.observation.tokens.shape == (4, 16)
+    assert batch.observation.token_masks[:, 0].all() and batch.observation.state.shape == (4, 32)
+    assert batch.actions.shape == (4, 10, 32) and batch.action_is_pad.shape == (4, 10)
+    assert batch.targets.object_maps.shape == (4, 3, 64) and batch.targets.skill_soft.shape == (4, 13)
+    assert batch.depth.shape == (4, 96, 96) and len(batch.prompts) == 4
+    assert len(set(batch.episode_index.tolist())) == 1  # a block of one episode
+
+
+def test_block_sampler_visits_every_frame_once_per_epoch(frames):
+    sampler = EpisodeBlockSampler(frames, episodes_per_block=1, seed=3)
+    order = list(sampler)
+    assert sorted(order) == list(range(56)) and order != list(range(56))
+    episodes = [frames.locate(i)[0] for i in order]
+    assert episodes == sorted(episodes) or episodes == sorted(episodes, reverse=True)  # one episode at a time
+    assert list(sampler) != order  # a new shuffle each epoch
+
+
+def test_split_by_episode_is_seeded_disjoint_and_93_to_7():
+    train, val = split_episodes(100, seed=1)
+    assert len(val) == 7 and sorted(train + val) == list(range(100))
+    assert split_episodes(100, seed=1) == (train, val) and split_episodes(100, seed=2) != (train, val)
+    assert split_episodes(2) == ([0], [1]) or split_episodes(2) == ([1], [0])
+
+
+def test_episode_subset_and_bad_requests(tmp_path):
+    subset = FrameDataset(SAMPLE, cameras=CAMERAS, horizon=4, episodes=[1])
+    assert len(subset) == 31 and subset[0]["episode_index"] == 1
+    with pytest.raises(UserError, match="episode_index=5 is out of range"):
+        FrameDataset(SAMPLE, episodes=[5])
+    with pytest.raises(UserError, match="none of the cameras"):
+        FrameDataset(SAMPLE, cameras=["observation.images.top"])
+    with pytest.raises(UserError, match="meta/info.json does not exist"):
+        FrameDataset(tmp_path)
