@@ -18,7 +18,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="guidedvla", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for ep in sorted(entry_points(group="guidedvla.commands"), key=lambda e: e.name):
-        ep.load()(sub)
+        try:
+            register = ep.load()
+        except ImportError as err:  # one broken plugin must not take the whole command line down
+            print(f"warning: subcommand {ep.name!r} is unavailable ({err})", file=sys.stderr)
+            continue
+        register(sub)
     return parser
 
 

@@ -1,0 +1,1 @@
+"""Subcommands of `guidedvla`, registered through the `guidedvla.commands` entry-point group."""

@@ -1,0 +1,131 @@
+"""`guidedvla inspect`: one forward with a capture, printed as a table of where each head's attention goes."""
+
+from __future__ import annotations
+
+import argparse
+
+import torch
+
+from guidedvla.capture import Capture, Record
+from guidedvla.config import GuidanceConfig, preset
+from guidedvla.errors import UserError
+from guidedvla.observation import Observation
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("inspect", help="run one forward with a capture and print where each head attends")
+    p.add_argument("--ckpt", help="checkpoint (.safetensors, lerobot folder); default: a random model")
+    p.add_argument("--preset", default="tiny", help="model size when no --ckpt is given (default: tiny)")
+    p.add_argument("--variant", default="all", help="guidance variant of the random model (default: all)")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=run)
+
+
+def random_observation(model, seed: int) -> Observation:
+    cfg = model.config
+    gen = torch.Generator().manual_seed(seed)
+    s = cfg.vision.image_size
+    masks = torch.ones(1, cfg.num_cameras, dtype=torch.bool)
+    if cfg.num_cameras == 3:
+        masks[0, 2] = False  # the suite has 2 cameras; the third slot is padded out as pi0 does
+    return Observation(
+        images=torch.rand(1, cfg.num_cameras, 3, s, s, generator=gen) * 2 - 1,
+        image_masks=masks,
+        tokens=torch.randint(4, cfg.vocab_size, (1, cfg.max_token_len), generator=gen),
+        token_masks=torch.ones(1, cfg.max_token_len, dtype=torch.bool),
+        state=torch.randn(1, cfg.action_dim, generator=gen),
+    )
+
+
+def _entropy(p: torch.Tensor) -> float:
+    """Entropy of a distribution over keys, normalised by log(number of keys it can reach): 1 = uniform."""
+    support = int((p > 0).sum())
+    if support <= 1:
+        return 0.0
+    return float(-(p[p > 0] * p[p > 0].log()).sum() / torch.log(torch.tensor(float(support))))
+
+
+def head_table(model, record: Record) -> list[dict]:
+    """One row per (layer, path, head): the action queries' mean attention mass per key block."""
+    layout, guidance = model.key_layout(), model.guidance
+    groups = {
+        h: g
+        for g in ("object", "skill", "depth", "free")
+        for h in guidance.heads(g, model.config.expert.num_heads)
+    }
+    rows = []
+    for place, fields in record.places.items():
+        if not place.startswith("expert."):
+            continue
+        layer, path = int(place.split(".")[1]), place.split(".")[2]
+        if "pattern" in fields:
+            probs = fields["pattern"][0, :, 1:].mean(1)  # [head, key] over action queries
+            for i, h in enumerate(record.heads[f"{place}.pattern"]):
+                row = {"layer": layer, "path": path, "head": h, "group": groups.get(h, "-")}
+                for v in range(layout.num_cameras):
+                    row[f"cam{v}"] = float(probs[i, layout.camera(v)].sum())
+                row["lang"] = float(probs[i, layout.language].sum())
+                row["state"] = float(probs[i, layout.state])
+                row["actions"] = float(probs[i, layout.actions].sum())
+                row["entropy"] = _entropy(probs[i])
+                rows.append(row)
+        if "depth_pattern" in fields:
+            probs = fields["depth_pattern"][0, :, 1:].mean(1)
+            for i, h in enumerate(record.heads[f"{place}.depth_pattern"]):
+                rows.append(
+                    {
+                        "layer": layer,
+                        "path": path,
+                        "head": h,
+                        "group": groups.get(h, "-"),
+                        "depth": float(probs[i].sum()),
+                        "entropy": _entropy(probs[i]),
+                    }
+                )
+    return rows
+
+
+def format_table(rows: list[dict]) -> str:
+    cols = ["layer", "path", "head", "group"] + sorted(
+        {k for r in rows for k in r} - {"layer", "path", "head", "group"},
+        key=lambda k: (not k.startswith("cam"), k),
+    )
+    lines = ["  ".join(f"{c:>7}" for c in cols)]
+    for r in rows:
+        cells = [f"{r[c]:>7.3f}" if isinstance(r.get(c), float) else f"{r.get(c, ''):>7}" for c in cols]
+        lines.append("  ".join(cells))
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    from guidedvla.model import Pi0Model
+
+    torch.manual_seed(args.seed)
+    if args.ckpt:
+        from guidedvla.checkpoint import load_checkpoint
+
+        model, _ = load_checkpoint(args.ckpt)
+        source = args.ckpt
+    else:
+        try:
+            cfg = preset(args.preset)
+            guidance = GuidanceConfig(variant=args.variant)
+        except (ValueError, TypeError) as err:
+            raise UserError(str(err)) from None
+        model = Pi0Model(cfg, guidance).eval()
+        source = f"random {args.preset} model, variant {args.variant}"
+    obs = random_observation(model, args.seed)
+    capture = Capture(heads="all", path="auto")
+    actions, trace = model.sample_actions(obs, capture=capture)
+    record = trace.first
+    print(f"{source}: guided layers {list(model.guided_layers) or 'none'}, first denoising step (t=1)")
+    print(
+        "mean attention mass of the action queries per key block (cam = image patches; depth = depth tokens;"
+    )
+    print("entropy normalised to 1 = uniform over the keys a head can reach):")
+    print(format_table(head_table(model, record)))
+    if "skill" in record.places:
+        probs = torch.softmax(record.get("skill", "logits")[0], -1)
+        print("skill head distribution:", " ".join(f"{p:.3f}" for p in probs.tolist()))
+    print(f"sampled action chunk {tuple(actions.shape)}, first step: {actions[0, 0, :4].tolist()}")
+    return 0
