@@ -119,11 +119,8 @@ class LossTerms:
     skill_soft_accuracy: torch.Tensor | None = None
 
     def scalars(self) -> dict[str, float]:
-        return {
-            f.name: float(getattr(self, f.name))
-            for f in dataclasses.fields(self)
-            if getattr(self, f.name) is not None
-        }
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return {k: float(v.detach()) for k, v in values.items() if v is not None}
 
 
 def flow_matching_loss(

@@ -1,0 +1,66 @@
+"""`guidedvla train` (the two-stage recipe) and `guidedvla train-depth` (the frozen depth encoder)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "train", help="train pi0 / GuidedVLA on a suite dataset (stage 1 FM, stage 2 guidance)"
+    )
+    p.add_argument(
+        "--config", default="demo", help="a preset (smoke, demo) or a JSON file of TrainConfig fields"
+    )
+    p.add_argument("--data", required=True, help="LeRobot v3 dataset folder (from `guidedvla collect`)")
+    p.add_argument("--out", required=True, help="run folder (resumed if it exists)")
+    p.add_argument("--init", help="start stage 2 from this checkpoint instead of training stage 1")
+    p.add_argument("--variant", help="stage-2 guidance variant: pi0, object, skill, depth, all, mixture")
+    p.add_argument("--stage1-steps", type=int)
+    p.add_argument("--stage2-steps", type=int)
+    p.add_argument("--batch-size", type=int)
+    p.add_argument(
+        "--depth-encoder", help="frozen depth encoder (.safetensors) for variants with depth heads"
+    )
+    p.add_argument("--bf16", action="store_true", default=None, help="bf16 autocast (mixed precision)")
+    p.add_argument("--threads", type=int, help="torch threads (1 is faster on a busy 2-core machine)")
+    p.add_argument("--seed", type=int)
+    p.set_defaults(func=run_train)
+
+    d = sub.add_parser("train-depth", help="train the small depth encoder the depth heads read (then frozen)")
+    d.add_argument("--data", required=True)
+    d.add_argument("--out", required=True, help="output .safetensors")
+    d.add_argument("--steps", type=int, default=2000)
+    d.add_argument("--batch-size", type=int, default=32)
+    d.add_argument("--seed", type=int, default=0)
+    d.set_defaults(func=run_depth)
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from guidedvla.train import load_train_config, train
+
+    cfg = load_train_config(
+        args.config,
+        variant=args.variant,
+        stage1_steps=args.stage1_steps,
+        stage2_steps=args.stage2_steps,
+        batch_size=args.batch_size,
+        depth_encoder=args.depth_encoder,
+        bf16=args.bf16,
+        threads=args.threads,
+        seed=args.seed,
+    )
+    path = train(cfg, args.data, args.out, init=args.init)
+    print(f"wrote {path}")
+    return 0
+
+
+def run_depth(args: argparse.Namespace) -> int:
+    from guidedvla.train import train_depth_encoder
+
+    metrics = train_depth_encoder(
+        args.data, args.out, steps=args.steps, batch_size=args.batch_size, seed=args.seed
+    )
+    print(f"wrote {args.out}; held-out depth error: {json.dumps(metrics)}")
+    return 0

@@ -1,0 +1,559 @@
+"""Training recipe: the paper's two stages, scaled to a CPU.
+
+  stage 1  plain flow-matching training of pi0 (here from scratch: no pretrained tiny pi0 exists);
+  stage 2  continue from stage 1 with guidance (lambda_obj = lambda_skill = 0.001 by default) for each variant:
+           pi0 (no guidance, same budget), object, skill, depth, all (GuidedVLA), mixture.
+
+Prefix features: stage 1 trains the whole model end to end, which is what gives the vision + language stream
+useful features for a tiny model; stage 2 freezes that prefix (vision tower, projector, PaliGemma LM) and trains
+the action expert with its guided heads, as the paper places every guided head in the action expert. With the
+prefix frozen no gradient flows into it, which cuts a stage-2 step to a fraction of a stage-1 step.
+
+Deterministic for a seed: the batch of step s and its noise/time depend only on (seed, stage, s), so a resumed
+run reproduces an uninterrupted one. Checkpoints carry the optimizer state; `model.safetensors` of a stage is
+written when the stage ends, and a finished stage is never retrained.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors import safe_open
+from safetensors.torch import load_file
+from tqdm import tqdm
+
+from guidedvla.checkpoint import atomic_save_file, load_checkpoint, save_checkpoint
+from guidedvla.config import GuidanceConfig, preset
+from guidedvla.errors import UserError
+from guidedvla.losses import LossTerms, training_loss
+from guidedvla.model import Pi0Model
+from guidedvla.model.depth import TinyDepthNet
+
+VARIANTS = ("pi0", "object", "skill", "depth", "all", "mixture")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    model: str = "tiny"
+    variant: str = "all"  # stage-2 guidance variant
+    guidance: dict[str, Any] = dataclasses.field(default_factory=dict)  # GuidanceConfig overrides
+    stage1_steps: int = 3000
+    stage2_steps: int = 1500
+    batch_size: int = 16
+    lr: float = 5e-4
+    stage2_lr: float = 2e-4
+    warmup_steps: int = 200
+    weight_decay: float = 0.01
+    grad_clip: float = 1.0
+    bf16: bool = False  # mixed precision (autocast); the paper found pure bf16 training broke pi0
+    freeze_prefix_stage2: bool = True
+    val_every: int = 250
+    val_batches: int = 4
+    ckpt_every: int = 250
+    log_every: int = 25
+    seed: int = 0
+    skill_num_classes: int | None = None  # default: the suite's skill vocabulary
+    depth_encoder: str | None = None  # frozen depth encoder (.safetensors from `guidedvla train-depth`)
+    threads: int = 0
+
+    def __post_init__(self):
+        if self.variant not in VARIANTS:
+            raise UserError(f"unknown variant {self.variant!r}; choose one of {', '.join(VARIANTS)}")
+
+    def guidance_config(self, skill_classes: int) -> GuidanceConfig:
+        try:
+            return GuidanceConfig(variant=self.variant, skill_num_classes=skill_classes, **self.guidance)
+        except TypeError as err:
+            raise UserError(f"bad guidance override in the training config: {err}") from None
+
+
+PRESETS: dict[str, TrainConfig] = {
+    # seconds: a pipeline check
+    "smoke": TrainConfig(
+        stage1_steps=4,
+        stage2_steps=4,
+        batch_size=4,
+        warmup_steps=2,
+        val_every=4,
+        val_batches=1,
+        ckpt_every=2,
+        log_every=1,
+    ),
+    # the demo recipe (docs/results.md): stage 1 once, then stage 2 per variant from it
+    "demo": TrainConfig(),
+}
+
+
+def load_train_config(spec: str, **overrides) -> TrainConfig:
+    """A preset name or a JSON file with TrainConfig fields; `overrides` (not None) win."""
+    if spec in PRESETS:
+        base = dataclasses.asdict(PRESETS[spec])
+    else:
+        path = Path(spec)
+        if not path.exists():
+            raise UserError(
+                f"--config {spec} is neither a preset ({', '.join(PRESETS)}) nor an existing file"
+            )
+        try:
+            base = {**dataclasses.asdict(TrainConfig()), **json.loads(path.read_text())}
+        except json.JSONDecodeError as err:
+            raise UserError(f"--config {path} is not valid JSON: {err}") from None
+    base.update({k: v for k, v in overrides.items() if v is not None})
+    try:
+        return TrainConfig(**base)
+    except TypeError as err:
+        raise UserError(f"--config {spec}: {err}") from None
+
+
+# --- data ----------------------------------------------------------------------------------------------------
+
+
+class Batches:
+    """Seeded batches over a FrameDataset split: the batch of step s is a pure function of (seed, stage, s)."""
+
+    def __init__(self, dataset, items: np.ndarray, collate, batch_size: int, seed: int):
+        self.dataset, self.items, self.collate = dataset, items, collate
+        self.batch_size, self.seed = batch_size, seed
+
+    def __call__(self, stage: int, step: int):
+        rng = np.random.default_rng((self.seed, stage, step))
+        idx = rng.choice(self.items, size=self.batch_size, replace=len(self.items) < self.batch_size)
+        return self.collate([self.dataset[int(i)] for i in idx])
+
+
+def open_data(data: str | Path, model_cfg, skill_classes: int, seed: int):
+    from guidedvla.data.batches import Collate, FrameDataset, split_episodes
+    from guidedvla.data.lerobot_v3 import read_tasks
+    from guidedvla.tokenizer import WordTokenizer
+
+    frames = FrameDataset(
+        data,
+        image_size=model_cfg.vision.image_size,
+        patch_size=model_cfg.vision.patch_size,
+        horizon=model_cfg.action_horizon,
+        num_skills=skill_classes,
+        cache_episodes=10**6,
+    )
+    if len(frames.cameras) > model_cfg.num_cameras:
+        frames.cameras = frames.cameras[: model_cfg.num_cameras]
+    train_eps, val_eps = split_episodes(frames.source.num_episodes, 0.07, seed)
+    items = {e: np.array(frames.episode_items(e)) for e in frames.episodes}
+    train_items = np.concatenate([items[e] for e in train_eps])
+    val_items = np.concatenate([items[e] for e in val_eps]) if val_eps else train_items[:0]
+    tokenizer = WordTokenizer.from_texts(read_tasks(Path(data)))
+    if tokenizer.vocab_size > model_cfg.vocab_size:
+        raise UserError(
+            f"{data} needs a vocabulary of {tokenizer.vocab_size} words; the model has {model_cfg.vocab_size}"
+        )
+    collate = Collate(tokenizer, model_cfg.max_token_len)
+    return frames, train_items, val_items, tokenizer, collate, (train_eps, val_eps)
+
+
+def processor_json(frames, tokenizer, model_cfg) -> str:
+    from guidedvla.rollout import SuiteProcessor
+
+    cameras = tuple(c.rsplit(".", 1)[-1] for c in frames.cameras if c in frames.source.camera_keys)
+    return SuiteProcessor(
+        tokenizer=tokenizer,
+        state_norm=frames.state_norm,
+        action_norm=frames.action_norm,
+        cameras=cameras,
+        num_views=model_cfg.num_cameras,
+        max_token_len=model_cfg.max_token_len,
+    ).to_json()
+
+
+# --- optimisation ----------------------------------------------------------------------------------------------
+
+
+def lr_at(step: int, total: int, peak: float, warmup: int) -> float:
+    """Linear warmup then cosine decay to 10% of the peak."""
+    if step < warmup:
+        return peak * (step + 1) / warmup
+    progress = (step - warmup) / max(1, total - warmup)
+    return peak * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
+
+
+def _optimizer(model: Pi0Model, lr: float, weight_decay: float) -> torch.optim.AdamW:
+    decay, no_decay = [], []
+    for name, p in model.named_parameters():
+        if p.requires_grad:
+            (no_decay if p.ndim < 2 or "norm" in name else decay).append(p)
+    return torch.optim.AdamW(
+        [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}], lr=lr
+    )
+
+
+def save_state(path: Path, model: Pi0Model, opt: torch.optim.Optimizer, step: int, extra: dict) -> None:
+    """Model weights + AdamW state (flattened to tensors) + step, one safetensors file, atomically."""
+    tensors = {f"model.{k}": v.detach().clone().contiguous() for k, v in model.state_dict().items()}
+    for idx, st in opt.state_dict()["state"].items():
+        for name, value in st.items():
+            tensors[f"opt.{idx}.{name}"] = torch.as_tensor(value).detach().clone().contiguous()
+    meta = {"step": str(step), "param_groups": json.dumps(opt.state_dict()["param_groups"]), **extra}
+    atomic_save_file(tensors, path, meta)
+
+
+def load_state(path: Path, model: Pi0Model, opt: torch.optim.Optimizer) -> int:
+    tensors = load_file(str(path))
+    with safe_open(str(path), "pt") as f:
+        meta = f.metadata()
+    model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")}, strict=False)
+    state: dict[int, dict] = {}
+    for k, v in tensors.items():
+        if k.startswith("opt."):
+            _, idx, name = k.split(".", 2)
+            state.setdefault(int(idx), {})[name] = v
+    opt.load_state_dict({"state": state, "param_groups": json.loads(meta["param_groups"])})
+    return int(meta["step"])
+
+
+class JsonlLog:
+    def __init__(self, path: Path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.path = path
+
+    def write(self, record: dict) -> None:
+        with open(self.path, "a") as f:
+            f.write(json.dumps(record) + "\n")
+            f.flush()
+
+
+def _loss(model, batch, action_dims: int, guided: bool, bf16: bool) -> LossTerms:
+    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        return training_loss(
+            model,
+            batch.observation,
+            batch.actions,
+            batch.targets if guided else None,
+            action_dims=action_dims,
+            action_is_pad=batch.action_is_pad,
+        )
+
+
+@torch.no_grad()
+def validate(model, batches: Batches | None, n: int, action_dims: int, guided: bool, stage: int) -> dict:
+    """Open-loop validation on fixed val batches: flow-matching loss, object mass in mask, skill soft accuracy."""
+    if batches is None or len(batches.items) == 0:
+        return {}
+    model.eval()
+    sums: dict[str, list[float]] = {}
+    for i in range(n):
+        torch.manual_seed(10_000 + i)
+        terms = _loss(model, batches(stage + 100, i), action_dims, guided, False)
+        for k, v in terms.scalars().items():
+            sums.setdefault(k, []).append(v)
+    model.train()
+    return {f"val_{k}": float(np.mean(v)) for k, v in sums.items()}
+
+
+def run_stage(
+    model: Pi0Model,
+    stage: int,
+    steps: int,
+    peak_lr: float,
+    cfg: TrainConfig,
+    train: Batches,
+    val: Batches | None,
+    action_dims: int,
+    out: Path,
+    log: JsonlLog,
+    progress: bool = True,
+) -> Pi0Model:
+    """Train `model` for `steps` steps, resuming from `out/state.safetensors` when present."""
+    guided = model.guidance.enabled
+    opt = _optimizer(model, peak_lr, cfg.weight_decay)
+    state_path = out / "state.safetensors"
+    start = load_state(state_path, model, opt) if state_path.exists() else 0
+    model.train()
+    bar = tqdm(
+        range(start, steps),
+        initial=start,
+        total=steps,
+        desc=f"stage {stage}",
+        disable=not progress,
+        dynamic_ncols=True,
+    )
+    t_data = t_step = 0.0
+    for step in bar:
+        t0 = time.perf_counter()
+        batch = train(stage, step)
+        t1 = time.perf_counter()
+        torch.manual_seed(hash((cfg.seed, stage, step)) % 2**31)  # noise and time of this step
+        for group in opt.param_groups:
+            group["lr"] = lr_at(step, steps, peak_lr, cfg.warmup_steps)
+        terms = _loss(model, batch, action_dims, guided, cfg.bf16)
+        opt.zero_grad(set_to_none=True)
+        terms.total.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(
+            [p for g in opt.param_groups for p in g["params"]], cfg.grad_clip
+        )
+        opt.step()
+        t_data += t1 - t0
+        t_step += time.perf_counter() - t1
+        done = step + 1
+        if done % cfg.log_every == 0 or done == steps:
+            record = {
+                "stage": stage,
+                "step": done,
+                "lr": opt.param_groups[0]["lr"],
+                "grad_norm": float(grad_norm),
+                **terms.scalars(),
+                "s_data": t_data,
+                "s_compute": t_step,
+            }
+            t_data = t_step = 0.0
+            if done % cfg.val_every == 0 or done == steps:
+                record.update(validate(model, val, cfg.val_batches, action_dims, guided, stage))
+            log.write(record)
+            bar.set_postfix(loss=f"{record['fm']:.4f}")
+        if done % cfg.ckpt_every == 0 and done < steps:
+            save_state(state_path, model, opt, done, {"config": json.dumps(dataclasses.asdict(cfg))})
+    return model.eval()
+
+
+def _freeze_prefix(model: Pi0Model) -> None:
+    model.paligemma_with_expert.paligemma.requires_grad_(False)
+
+
+def load_depth_encoder(path: str | Path) -> TinyDepthNet:
+    path = Path(path)
+    if not path.exists():
+        raise UserError(f"depth encoder {path} does not exist; train one with `guidedvla train-depth`")
+    with safe_open(str(path), "pt") as f:
+        meta = f.metadata() or {}
+    encoder = TinyDepthNet(int(meta.get("feature_dim", 64)), float(meta.get("max_depth", 4.0)))
+    encoder.load_state_dict(load_file(str(path)))
+    return encoder.eval()
+
+
+def train(
+    cfg: TrainConfig,
+    data: str | Path,
+    out: str | Path,
+    init: str | Path | None = None,
+    progress: bool = True,
+) -> Path:
+    """The whole recipe into `out`: stage1/ (unless `init` is given), stage2/, and `model.safetensors`."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    from guidedvla.sim.tasks import SKILLS
+
+    model_cfg = preset(cfg.model) if init is None else load_checkpoint(init)[0].config
+    skill_classes = cfg.skill_num_classes or len(SKILLS)
+    frames, train_items, val_items, tokenizer, collate, (train_eps, val_eps) = open_data(
+        data, model_cfg, skill_classes, cfg.seed
+    )
+    frames.preload()
+    action_dims = int(frames.source.features["action"]["shape"][0])
+    train_b = Batches(frames, train_items, collate, cfg.batch_size, cfg.seed)
+    val_b = Batches(frames, val_items, collate, cfg.batch_size, cfg.seed) if len(val_items) else None
+    log = JsonlLog(out / "log.jsonl")
+    extras = {
+        "processor": processor_json(frames, tokenizer, model_cfg),
+        "skills": json.dumps(list(SKILLS)[:skill_classes] if cfg.skill_num_classes is None else []),
+        "train": json.dumps(
+            {
+                "config": dataclasses.asdict(cfg),
+                "data": str(data),
+                "init": str(init) if init else None,
+                "train_episodes": train_eps,
+                "val_episodes": val_eps,
+            }
+        ),
+    }
+    log.write(
+        {
+            "event": "start",
+            "frames_train": int(len(train_items)),
+            "frames_val": int(len(val_items)),
+            "config": dataclasses.asdict(cfg),
+        }
+    )
+
+    stage1 = out / "stage1" / "model.safetensors"
+    if init is not None:
+        base, _ = load_checkpoint(init)
+    elif stage1.exists():
+        base, _ = load_checkpoint(stage1)
+    else:
+        torch.manual_seed(cfg.seed)
+        base = Pi0Model(model_cfg)
+        base = run_stage(
+            base, 1, cfg.stage1_steps, cfg.lr, cfg, train_b, val_b, action_dims, out / "stage1", log, progress
+        )
+        save_checkpoint(stage1, base, extras)
+    final = out / "model.safetensors"
+    if final.exists():
+        return final
+    guidance = cfg.guidance_config(skill_classes)
+    encoder = load_depth_encoder(cfg.depth_encoder) if (guidance.uses_depth and cfg.depth_encoder) else None
+    torch.manual_seed(cfg.seed + 1)
+    model = Pi0Model.from_pi0(base, guidance, encoder) if guidance.enabled else base
+    if cfg.freeze_prefix_stage2:
+        _freeze_prefix(model)
+    model = run_stage(
+        model,
+        2,
+        cfg.stage2_steps,
+        cfg.stage2_lr,
+        cfg,
+        train_b,
+        val_b,
+        action_dims,
+        out / "stage2",
+        log,
+        progress,
+    )
+    save_checkpoint(final, model, extras)
+    log.write({"event": "done", "model": str(final)})
+    return final
+
+
+def finetune(
+    model: Pi0Model,
+    data_root: str | Path,
+    *,
+    guidance: GuidanceConfig,
+    steps: int,
+    batch_size: int = 16,
+    lr: float = 1e-4,
+    seed: int = 0,
+    progress: bool = False,
+    out: str | Path | None = None,
+) -> Pi0Model:
+    """A copy of `model` fine-tuned for `steps` with `guidance` (e.g. the clamped-mass loss at alpha, or the
+    soft-accuracy control at gamma), prefix frozen; used by the factor-quality sweeps."""
+    import tempfile
+
+    cfg = TrainConfig(
+        variant=guidance.variant,
+        stage1_steps=0,
+        stage2_steps=steps,
+        batch_size=batch_size,
+        stage2_lr=lr,
+        warmup_steps=min(50, max(1, steps // 10)),
+        val_every=10**9,
+        ckpt_every=max(1, steps // 4),
+        log_every=max(1, steps // 10),
+        seed=seed,
+        skill_num_classes=guidance.skill_num_classes,
+    )
+    frames, train_items, _, _, collate, _ = open_data(
+        data_root, model.config, guidance.skill_num_classes, seed
+    )
+    action_dims = int(frames.source.features["action"]["shape"][0])
+    encoder = getattr(model, "depth_encoder", None)
+    if model.guidance.enabled:
+        tuned = Pi0Model(model.config, guidance, encoder)
+        try:
+            tuned.load_state_dict(model.state_dict(), strict=True)
+        except RuntimeError:
+            raise UserError(
+                f"cannot fine-tune a {model.guidance.variant} model as {guidance.variant}: the head layout differs"
+            ) from None
+    else:
+        tuned = Pi0Model.from_pi0(model, guidance, encoder)
+    _freeze_prefix(tuned)
+    workdir = Path(out) if out is not None else Path(tempfile.mkdtemp(prefix="guidedvla-finetune-"))
+    return run_stage(
+        tuned,
+        2,
+        steps,
+        lr,
+        cfg,
+        Batches(frames, train_items, collate, batch_size, seed),
+        None,
+        action_dims,
+        workdir,
+        JsonlLog(workdir / "log.jsonl"),
+        progress,
+    )
+
+
+# --- the depth encoder -----------------------------------------------------------------------------------------
+
+
+def train_depth_encoder(
+    data: str | Path,
+    out: str | Path,
+    steps: int = 2000,
+    batch_size: int = 32,
+    lr: float = 2e-3,
+    seed: int = 0,
+    progress: bool = True,
+) -> dict[str, float]:
+    """Train TinyDepthNet (front RGB -> metric depth, L1) on a suite dataset, then freeze and save it; returns
+    held-out (validation-episode) depth errors: abs_rel, rmse (m), delta1 (share within 1.25x)."""
+    from guidedvla.data.batches import FrameDataset, split_episodes
+
+    torch.manual_seed(seed)
+    frames = FrameDataset(data, horizon=1, object_targets=False, cache_episodes=10**6)
+    if "observation.depth" not in frames.source.features:
+        raise UserError(f"{data} has no observation.depth; collect it with depth to train the depth encoder")
+    frames.preload()
+    train_eps, val_eps = split_episodes(frames.source.num_episodes, 0.07, seed)
+    pick = {e: np.array(frames.episode_items(e)) for e in frames.episodes}
+    train_items = np.concatenate([pick[e] for e in train_eps])
+    val_items = np.concatenate([pick[e] for e in val_eps]) if val_eps else train_items
+
+    def batch(items, rng):
+        idx = rng.choice(items, size=batch_size)
+        got = [frames[int(i)] for i in idx]
+        return torch.stack([g["images"][0] for g in got]), torch.stack([g["depth"] for g in got])
+
+    net = TinyDepthNet()
+    opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
+    rng = np.random.default_rng(seed)
+    for step in tqdm(range(steps), desc="depth encoder", disable=not progress, dynamic_ncols=True):
+        for g in opt.param_groups:
+            g["lr"] = lr_at(step, steps, lr, min(100, steps // 10 + 1))
+        rgb, depth = batch(train_items, rng)
+        loss = (net(rgb) - depth).abs().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    net.eval()
+    metrics = depth_errors(net, frames, val_items)
+    out = Path(out)
+    atomic_save_file(
+        {k: v.contiguous() for k, v in net.state_dict().items()},
+        out,
+        {
+            "feature_dim": str(net.feature_dim),
+            "max_depth": str(net.max_depth),
+            "metrics": json.dumps(metrics),
+            "data": str(data),
+            "steps": str(steps),
+        },
+    )
+    return metrics
+
+
+@torch.no_grad()
+def depth_errors(net: TinyDepthNet, frames, items: np.ndarray, max_items: int = 512) -> dict[str, float]:
+    items = items[:: max(1, len(items) // max_items)]
+    pred, true = [], []
+    for start in range(0, len(items), 64):
+        got = [frames[int(i)] for i in items[start : start + 64]]
+        pred.append(net(torch.stack([g["images"][0] for g in got])))
+        true.append(torch.stack([g["depth"] for g in got]))
+    p, t = torch.cat(pred).clamp_min(1e-3), torch.cat(true)
+    valid = t > 1e-3
+    p, t = p[valid], t[valid]
+    ratio = torch.maximum(p / t, t / p)
+    return {
+        "abs_rel": float(((p - t).abs() / t).mean()),
+        "rmse_m": float(((p - t) ** 2).mean().sqrt()),
+        "delta1": float((ratio < 1.25).float().mean()),
+        "frames": len(items),
+    }

@@ -1,0 +1,73 @@
+"""The training recipe on real LeRobot v3 files (the lerobot-written fixture): two stages, resume, finetune."""
+
+import json
+import shutil
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from guidedvla.checkpoint import load_checkpoint
+from guidedvla.config import GuidanceConfig
+from guidedvla.train import Batches, finetune, load_train_config, lr_at, train
+
+
+@pytest.fixture(scope="module")
+def data(fixtures_dir):
+    return fixtures_dir / "lerobot_v3" / "sample_a"
+
+
+def _cfg(**kw):
+    return load_train_config("smoke", skill_num_classes=13, threads=1, **kw)
+
+
+def test_two_stage_run_writes_a_guided_checkpoint_with_its_processor(tmp_path, data):
+    path = train(_cfg(variant="all"), data, tmp_path / "run", progress=False)
+    model, extras = load_checkpoint(path)
+    assert model.guidance.variant == "all" and model.guidance.skill_num_classes == 13
+    assert json.loads(extras["processor"])["cameras"] == ["front", "wrist"]
+    log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    stage2 = [r for r in log if r.get("stage") == 2]
+    assert {"fm", "object", "skill", "val_fm", "val_object_mass", "val_skill_soft_accuracy"} <= set(
+        stage2[-1]
+    )
+    # stage 2 froze the prefix: the vision tower is unchanged from stage 1
+    stage1, _ = load_checkpoint(tmp_path / "run" / "stage1" / "model.safetensors")
+    key = "paligemma_with_expert.paligemma.model.vision_tower.vision_model.post_layernorm.weight"
+    assert torch.equal(stage1.state_dict()[key], model.state_dict()[key])
+
+
+def test_interrupted_run_resumes_to_the_same_weights(tmp_path, data, monkeypatch):
+    straight = train(_cfg(variant="object"), data, tmp_path / "a", progress=False)
+    original = Batches.__call__
+
+    def crash(self, stage, step):
+        if stage == 2 and step == 3:
+            raise KeyboardInterrupt
+        return original(self, stage, step)
+
+    monkeypatch.setattr(Batches, "__call__", crash)
+    with pytest.raises(KeyboardInterrupt):
+        train(_cfg(variant="object"), data, tmp_path / "b", progress=False)
+    assert (tmp_path / "b" / "stage2" / "state.safetensors").exists()
+    monkeypatch.setattr(Batches, "__call__", original)
+    resumed = train(_cfg(variant="object"), data, tmp_path / "b", progress=False)
+    a, b = load_file(straight), load_file(resumed)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_finetune_with_the_clamped_mass_loss(tmp_path, data):
+    path = train(_cfg(variant="all"), data, tmp_path / "run", progress=False)
+    model, _ = load_checkpoint(path)
+    clamped = GuidanceConfig(**{**model.guidance.to_dict(), "object_loss": "clamped", "object_alpha": 0.5})
+    tuned = finetune(model, data, guidance=clamped, steps=2, batch_size=2, out=tmp_path / "ft")
+    assert tuned.guidance.object_loss == "clamped"
+    changed = [k for k, v in tuned.state_dict().items() if not torch.equal(v, model.state_dict()[k])]
+    assert changed and all("language_model" not in k and "vision_tower" not in k for k in changed)
+    shutil.rmtree(tmp_path / "ft")
+
+
+def test_learning_rate_warms_up_then_decays_to_a_tenth():
+    assert lr_at(0, 100, 1.0, 10) == pytest.approx(0.1)
+    assert lr_at(9, 100, 1.0, 10) == pytest.approx(1.0)
+    assert lr_at(100, 100, 1.0, 10) == pytest.approx(0.1)
