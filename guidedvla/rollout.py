@@ -1,0 +1,497 @@
+"""Closed-loop evaluation on the built-in suite: any policy with pi0's `sample_actions` interface.
+
+The loop: worker processes each hold one `SuiteEnv`; the parent batches the current frame of every running
+episode through a `Processor` into one `Observation`, calls `policy.sample_actions` once, turns the normalised
+chunk [B, horizon, 32] back into env actions [B, horizon, 4], and sends each worker the first `replan_every`
+of them. Workers render only at replanning points (the policy sees no other frame), and no depth or masks.
+
+Episode i of a task uses seed `seed + i` under every condition, so conditions are compared on the same scenes.
+Eval seeds start at 100000 by default, apart from collection's (0, 1, ...).
+
+A policy may define `on_batch(specs: list[EpisodeSpec])`; it is called before each `sample_actions` with the
+episode of every batch row. Real models ignore it; the expert-replay reference policy uses it to step its own
+copy of each scene.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import math
+import multiprocessing
+import os
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from guidedvla.data.annotate import MODEL_DIM, Normalizer
+from guidedvla.errors import UserError
+from guidedvla.observation import Observation
+from guidedvla.sim.env import CAMERAS, Frame, SuiteEnv
+from guidedvla.sim.perturb import NONE, Perturbation
+from guidedvla.sim.tasks import TASKS, TaskSpec
+
+DEFAULT_EVAL_SEED = 100_000
+PROCESSOR_KEY = "processor"  # checkpoint extra holding `SuiteProcessor.to_json()`
+
+
+class Processor(Protocol):
+    """Turns env frames into model inputs and model outputs into env actions."""
+
+    def observation(self, frames: Sequence[Frame], instructions: Sequence[str]) -> Observation: ...
+
+    def env_action(self, chunk: torch.Tensor) -> np.ndarray: ...
+
+
+@dataclasses.dataclass
+class SuiteProcessor:
+    """The suite's processor: RGB at its rendered size (112, no resize) to [-1, 1], camera-major in `cameras`
+    order with missing slots filled with -1 and masked out (as pi0 pads cameras, and as `FrameDataset`
+    does), the instruction tokenised, state normalised with the dataset's stats and zero-padded to 32."""
+
+    tokenizer: object  # callable(texts, max_len) -> (tokens [B, L], masks [B, L]), e.g. WordTokenizer
+    state_norm: Normalizer
+    action_norm: Normalizer
+    cameras: tuple[str, ...] = CAMERAS
+    num_views: int = 3
+    max_token_len: int = 16
+
+    def __post_init__(self):
+        if len(self.cameras) > self.num_views:
+            raise ValueError(f"{len(self.cameras)} cameras do not fit {self.num_views} view slots")
+
+    @classmethod
+    def from_stats(cls, stats: dict, tokenizer, **kwargs) -> SuiteProcessor:
+        """From a dataset's `meta/stats.json` contents (the keys `observation.state` and `action`)."""
+        return cls(
+            tokenizer=tokenizer,
+            state_norm=Normalizer.from_stats(stats, "observation.state"),
+            action_norm=Normalizer.from_stats(stats, "action"),
+            **kwargs,
+        )
+
+    def observation(self, frames: Sequence[Frame], instructions: Sequence[str]) -> Observation:
+        B, V = len(frames), self.num_views
+        size = frames[0].rgb[self.cameras[0]].shape[0]
+        pixels = np.zeros((B, V, size, size, 3), dtype=np.uint8)
+        for b, frame in enumerate(frames):
+            for v, cam in enumerate(self.cameras):
+                pixels[b, v] = frame.rgb[cam]
+        images = torch.from_numpy(pixels).permute(0, 1, 4, 2, 3).float() / 127.5 - 1.0
+        image_masks = torch.zeros(B, V, dtype=torch.bool)
+        image_masks[:, : len(self.cameras)] = True
+        images[:, len(self.cameras) :] = -1.0
+        tokens, token_masks = self.tokenizer(list(instructions), self.max_token_len)
+        state = torch.from_numpy(self.state_norm.normalize(np.stack([f.state for f in frames])))
+        return Observation(images, image_masks, tokens, token_masks, state)
+
+    def env_action(self, chunk: torch.Tensor) -> np.ndarray:
+        """[B, horizon, 32] normalised -> [B, horizon, 4] env actions."""
+        return np.asarray(
+            self.action_norm.unnormalize(chunk.detach().float().cpu().numpy()), dtype=np.float32
+        )
+
+    def to_json(self) -> str:
+        return json.dumps(
+            {
+                "tokenizer": json.loads(self.tokenizer.to_json()),
+                "state": {"mean": self.state_norm.mean.tolist(), "std": self.state_norm.std.tolist()},
+                "action": {"mean": self.action_norm.mean.tolist(), "std": self.action_norm.std.tolist()},
+                "cameras": list(self.cameras),
+                "num_views": self.num_views,
+                "max_token_len": self.max_token_len,
+            }
+        )
+
+    @classmethod
+    def from_json(cls, text: str) -> SuiteProcessor:
+        from guidedvla.tokenizer import WordTokenizer
+
+        d = json.loads(text)
+        norm = {
+            k: Normalizer(np.array(d[k]["mean"], np.float32), np.array(d[k]["std"], np.float32))
+            for k in ("state", "action")
+        }
+        return cls(
+            tokenizer=WordTokenizer.from_json(json.dumps(d["tokenizer"])),
+            state_norm=norm["state"],
+            action_norm=norm["action"],
+            cameras=tuple(d["cameras"]),
+            num_views=int(d["num_views"]),
+            max_token_len=int(d["max_token_len"]),
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeSpec:
+    """One evaluation episode: which scene, under which condition."""
+
+    index: int
+    task: str
+    condition: str
+    seed: int
+
+
+# --- env workers ---
+
+
+def _env_worker(conn) -> None:
+    """A worker process: serves reset/act requests for one env at a time."""
+    env: SuiteEnv | None = None
+    horizon = 0
+    try:
+        while True:
+            msg = conn.recv()
+            if msg[0] == "reset":
+                _, task, condition, seed, max_steps = msg
+                if env is None or (env.task.name, env.perturbation.name) != (task, condition):
+                    if env is not None:
+                        env.close()
+                    env = SuiteEnv(task, Perturbation.parse(condition), annotations=False)
+                horizon = max_steps or env.task.max_steps
+                t0 = time.perf_counter()
+                frame = env.reset(seed)
+                conn.send((frame, env.instruction, time.perf_counter() - t0))
+            elif msg[0] == "act":
+                t0, success, steps = time.perf_counter(), False, 0
+                actions, done_steps = msg[1], msg[2]
+                for k, action in enumerate(actions):
+                    last = k == len(actions) - 1 or done_steps + k + 1 >= horizon
+                    _, success = env.step(action, observe=False)
+                    steps += 1
+                    if success or last:
+                        break
+                frame = env.observe()
+                conn.send((frame, success, done_steps + steps >= horizon, steps, time.perf_counter() - t0))
+            else:
+                break
+    finally:
+        if env is not None:
+            env.close()
+        conn.close()
+
+
+class _EnvPool:
+    """`workers` env processes (spawned: each gets its own EGL context), driven in lockstep by the parent."""
+
+    def __init__(self, workers: int):
+        ctx = multiprocessing.get_context("spawn")
+        self.conns, self.procs = [], []
+        for _ in range(workers):
+            parent, child = ctx.Pipe()
+            proc = ctx.Process(target=_env_worker, args=(child,), daemon=True)
+            proc.start()
+            child.close()
+            self.conns.append(parent)
+            self.procs.append(proc)
+
+    def close(self) -> None:
+        for conn in self.conns:
+            with contextlib.suppress(BrokenPipeError, OSError):  # the worker already died
+                conn.send(("close",))
+        for proc in self.procs:
+            proc.join(timeout=10)
+            if proc.is_alive():
+                proc.terminate()
+
+
+# --- results ---
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """Wilson score interval for a binomial proportion (95% for the default z)."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+@dataclasses.dataclass
+class EvalResult:
+    """Every episode's outcome, success per (task, condition) with Wilson 95% intervals, and where time went."""
+
+    episodes: list[dict]
+    config: dict
+    timing: dict
+
+    def summary(self) -> list[dict]:
+        groups: dict[tuple[str, str], list[bool]] = {}
+        for ep in self.episodes:
+            groups.setdefault((ep["task"], ep["condition"]), []).append(ep["success"])
+        for ep in self.episodes:
+            groups.setdefault(("all", ep["condition"]), []).append(ep["success"])
+        rows = []
+        for (task, condition), outcomes in groups.items():
+            k, n = sum(outcomes), len(outcomes)
+            lo, hi = wilson_interval(k, n)
+            rows.append(
+                {
+                    "task": task,
+                    "condition": condition,
+                    "successes": k,
+                    "episodes": n,
+                    "rate": k / n,
+                    "ci95": [lo, hi],
+                }
+            )
+        return rows
+
+    def success_rate(self, task: str = "all", condition: str = "none") -> float:
+        return next(r["rate"] for r in self.summary() if r["task"] == task and r["condition"] == condition)
+
+    def table(self) -> str:
+        rows = self.summary()
+        conditions = list(dict.fromkeys(r["condition"] for r in rows))
+        tasks = list(dict.fromkeys(r["task"] for r in rows))
+        cell = {(r["task"], r["condition"]): r for r in rows}
+        width = max(len(t) for t in tasks) + 2
+        col = max(18, *(len(c) + 2 for c in conditions))
+        lines = ["task".ljust(width) + "".join(c.rjust(col) for c in conditions)]
+        for task in tasks:
+            parts = []
+            for c in conditions:
+                r = cell.get((task, c))
+                parts.append(
+                    (f"{r['rate']:.2f} [{r['ci95'][0]:.2f},{r['ci95'][1]:.2f}]" if r else "-").rjust(col)
+                )
+            lines.append(task.ljust(width) + "".join(parts))
+        return "\n".join(lines)
+
+    def to_json(self) -> dict:
+        return {
+            "config": self.config,
+            "summary": self.summary(),
+            "episodes": self.episodes,
+            "timing": self.timing,
+        }
+
+    def write(self, path: str | Path) -> None:
+        """Write the JSON atomically (temp file, fsync, rename)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp")
+        with open(tmp, "w") as f:
+            json.dump(self.to_json(), f, indent=2)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+
+
+# --- the loop ---
+
+
+def evaluate(
+    policy,
+    processor: Processor,
+    tasks: Sequence[TaskSpec | str],
+    conditions: Sequence[Perturbation] = (NONE,),
+    episodes: int = 10,
+    *,
+    seed: int = DEFAULT_EVAL_SEED,
+    replan_every: int = 5,
+    workers: int = 2,
+    max_steps: int | None = None,
+    progress: bool = True,
+) -> EvalResult:
+    """Run `episodes` closed-loop episodes per task and condition; returns every outcome and the summary."""
+    tasks = [TASKS[t] if isinstance(t, str) else t for t in tasks]
+    conditions = list(conditions) or [NONE]
+    specs = [
+        EpisodeSpec(i, t.name, c.name, seed + j)
+        for i, (c, t, j) in enumerate((c, t, j) for c in conditions for t in tasks for j in range(episodes))
+    ]
+    queue = list(reversed(specs))
+    pool = _EnvPool(max(1, min(workers, len(specs))))
+    slots: list[dict | None] = [None] * len(pool.conns)
+    results: list[dict] = []
+    timing = {"policy_s": 0.0, "processor_s": 0.0, "env_wait_s": 0.0, "env_step_s": 0.0, "env_reset_s": 0.0}
+    policy_steps = chunks = 0
+    bar = tqdm(total=len(specs), disable=not progress, unit="ep")
+    started = time.perf_counter()
+    try:
+        while queue or any(slots):
+            idle = [w for w, s in enumerate(slots) if s is None and queue]
+            for w in idle:
+                spec = queue.pop()
+                pool.conns[w].send(("reset", spec.task, spec.condition, spec.seed, max_steps))
+                slots[w] = {"spec": spec, "steps": 0}
+            t0 = time.perf_counter()
+            for w in idle:
+                frame, instruction, reset_s = pool.conns[w].recv()
+                slots[w].update(frame=frame, instruction=instruction)
+                timing["env_reset_s"] += reset_s
+            timing["env_wait_s"] += time.perf_counter() - t0
+
+            active = [w for w, s in enumerate(slots) if s is not None]
+            t0 = time.perf_counter()
+            obs = processor.observation(
+                [slots[w]["frame"] for w in active], [slots[w]["instruction"] for w in active]
+            )
+            t1 = time.perf_counter()
+            if hasattr(policy, "on_batch"):
+                policy.on_batch([slots[w]["spec"] for w in active])
+            with torch.no_grad():
+                chunk = policy.sample_actions(obs)
+            t2 = time.perf_counter()
+            actions = processor.env_action(chunk)[:, :replan_every]
+            timing["processor_s"] += (t1 - t0) + (time.perf_counter() - t2)
+            timing["policy_s"] += t2 - t1
+            chunks += 1
+
+            for row, w in enumerate(active):
+                pool.conns[w].send(("act", actions[row], slots[w]["steps"]))
+            t0 = time.perf_counter()
+            for w in active:
+                frame, success, out_of_time, steps, step_s = pool.conns[w].recv()
+                slot = slots[w]
+                slot["steps"] += steps
+                slot["frame"] = frame
+                policy_steps += steps
+                timing["env_step_s"] += step_s
+                if success or out_of_time:
+                    spec = slot["spec"]
+                    results.append(
+                        {
+                            "index": spec.index,
+                            "task": spec.task,
+                            "condition": spec.condition,
+                            "seed": spec.seed,
+                            "instruction": slot["instruction"],
+                            "success": bool(success),
+                            "steps": slot["steps"],
+                        }
+                    )
+                    slots[w] = None
+                    bar.update(1)
+            timing["env_wait_s"] += time.perf_counter() - t0
+    finally:
+        bar.close()
+        pool.close()
+    wall = time.perf_counter() - started
+    timing.update(
+        wall_s=wall,
+        policy_steps=policy_steps,
+        policy_calls=chunks,
+        steps_per_s=policy_steps / wall if wall else 0.0,
+    )
+    config = {
+        "tasks": [t.name for t in tasks],
+        "conditions": [c.name for c in conditions],
+        "episodes": episodes,
+        "seed": seed,
+        "replan_every": replan_every,
+        "workers": len(pool.conns),
+        "max_steps": max_steps,
+    }
+    return EvalResult(sorted(results, key=lambda r: r["index"]), config, timing)
+
+
+# --- reference policies ---
+
+
+class ExpertReplayPolicy:
+    """The scripted expert behind the `sample_actions` interface, as an upper bound and a check of the loop.
+
+    It never sees the evaluated env: for each episode (told by `on_batch`) it builds its own copy of the scene
+    from the same task, condition and seed, and steps that copy in lockstep with the evaluated env, `replan_every`
+    expert actions per call. It checks that the observation's state matches its copy before acting, so a loop
+    that executes other actions than it was given, reorders batch rows or breaks normalisation fails loudly.
+    The chunk is normalised with the processor's action stats and padded by repeating the last action.
+    """
+
+    def __init__(
+        self, processor: SuiteProcessor, replan_every: int, horizon: int = 50, state_tol: float = 1e-3
+    ):
+        self.processor, self.replan_every, self.horizon, self.state_tol = (
+            processor,
+            replan_every,
+            horizon,
+            state_tol,
+        )
+        self._copies: dict[int, tuple[SuiteEnv, object]] = {}
+        self._rows: list[EpisodeSpec] = []
+
+    def on_batch(self, specs: list[EpisodeSpec]) -> None:
+        from guidedvla.sim.expert import BranchTracer, make_expert
+
+        live = {s.index for s in specs}
+        for index in [i for i in self._copies if i not in live]:
+            self._copies.pop(index)[0].close()
+        for spec in specs:
+            if spec.index not in self._copies:
+                env = SuiteEnv(spec.task, Perturbation.parse(spec.condition), render=False)
+                env.reset(spec.seed)
+                self._copies[spec.index] = (env, BranchTracer(make_expert(env.task)))
+        self._rows = list(specs)
+
+    def sample_actions(self, obs: Observation, **_) -> torch.Tensor:
+        seen = self.processor.state_norm.unnormalize(obs.state.numpy())
+        chunks = []
+        for row, spec in enumerate(self._rows):
+            env, tracer = self._copies[spec.index]
+            if np.abs(seen[row] - env.state).max() > self.state_tol:
+                raise RuntimeError(
+                    f"episode {spec.index}: observed state {seen[row]} != expert copy {env.state}"
+                )
+            actions = []
+            for _ in range(self.replan_every):
+                action, _key = tracer.act(env.expert_obs())
+                actions.append(np.clip(action, -1, 1))
+                # step the copy with what the evaluated env will execute: the action after the round trip
+                commanded = self.processor.action_norm.unnormalize(
+                    self.processor.action_norm.normalize(actions[-1])
+                )
+                env.step(commanded, observe=False)
+            actions += [actions[-1]] * (self.horizon - len(actions))
+            chunks.append(self.processor.action_norm.normalize(np.stack(actions)))
+        return torch.from_numpy(np.stack(chunks))
+
+    def close(self) -> None:
+        for env, _ in self._copies.values():
+            env.close()
+        self._copies.clear()
+
+
+class RandomChunkPolicy(torch.nn.Module):
+    """A tiny random-weights network with the `sample_actions` interface (a stand-in for throughput tests)."""
+
+    def __init__(self, horizon: int = 50, num_views: int = 3):
+        super().__init__()
+        self.horizon = horizon
+        self.encoder = torch.nn.Sequential(torch.nn.Conv2d(3, 8, 14, stride=14), torch.nn.GELU())
+        self.head = torch.nn.Linear(num_views * 8 * 64 + MODEL_DIM, horizon * MODEL_DIM)
+
+    def sample_actions(self, obs: Observation, **_) -> torch.Tensor:
+        B, V = obs.images.shape[:2]
+        features = self.encoder(obs.images.flatten(0, 1)).reshape(B, -1)
+        out = self.head(torch.cat([features, obs.state], dim=-1))
+        return torch.tanh(out).reshape(B, self.horizon, MODEL_DIM)
+
+
+def load_policy(ckpt: str | Path):
+    """(policy, processor) from a checkpoint: the model through `guidedvla.checkpoint`, the processor from the
+    checkpoint's `processor` extra (written at training time with `SuiteProcessor.to_json()`)."""
+    from guidedvla.checkpoint import load_checkpoint
+
+    path = Path(ckpt)
+    if not path.exists():
+        raise UserError(f"--ckpt {path} does not exist; pass a checkpoint written by `guidedvla train`.")
+    model, extras = load_checkpoint(path)
+    if PROCESSOR_KEY not in extras:
+        raise UserError(
+            f"--ckpt {path} carries no '{PROCESSOR_KEY}' entry (tokenizer and dataset stats); evaluate a "
+            "checkpoint trained on a suite dataset, or save one with extras={'processor': processor.to_json()}."
+        )
+    processor = SuiteProcessor.from_json(extras[PROCESSOR_KEY])
+    processor.max_token_len = model.config.max_token_len
+    model.eval()
+    return model, processor

@@ -1,0 +1,119 @@
+"""Closed-loop evaluation: the loop executes what the policy says, batched over worker envs, and reports
+success with Wilson intervals."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from guidedvla.cli import main
+from guidedvla.rollout import (
+    EvalResult,
+    ExpertReplayPolicy,
+    SuiteProcessor,
+    evaluate,
+    wilson_interval,
+)
+from guidedvla.sim.env import SuiteEnv
+from guidedvla.sim.expert import run_expert
+from guidedvla.sim.perturb import NONE, Perturbation
+from guidedvla.sim.tasks import TASKS
+from guidedvla.tokenizer import WordTokenizer
+
+TASK_PAIR = ["pick-place", "button-press-topdown"]
+
+
+@pytest.fixture(scope="module")
+def processor() -> SuiteProcessor:
+    """Stats from render-free expert episodes, as a dataset's meta/stats.json would hold them."""
+    states, actions = [], []
+    for task in TASK_PAIR:
+        with SuiteEnv(task, render=False) as env:
+            episode = run_expert(env, 0)
+            states.append(episode.frames["observation.state"])
+            actions.append(episode.frames["action"])
+    stats = {
+        key: {"mean": np.concatenate(v).mean(0), "std": np.concatenate(v).std(0)}
+        for key, v in (("observation.state", states), ("action", actions))
+    }
+    tokenizer = WordTokenizer.from_texts([text for t in TASKS.values() for text in t.instructions])
+    return SuiteProcessor.from_stats(stats, tokenizer)
+
+
+def test_wilson_interval_matches_hand_computation():
+    # z = 1.96: upper bound for 0/10 is z^2 / (n + z^2); 5/10 is centred on 0.5 with half-width 0.2634
+    assert wilson_interval(0, 10) == pytest.approx((0.0, 0.27753), abs=1e-4)
+    assert wilson_interval(10, 10) == pytest.approx((0.72247, 1.0), abs=1e-4)
+    assert wilson_interval(5, 10) == pytest.approx((0.23659, 0.76341), abs=1e-4)
+
+
+def test_processor_builds_the_model_observation_and_inverts_action_normalisation(processor):
+    with SuiteEnv("pick-place", annotations=False) as env:
+        frame = env.reset(0)
+        instruction = env.instruction
+    obs = processor.observation([frame, frame], [instruction, "open the drawer"])
+    assert obs.images.shape == (2, 3, 3, 112, 112)
+    assert obs.images.min() >= -1 and obs.images.max() <= 1
+    assert obs.image_masks.tolist() == [[True, True, False]] * 2 and (obs.images[:, 2] == -1).all()
+    assert obs.state.shape == (2, 32) and (obs.state[:, 4:] == 0).all()
+    assert obs.token_masks[0].sum() == len(WordTokenizer.split(instruction)) + 2  # + bos and newline
+    actions = np.random.default_rng(0).uniform(-1, 1, size=(2, 7, 4)).astype(np.float32)
+    chunk = torch.from_numpy(processor.action_norm.normalize(actions))
+    np.testing.assert_allclose(processor.env_action(chunk), actions, atol=1e-5)
+
+
+def test_expert_replay_through_the_eval_loop_reaches_the_expert_success(processor, tmp_path):
+    """The eval loop (2 worker envs, batched policy, chunks replanned every 5 steps) with a policy that replays
+    the scripted expert from its own copy of each scene gives exactly the expert's outcomes and lengths."""
+    conditions = [NONE, Perturbation.parse("robot_init:1")]
+    policy = ExpertReplayPolicy(processor, replan_every=5)
+    result = evaluate(policy, processor, TASK_PAIR, conditions, 1, seed=100, replan_every=5, progress=False)
+    policy.close()
+    assert len(result.episodes) == 4 and result.config["workers"] == 2
+    for ep in result.episodes:
+        with SuiteEnv(ep["task"], Perturbation.parse(ep["condition"]), render=False) as env:
+            expert = run_expert(env, ep["seed"])
+        assert (ep["success"], ep["steps"]) == (expert.success, expert.length), ep
+    assert result.success_rate("all", "none") == 1.0
+
+    result.write(tmp_path / "results.json")
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert [(e["task"], e["condition"], e["seed"]) for e in saved["episodes"]] == [
+        (t, c.name, 100) for c in conditions for t in TASK_PAIR
+    ]
+    row = next(r for r in saved["summary"] if r["task"] == "all" and r["condition"] == "none")
+    assert row["ci95"] == pytest.approx(list(wilson_interval(2, 2)))
+    assert "pick-place" in EvalResult(saved["episodes"], saved["config"], saved["timing"]).table()
+
+
+def test_eval_command_runs_a_saved_checkpoint_and_writes_results(processor, tmp_path, capsys):
+    from guidedvla.checkpoint import save_checkpoint
+    from guidedvla.config import preset
+    from guidedvla.model.pi0 import Pi0Model
+
+    model = Pi0Model(preset("tiny"))
+    save_checkpoint(tmp_path / "m.safetensors", model, extras={"processor": processor.to_json()})
+    out = tmp_path / "r.json"
+    args = ["eval", "--ckpt", str(tmp_path / "m.safetensors"), "--tasks", "button-press-topdown"]
+    args += ["--episodes", "1", "--max-steps", "5", "--out", str(out), "--workers", "1"]
+    assert main(args) == 0
+    assert json.loads(out.read_text())["episodes"][0]["steps"] == 5
+    assert "button-press-topdown" in capsys.readouterr().out
+
+
+def test_eval_without_a_checkpoint_is_one_sentence(tmp_path, capsys):
+    args = [
+        "eval",
+        "--ckpt",
+        str(tmp_path / "none.safetensors"),
+        "--suite",
+        "mt8",
+        "--out",
+        str(tmp_path / "r"),
+    ]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: --ckpt") and len(err.splitlines()) == 1
