@@ -5,6 +5,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 APT_PACKAGES=(libegl1 libgl1-mesa-dri libopengl0)
+APT_PACKAGES+=(chromium)  # headless browser for tests/e2e (Playwright drives /usr/bin/chromium; no `playwright install`)
 missing=()
 for p in "${APT_PACKAGES[@]}"; do
   dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p")

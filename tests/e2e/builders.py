@@ -1,0 +1,91 @@
+"""Small real inputs for the workbench tests: a LeRobot v3 dataset written with the project's writer (synthetic
+frames: a red block sliding over a grey table, its mask, a depth plane, skill ids) and two safetensors
+checkpoints (a plain pi0 and a GuidedVLA "all" variant) of a model small enough to analyse a frame in
+milliseconds."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from guidedvla.checkpoint import save_checkpoint
+from guidedvla.config import GuidanceConfig
+from guidedvla.data.lerobot_v3 import LeRobotV3Writer
+from guidedvla.model import Pi0Model
+from guidedvla.sim.collect import dataset_features, write_suite_meta
+from guidedvla.sim.tasks import SKILLS
+from guidedvla.tokenizer import WordTokenizer
+from tests.helpers import MINI, perturb_weights
+
+SIZE = 56  # the MINI model's image size: 4 x 4 patches of 14 px, no resize
+FPS = 20
+INSTRUCTIONS = ("push the red block to the goal", "slide the red block right")
+
+
+def synthetic_episode(seed: int, length: int, size: int = SIZE) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    T = length
+    front = np.full((T, size, size, 3), 120, np.uint8)
+    front[:, size // 2 :] = (90, 80, 70)  # table
+    wrist = np.full((T, size, size, 3), 60, np.uint8)
+    mask = np.zeros((T, size, size), np.uint8)
+    wrist_mask = np.zeros((T, size, size), np.uint8)
+    depth = np.tile(np.linspace(1.2, 0.8, size, dtype=np.float32)[:, None], (T, 1, size))
+    x0 = int(rng.integers(4, 12))
+    for t in range(T):
+        x = x0 + t * (size - 24) // max(1, T - 1)
+        front[t, 26:38, x : x + 12] = (220, 30, 30)
+        mask[t, 26:38, x : x + 12] = 1
+        depth[t, 26:38, x : x + 12] -= 0.1
+        wrist[t, 10:40, 20 + t % 8 : 36 + t % 8] = (200, 40, 40)
+        wrist_mask[t, 10:40, 20 + t % 8 : 36 + t % 8] = 1
+    hand = np.stack([np.linspace(-0.1, 0.1, T), np.full(T, 0.6), np.linspace(0.2, 0.1, T)], 1)
+    state = np.concatenate([hand, np.ones((T, 1))], 1).astype(np.float32)
+    actions = np.concatenate([np.diff(hand, axis=0, append=hand[-1:]) * 100, np.ones((T, 1))], 1)
+    skill = np.where(np.arange(T) < T // 2, SKILLS.index("reach"), SKILLS.index("push"))
+    return {
+        "observation.images.front": front,
+        "observation.images.wrist": wrist,
+        "observation.depth": depth,
+        "observation.object_mask.front": mask,
+        "observation.object_mask.wrist": wrist_mask,
+        "observation.state": state,
+        "action": actions.astype(np.float32),
+        "observation.skill_id": skill.astype(np.int64),
+    }
+
+
+def synthetic_dataset(root: Path, episodes: int = 2, length: int = 12) -> Path:
+    with LeRobotV3Writer.open_or_create(root, fps=FPS, features=dataset_features(SIZE)) as writer:
+        write_suite_meta(root)
+        for e in range(episodes):
+            writer.add_episode(
+                synthetic_episode(e, length),
+                task=INSTRUCTIONS[e % len(INSTRUCTIONS)],
+                meta={
+                    "task_name": "push",
+                    "seed": e,
+                    "perturbation": "none",
+                    "instruction": INSTRUCTIONS[e % len(INSTRUCTIONS)],
+                    "success": True,
+                },
+            )
+    return root
+
+
+def checkpoints(folder: Path) -> tuple[Path, Path]:
+    """(guided, pi0) checkpoint files of a MINI-sized model at the synthetic image size, 10 skill classes."""
+    torch.manual_seed(0)
+    cfg = dataclasses.replace(MINI, num_cameras=2)
+    base = Pi0Model(cfg).eval()
+    perturb_weights(base, scale=0.2)
+    guided = Pi0Model.from_pi0(base, GuidanceConfig(variant="all", skill_num_classes=len(SKILLS))).eval()
+    perturb_weights(guided, scale=0.2, seed=5)
+    extras = {"tokenizer": WordTokenizer.from_texts(list(INSTRUCTIONS)).to_json()}
+    folder.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(folder / "guided.safetensors", guided, extras)
+    save_checkpoint(folder / "pi0.safetensors", base, extras)
+    return folder / "guided.safetensors", folder / "pi0.safetensors"

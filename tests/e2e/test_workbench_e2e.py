@@ -1,0 +1,93 @@
+"""The real app in real headless Chromium: open it on a dataset and two checkpoints, scrub the timeline and see the
+overlay change, switch head group, run the linear skill probe, toggle compare, export an .rrd that `rerun rrd
+verify` accepts. Screenshots go to test-artifacts/e2e/."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+
+from tests.e2e.builders import checkpoints, synthetic_dataset
+from workbench import browser, export
+
+ARTIFACTS = Path(__file__).resolve().parents[2] / "test-artifacts" / "e2e"
+LENGTH = 12
+
+pytestmark = pytest.mark.e2e
+
+
+@pytest.fixture(scope="module")
+def app(tmp_path_factory):
+    if not Path(browser.CHROMIUM).exists():
+        pytest.fail(f"{browser.CHROMIUM} is missing; run scripts/setup.sh (it installs Debian's chromium)")
+    pytest.importorskip("playwright", reason="playwright is a dev dependency: pip install -e '.[dev]'")
+    root = tmp_path_factory.mktemp("workbench")
+    data = synthetic_dataset(root / "data", episodes=2, length=LENGTH)
+    guided, pi0 = checkpoints(root / "ckpt")
+    session = root / "session"
+    shutil.rmtree(ARTIFACTS, ignore_errors=True)
+    ARTIFACTS.mkdir(parents=True)
+    args = ["--ckpt", str(guided), "--compare", str(pi0), "--data", str(data), "--session", str(session)]
+    with browser.serve(args, log=ARTIFACTS / "app.log") as url:
+        yield url, session
+
+
+def test_researcher_session_in_the_browser(app, tmp_path):
+    url, session = app
+    external: list[str] = []
+    with browser.chromium(tmp_path / "chromium") as page:
+        page.on(
+            "request",
+            lambda r: (
+                None
+                if r.url.startswith(("http://127.0.0.1", "ws://127.0.0.1", "data:", "blob:"))
+                else external.append(r.url)
+            ),
+        )
+        page.goto(url)
+        browser.wait_text(page, f"frame 0 / {LENGTH - 1} shown")
+        browser.wait_text(page, "guided: analysed")
+        page.screenshot(path=ARTIFACTS / "01_opened.png")
+
+        # scrub: the frame moves and the overlaid front image changes with it
+        before = browser.image_src(page, "front · guided")
+        browser.step_slider(page, "Frame", 3)
+        browser.wait_text(page, f"frame 3 / {LENGTH - 1} shown")
+        page.wait_for_function("(s) => document.querySelector(`img[src='${s}']`) === null", arg=before)
+        scrubbed = browser.image_src(page, "front · guided")
+        assert scrubbed != before
+        page.screenshot(path=ARTIFACTS / "02_scrubbed.png")
+
+        # switch head group: object -> depth (depth tokens mapped onto the front image)
+        browser.click_tab(page, "Heads")
+        browser.select(page, "Head group", "depth")
+        browser.wait_text(page, "depth heads [4, 5]")
+        page.wait_for_function("(s) => document.querySelector(`img[src='${s}']`) === null", arg=scrubbed)
+        page.screenshot(path=ARTIFACTS / "03_depth_heads.png")
+
+        # the linear skill probe, run through probes from the page
+        browser.click_tab(page, "Skill")
+        browser.click_button(page, "Run linear skill probe")
+        browser.wait_text(page, "linear skill probe done", timeout=45)
+        assert "paper f-bar" in page.inner_text("body")
+        page.screenshot(path=ARTIFACTS / "04_skill_probe.png")
+
+        # compare: the second checkpoint's cameras appear beside the first, with numbers
+        browser.click_tab(page, "Compare")
+        browser.check(page, "Side by side")
+        browser.wait_text(page, "front · pi0")
+        browser.wait_text(page, "action chunks differ by")
+        page.screenshot(path=ARTIFACTS / "05_compare.png")
+
+        # export the episode to .rrd; the page reports the verification, and we check the file ourselves
+        browser.click_tab(page, "Export")
+        browser.click_button(page, "Export episode to .rrd")
+        browser.wait_text(page, "rrd verify: OK", timeout=45)
+        page.screenshot(path=ARTIFACTS / "06_exported.png")
+    recordings = list((session / "recordings").glob("*.rrd"))
+    assert len(recordings) == 1
+    ok, text = export.verify_rrd(recordings[0])
+    assert ok, text
+    assert external == []

@@ -1,0 +1,137 @@
+"""The workbench without a browser: its command line, its safety rules, the worker, the session cache, what-if
+edits and exports, on a real viser server with a real dataset and real checkpoints."""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+import viser
+
+from guidedvla.capture import ScaleHeads
+from guidedvla.errors import UserError
+from sessions import Session
+from tests.e2e.builders import checkpoints, synthetic_dataset
+from workbench import analysis, app, browser, export
+from workbench.source import DatasetSource
+from workbench.state import Workbench, resolve_inside
+from workbench.worker import Worker
+
+LENGTH = 6
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("wb")
+    data = synthetic_dataset(root / "data", episodes=2, length=LENGTH)
+    guided, pi0 = checkpoints(root / "ckpt")
+    return data, guided, pi0, root
+
+
+def open_workbench(inputs, session_dir):
+    data, guided, pi0, _ = inputs
+    source = DatasetSource(data)
+    models = [analysis.load_model(guided, source), analysis.load_model(pi0, source)]
+    server = viser.ViserServer(host="127.0.0.1", port=browser.free_port(), verbose=False)
+    return Workbench(server, source, models, Session.open(session_dir, create=True))
+
+
+@pytest.fixture(scope="module")
+def workbench(inputs):
+    wb = open_workbench(inputs, inputs[3] / "session")
+    assert wb.worker.wait_idle(120)
+    yield wb
+    wb.close()
+    wb.server.stop()
+
+
+def test_binds_loopback_by_default_and_warns_when_exposed(capsys):
+    assert app.build_parser().parse_args(["--ckpt", "x"]).host == "127.0.0.1"
+    assert not app.warn_if_exposed("127.0.0.1") and not app.warn_if_exposed("localhost")
+    assert app.warn_if_exposed("0.0.0.0")
+    assert "reachable from other machines" in capsys.readouterr().err
+
+
+def test_bad_input_is_one_sentence_not_a_traceback(inputs, tmp_path, capsys):
+    data = inputs[0]
+    assert app.main(["--ckpt", str(tmp_path / "missing.safetensors"), "--data", str(data)]) == 2
+    pickle = tmp_path / "model.pt"
+    pickle.write_bytes(b"\x80\x04not a safetensors file")
+    assert app.main(["--ckpt", str(pickle), "--data", str(data)]) == 2
+    assert app.main(["--ckpt", str(inputs[1]), "--data", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 3 and all(line.startswith("error: ") for line in err)
+    assert (
+        "does not exist" in err[0] and "safetensors only" in err[1] and "not a LeRobot v3 dataset" in err[2]
+    )
+
+
+def test_names_from_the_browser_never_leave_their_folder(tmp_path):
+    assert resolve_inside(tmp_path, "a.rrd") == (tmp_path / "a.rrd").resolve()
+    for bad in ("../x", "/etc/passwd", "a/../../b", ""):
+        with pytest.raises(UserError):
+            resolve_inside(tmp_path, bad)
+
+
+def test_the_worker_runs_only_the_latest_job_of_a_key():
+    ran, gate = [], threading.Event()
+    worker = Worker()
+    worker.submit("block", lambda t: gate.wait(5))
+    for i in range(20):
+        worker.submit("frame", lambda t, i=i: ran.append(i))
+    gate.set()
+    assert worker.wait_idle(10)
+    worker.stop()
+    assert ran == [19]
+
+
+def test_episode_records_have_the_documented_axes(workbench):
+    rec, handle = workbench.record(0, 0), workbench.models[0]
+    cfg = handle.model.config
+    L, N = len(handle.layers), cfg.expert.num_heads
+    assert rec["image_attn"].shape == (LENGTH, cfg.num_steps, L, N, cfg.num_cameras, cfg.tokens_per_view)
+    assert rec["depth_attn"].shape == (LENGTH, cfg.num_steps, L, 2, handle.model.guidance.depth_grid**2)
+    assert rec["actions"].shape == (LENGTH, cfg.action_horizon, 4)  # un-normalised to the dataset's 4 dims
+    np.testing.assert_allclose(rec["depth_attn"].sum(-1), 1.0, rtol=1e-4)
+    assert np.all(rec["image_attn"][:, :, :, [4, 5]] == 0)  # depth heads attend the depth tokens only
+
+
+def test_reopening_an_episode_reads_the_session_and_computes_nothing(inputs, workbench):
+    again = open_workbench(inputs, inputs[3] / "session")
+    try:
+        assert again.record_complete(0, 0) and again.record_complete(1, 0)
+        assert not again.worker.busy()
+        np.testing.assert_array_equal(again.record(0, 0)["actions"], workbench.record(0, 0)["actions"])
+    finally:
+        again.close()
+        again.server.stop()
+
+
+def test_scrubbing_renders_each_frame_once_then_serves_it_from_the_cache(workbench):
+    for t in range(LENGTH):
+        workbench.set_frame(t)
+    misses = workbench.render_stats["misses"]
+    started = time.perf_counter()
+    for t in range(LENGTH):
+        workbench.set_frame(t)
+    assert workbench.render_stats["misses"] == misses
+    assert (time.perf_counter() - started) / LENGTH < 0.1
+
+
+def test_zeroing_the_object_heads_changes_the_action_chunk(workbench):
+    handle, episode = workbench.models[0], workbench.episode(0)
+    original = analysis.sample(handle, episode, [2])
+    np.testing.assert_allclose(original, workbench.record(0, 0)["actions"][2:3], atol=1e-5)
+    edited = analysis.sample(handle, episode, [2], [ScaleHeads(heads="object", scale=0.0)])
+    assert np.abs(edited - original).max() > 1e-4
+
+
+def test_export_writes_an_rrd_that_rerun_verifies_and_a_keyframe_grid(workbench, tmp_path):
+    path = export.export_rrd(workbench, 0, tmp_path / "episode.rrd")
+    ok, text = export.verify_rrd(path)
+    assert ok, text
+    grid = export.keyframe_grid(workbench, 0, tmp_path / "grid.png", columns=3)
+    from PIL import Image
+
+    width, height = Image.open(grid).size
+    assert width == 150 + 3 * 224 and height == 22 + 4 * 224  # 2 checkpoints x 2 cameras, 224 px tiles

@@ -1,0 +1,176 @@
+"""Exports of one episode: a rerun `.rrd` (cameras with overlays and masks, depth, the lifted point cloud, the
+predicted and expert trajectories, actions and per-frame scalars, with a blueprint laying them out) checked by
+`rerun rrd verify`, and keyframe-grid PNGs in the style of the paper's figures (rows: views, columns: frames)."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import subprocess
+import tempfile
+from pathlib import Path
+
+import numpy as np
+from PIL import Image, ImageDraw
+
+from guidedvla.data import annotate
+from workbench import lift, measures, overlay
+
+POINT_STRIDE = 2  # every other pixel in each direction: a quarter of the points keeps the .rrd small
+
+
+def export_rrd(wb, e: int, path: Path, progress=None) -> Path:
+    """Write episode e, as the primary checkpoint sees it under the current overlay settings, to `path`."""
+    import rerun as rr
+    import rerun.blueprint as rrb
+
+    episode = wb.episode(e)
+    handle = wb.models[0]
+    rec = wb.record(0, e)
+    view = dataclasses.replace(wb.view, episode=e)
+    cams = handle.cameras
+    stream = rr.RecordingStream("guidedvla-workbench", recording_id=f"{handle.name}-episode-{e}")
+    blueprint = rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(*[rrb.Spatial2DView(origin=f"cameras/{c}", name=c) for c in cams]),
+            rrb.Spatial3DView(origin="world", name="3D"),
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin="actions", name="actions"),
+                rrb.TimeSeriesView(origin="metrics", name="metrics"),
+            ),
+            column_shares=[1, 2, 1],
+        ),
+        collapse_panels=True,
+    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    stream.save(str(tmp), default_blueprint=blueprint)
+    stream.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    camera = None
+    if episode.depth is not None:
+        H, W = episode.depth.shape[1:]
+        camera = lift.front_camera(W, H, wb.source.dataset.info)
+        stream.log(
+            "world/front",
+            rr.Transform3D(translation=camera.position, mat3x3=camera.rotation),
+            rr.Pinhole(
+                image_from_camera=camera.intrinsics, width=W, height=H, camera_xyz=rr.ViewCoordinates.RDF
+            ),
+            static=True,
+        )
+    stream.log("metrics/instruction", rr.TextDocument(episode.info.instruction), static=True)
+    dims = ["dx", "dy", "dz", "grip"][: episode.actions.shape[1]]
+    A = handle.model.config.action_horizon
+    for t in range(episode.length):
+        stream.set_time("frame", sequence=t)
+        stream.set_time("time", duration=t / wb.source.fps)
+        frame_view = dataclasses.replace(view, frame=t)
+        for v, cam in enumerate(cams):
+            rgb = episode.cameras[cam][t]
+            stream.log(f"cameras/{cam}/rgb", rr.Image(rgb).compress(jpeg_quality=90))
+            heat = wb.heat(0, v, frame_view) if rec is not None and t < len(rec["actions"]) else None
+            if heat is not None:
+                heat01 = overlay.normalise(heat, view.normalise)
+                colours = overlay.colormap_lut(view.colormap)[(heat01 * 255).astype(np.uint8)]
+                stream.log(
+                    f"cameras/{cam}/attention", rr.Image(colours, opacity=view.opacity, draw_order=1.0)
+                )
+            if cam in episode.masks:
+                stream.log(
+                    f"cameras/{cam}/mask",
+                    rr.SegmentationImage(episode.masks[cam][t], opacity=0.35, draw_order=2.0),
+                )
+                if heat is not None and rec is not None:
+                    coverage = annotate.patch_coverage(
+                        episode.masks[cam][t], handle.image_size, handle.patch_size
+                    )
+                    step = min(view.step, rec["image_attn"].shape[1] - 1)
+                    attn = rec["image_attn"][t, step].mean(0)[list(handle.heads("object")), v].mean(0)
+                    mass = measures.object_mass(attn, coverage)
+                    if mass is not None:
+                        stream.log(f"metrics/object_mass/{cam}", rr.Scalars(mass))
+        if camera is not None:
+            depth = episode.depth[t]
+            stream.log("world/front/depth", rr.DepthImage(depth, meter=1.0))
+            points, pixels = lift.unproject(depth, camera, POINT_STRIDE)
+            colours = episode.cameras[cams[0]][t].reshape(-1, 3)[pixels]
+            stream.log("world/cloud", rr.Points3D(points, colors=colours, radii=0.003))
+        hand = episode.state[:, :3]
+        strips, colours = [hand[t : t + A + 1]], [(40, 200, 80)]
+        if rec is not None and t < len(rec["actions"]):
+            strips.append(lift.chunk_trajectory(hand[t], rec["actions"][t]))
+            colours.append((255, 140, 0))
+            for d, name in enumerate(dims):
+                stream.log(f"actions/predicted/{name}", rr.Scalars(float(rec["actions"][t, 0, d])))
+            if "skill_probs" in rec:
+                probs = rec["skill_probs"][t, -1]
+                stream.log("metrics/skill/confidence", rr.Scalars(float(probs.max())))
+                stream.log("metrics/skill/predicted", rr.Scalars(float(probs.argmax())))
+        for d, name in enumerate(dims):
+            stream.log(f"actions/expert/{name}", rr.Scalars(float(episode.actions[t, d])))
+        if episode.skill_ids is not None:
+            stream.log("metrics/skill/label", rr.Scalars(float(episode.skill_ids[t])))
+        stream.log(
+            "world/trajectory",
+            rr.LineStrips3D([s for s in strips if len(s) > 1], colors=colours, radii=0.003),
+        )
+        if progress is not None:
+            progress(t + 1, episode.length)
+    stream.flush()
+    stream.disconnect()
+    os.replace(tmp, path)
+    return path
+
+
+def rerun_binary() -> Path:
+    import rerun_cli
+
+    return Path(rerun_cli.__file__).parent / "rerun"
+
+
+def verify_rrd(path: Path) -> tuple[bool, str]:
+    """Run `rerun rrd verify PATH` (analytics and config kept out of $HOME); (ok, its output)."""
+    with tempfile.TemporaryDirectory(prefix="rerun-home-") as home:
+        env = dict(os.environ, HOME=home, XDG_CONFIG_HOME=f"{home}/config", XDG_DATA_HOME=f"{home}/data")
+        done = subprocess.run(
+            [str(rerun_binary()), "rrd", "verify", str(path)],
+            capture_output=True,
+            text=True,
+            env=env,
+            timeout=120,
+        )
+    return done.returncode == 0, (done.stdout + done.stderr).strip()
+
+
+def keyframe_grid(wb, e: int, path: Path, columns: int = 6) -> Path:
+    """A PNG grid: one column per keyframe (evenly spaced), rows = each camera's RGB with the current overlay and
+    mask outline for every loaded checkpoint; labelled like the paper's figures."""
+    episode = wb.episode(e)
+    frames = np.linspace(0, episode.length - 1, columns).round().astype(int)
+    rows = []
+    for m, handle in enumerate(wb.models):
+        for v, cam in enumerate(handle.cameras):
+            rows.append(
+                (
+                    f"{handle.name} · {cam}",
+                    [
+                        wb.frame_image(m, v, dataclasses.replace(wb.view, episode=e, frame=int(t)))
+                        for t in frames
+                    ],
+                )
+            )
+    tile = rows[0][1][0].shape[0]
+    label_w, head_h = 150, 22
+    canvas = Image.new("RGB", (label_w + columns * tile, head_h + len(rows) * tile), "white")
+    draw = ImageDraw.Draw(canvas)
+    for c, t in enumerate(frames):
+        draw.text((label_w + c * tile + 4, 4), f"t = {t}", fill="black")
+    for r, (label, tiles) in enumerate(rows):
+        draw.text((4, head_h + r * tile + tile // 2), label, fill="black")
+        for c, image in enumerate(tiles):
+            canvas.paste(Image.fromarray(image), (label_w + c * tile, head_h + r * tile))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    canvas.save(tmp, format="PNG")
+    os.replace(tmp, path)
+    return path

@@ -1,0 +1,190 @@
+"""Overlays: patch grids and depth-token grids mapped back to source pixels exactly, colormaps, mask outlines.
+
+The model sees each camera resized to S x S (stretched, or with padding; `annotate.resize_geometry`) and cut
+into a G x G raster of patches (P = G^2, `KeyLayout` order). A source pixel belongs to the patch that contains
+its centre in model coordinates; pixels whose centre falls into padding belong to no patch (value 0). The depth
+heads' Td = g x g tokens come from the depth encoder's feature map (stride s over the model image), area-pooled
+to 2g x 2g and merged 2 x 2 (`TokenMerging2D`); a token's weight is spread over the feature cells its pooling
+averaged, in the pooling's own proportions, then over the pixels of those cells.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+
+from guidedvla.data.annotate import resize_geometry
+
+# Perceptually ordered 9-stop ramps (matplotlib's viridis / magma / inferno / turbo stops), interpolated.
+_STOPS = {
+    "viridis": [
+        (68, 1, 84),
+        (71, 44, 122),
+        (59, 81, 139),
+        (44, 113, 142),
+        (33, 144, 141),
+        (39, 173, 129),
+        (92, 200, 99),
+        (170, 220, 50),
+        (253, 231, 37),
+    ],
+    "magma": [
+        (0, 0, 4),
+        (28, 16, 68),
+        (79, 18, 123),
+        (129, 37, 129),
+        (181, 54, 122),
+        (229, 80, 100),
+        (251, 135, 97),
+        (254, 194, 135),
+        (252, 253, 191),
+    ],
+    "inferno": [
+        (0, 0, 4),
+        (31, 12, 72),
+        (85, 15, 109),
+        (136, 34, 106),
+        (186, 54, 85),
+        (227, 89, 51),
+        (249, 140, 10),
+        (249, 201, 50),
+        (252, 255, 164),
+    ],
+    "turbo": [
+        (48, 18, 59),
+        (70, 107, 227),
+        (40, 187, 236),
+        (49, 242, 153),
+        (162, 252, 60),
+        (237, 208, 58),
+        (251, 128, 34),
+        (208, 47, 4),
+        (122, 4, 3),
+    ],
+}
+COLORMAPS = tuple(_STOPS)
+ABSOLUTE_SATURATION = 4.0  # "absolute" overlays saturate at 4x the uniform share
+
+
+@functools.cache
+def colormap_lut(name: str) -> np.ndarray:
+    """uint8 [256, 3] lookup table."""
+    if name not in _STOPS:
+        raise ValueError(f"unknown colormap {name!r}; choose one of {COLORMAPS}")
+    stops = np.asarray(_STOPS[name], np.float64)
+    x = np.linspace(0, 1, len(stops))
+    t = np.linspace(0, 1, 256)
+    return np.stack([np.interp(t, x, stops[:, c]) for c in range(3)], 1).round().astype(np.uint8)
+
+
+@functools.lru_cache(maxsize=64)
+def patch_index_map(
+    height: int, width: int, image_size: int, patch_size: int, pad: bool = False
+) -> np.ndarray:
+    """int [H, W]: the patch (raster index into the G x G grid) under each source pixel's centre, -1 where the
+    centre lies in padding (outside the resized image)."""
+    geometry = resize_geometry(height, width, image_size, pad)
+    grid = image_size // patch_size
+    h, w = geometry.resized_hw
+
+    def axis(n: int, scale: float, offset: int, extent: int) -> np.ndarray:
+        centre = offset + (np.arange(n) + 0.5) * scale  # model coordinates of source pixel centres
+        cell = np.floor(centre / patch_size).astype(np.int64)
+        inside = (centre >= offset) & (centre < offset + extent) & (cell >= 0) & (cell < grid)
+        return np.where(inside, cell, -1)
+
+    rows = axis(height, geometry.scale_y, geometry.offset_y, h)
+    cols = axis(width, geometry.scale_x, geometry.offset_x, w)
+    index = rows[:, None] * grid + cols[None, :]
+    index[(rows[:, None] < 0) | (cols[None, :] < 0)] = -1
+    index.setflags(write=False)
+    return index
+
+
+def patches_to_pixels(values: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """Patch values [..., P] -> per-pixel values [..., H, W] through a `patch_index_map` (0 in padding)."""
+    values = np.asarray(values, np.float32)
+    padded = np.concatenate([values, np.zeros((*values.shape[:-1], 1), np.float32)], -1)
+    return padded[..., np.where(index < 0, values.shape[-1], index)]
+
+
+def _adaptive_pool_weights(n_in: int, n_out: int) -> np.ndarray:
+    """[n_out, n_in]: torch adaptive_avg_pool1d as a matrix (bin i averages [floor(i*n/m), ceil((i+1)*n/m)))."""
+    weights = np.zeros((n_out, n_in), np.float64)
+    for i in range(n_out):
+        lo, hi = (i * n_in) // n_out, -((-(i + 1) * n_in) // n_out)
+        weights[i, lo:hi] = 1.0 / (hi - lo)
+    return weights
+
+
+@functools.lru_cache(maxsize=16)
+def depth_token_cells(feat_h: int, feat_w: int, grid: int) -> np.ndarray:
+    """[g*g, h, w]: how much each depth-encoder feature cell contributes to each merged depth token (each
+    token's weights sum to 1). Token (r, c) merges pooled cells (2r..2r+1, 2c..2c+1) of the 2g x 2g pool."""
+    wy = _adaptive_pool_weights(feat_h, 2 * grid)  # [2g, h]
+    wx = _adaptive_pool_weights(feat_w, 2 * grid)
+    ty = 0.5 * (wy[0::2] + wy[1::2])  # [g, h]
+    tx = 0.5 * (wx[0::2] + wx[1::2])
+    cells = ty[:, None, :, None] * tx[None, :, None, :]  # [g, g, h, w]
+    return cells.reshape(grid * grid, feat_h, feat_w).astype(np.float32)
+
+
+def depth_tokens_to_pixels(
+    values: np.ndarray,
+    grid: int,
+    image_size: int,
+    feature_stride: int,
+    height: int,
+    width: int,
+    pad: bool = False,
+) -> np.ndarray:
+    """Depth-token values [Td] -> a per-source-pixel map [H, W]: token -> feature cells (pooling weights,
+    normalised to the cell's share) -> model pixels (each feature cell covers stride x stride pixels) -> source
+    pixels (by pixel centre, as for patches)."""
+    feat = -(-image_size // feature_stride)
+    cell_map = np.tensordot(np.asarray(values, np.float32), depth_token_cells(feat, feat, grid), axes=1)
+    index = patch_index_map(height, width, image_size, feature_stride, pad)
+    return patches_to_pixels(cell_map.reshape(-1), index)
+
+
+def normalise(heat: np.ndarray, mode: str = "frame") -> np.ndarray:
+    """Scale a heat map to [0, 1]. `heat` is in units of the uniform share (1 = what a token would get if the
+    attention were spread evenly): "frame" stretches this frame's own min..max (where attention concentrates),
+    "absolute" saturates at 4x uniform (comparable across frames, heads and checkpoints)."""
+    heat = np.nan_to_num(np.asarray(heat, np.float32))
+    if mode == "absolute":
+        return np.clip(heat / ABSOLUTE_SATURATION, 0, 1)
+    lo, hi = float(heat.min()), float(heat.max())
+    return (heat - lo) / (hi - lo) if hi > lo else np.zeros_like(heat)
+
+
+def blend(rgb: np.ndarray, heat01: np.ndarray, colormap: str = "inferno", opacity: float = 0.6) -> np.ndarray:
+    """RGB uint8 [H, W, 3] with a [0, 1] heat map painted over it (alpha = opacity * heat, so low attention stays
+    see-through)."""
+    lut = colormap_lut(colormap)
+    heat01 = np.clip(heat01, 0, 1)
+    colours = lut[(heat01 * 255).astype(np.uint8)].astype(np.float32)
+    alpha = (opacity * heat01)[..., None]
+    return (rgb.astype(np.float32) * (1 - alpha) + colours * alpha).round().astype(np.uint8)
+
+
+def outline(mask: np.ndarray) -> np.ndarray:
+    """bool [H, W]: mask pixels with a 4-neighbour outside the mask (the mask's inner boundary)."""
+    m = np.asarray(mask) > 0
+    padded = np.pad(m, 1, constant_values=False)
+    inner = padded[:-2, 1:-1] & padded[2:, 1:-1] & padded[1:-1, :-2] & padded[1:-1, 2:]
+    return m & ~inner
+
+
+def draw_outline(rgb: np.ndarray, mask: np.ndarray, colour=(0, 255, 120)) -> np.ndarray:
+    out = rgb.copy()
+    out[outline(mask)] = colour
+    return out
+
+
+def upscale(image: np.ndarray, factor: int) -> np.ndarray:
+    """Nearest-neighbour integer upscaling (so patch edges stay crisp in the browser)."""
+    if factor == 1:
+        return image
+    return np.repeat(np.repeat(image, factor, 0), factor, 1)

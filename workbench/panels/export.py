@@ -1,0 +1,46 @@
+"""Export: the current episode to a rerun `.rrd` (verified with `rerun rrd verify`) and a keyframe-grid PNG, both
+into the session's recordings/ and figures/ folders."""
+
+from __future__ import annotations
+
+from workbench import export
+
+TITLE = "Export"
+
+
+class ExportPanel:
+    def __init__(self, wb):
+        gui = wb.server.gui
+        self.wb = wb
+        self.rrd = gui.add_button("Export episode to .rrd")
+        self.grid = gui.add_button("Save keyframe grid PNG")
+        self.result = gui.add_markdown("")
+        self.rrd.on_click(lambda _: wb.worker.submit("export-rrd", self._rrd))
+        self.grid.on_click(lambda _: wb.worker.submit("export-grid", self._grid))
+
+    def _name(self) -> str:
+        return f"{self.wb.models[0].name}_episode{self.wb.view.episode:03d}"
+
+    def _rrd(self, ticket) -> None:
+        wb, e = self.wb, self.wb.view.episode
+        path = wb.session.recording_path(self._name())
+        self.result.content = f"exporting episode {e}…"
+
+        def progress(done, total):
+            if done % 10 == 0 or done == total:
+                self.result.content = f"exporting episode {e}: {done}/{total} frames"
+
+        export.export_rrd(wb, e, path, progress)
+        ok, text = export.verify_rrd(path)
+        size = path.stat().st_size / 1e6
+        verdict = "rrd verify: OK" if ok else f"rrd verify FAILED: {text}"
+        self.result.content = f"wrote `{path}` ({size:.1f} MB) · {verdict}"
+
+    def _grid(self, ticket) -> None:
+        wb = self.wb
+        path = export.keyframe_grid(wb, wb.view.episode, wb.session.figure_path(self._name() + "_keyframes"))
+        self.result.content = f"wrote `{path}`"
+
+
+def build(wb) -> ExportPanel:
+    return ExportPanel(wb)

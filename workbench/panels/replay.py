@@ -1,0 +1,70 @@
+"""Replay: the episode list, a timeline with play / pause, speed and single steps."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+TITLE = "Replay"
+SPEEDS = ("0.25x", "0.5x", "1x", "2x")
+
+
+class ReplayPanel:
+    def __init__(self, wb):
+        gui = wb.server.gui
+        self.wb = wb
+        labels = [info.label() for info in wb.episodes]
+        self._by_label = {label: i for i, label in enumerate(labels)}
+        self.episode = gui.add_dropdown("Episode", labels, initial_value=labels[0])
+        self.info = gui.add_markdown("")
+        self.frame = gui.add_slider(
+            "Frame", min=0, max=max(1, wb.episodes[0].length - 1), step=1, initial_value=0
+        )
+        with gui.add_folder("Playback"):
+            self.playing = gui.add_checkbox("Playing", False)
+            self.speed = gui.add_dropdown("Speed", SPEEDS, initial_value="1x")
+            self.step_buttons = gui.add_button_group("Step", ("◀ prev", "next ▶"))
+        self.episode.on_update(lambda _: wb.select_episode(self._by_label[self.episode.value]))
+        self.frame.on_update(lambda _: wb.set_frame(int(self.frame.value)))
+        self.step_buttons.on_click(lambda ev: self.step(-1 if "prev" in ev.target.value else 1))
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._play, name="workbench-playback", daemon=True)
+        self._thread.start()
+
+    def step(self, delta: int) -> None:
+        T = self.wb.episodes[self.wb.view.episode].length
+        self.frame.value = int((self.wb.view.frame + delta) % T)
+
+    def go_to(self, e: int, t: int) -> None:
+        """Show episode e at frame t, moving the controls with it."""
+        if e != self.wb.view.episode:
+            self.episode.value = self.episode.options[e]
+        self.frame.value = int(min(max(t, 0), self.wb.episodes[e].length - 1))
+
+    def on_episode(self, wb) -> None:
+        info = wb.episodes[wb.view.episode]
+        self.info.content = (
+            f"**{info.task}** — “{info.instruction}”  \n"
+            f"expert: {'success' if info.expert_success else 'failure' if info.expert_success is False else '?'}"
+            f" · perturbation: {info.perturbation} · {info.length} frames"
+        )
+        self.frame.max = max(1, info.length - 1)
+        if self.frame.value != 0:
+            self.frame.value = 0
+
+    def _play(self) -> None:
+        while not self._stop.is_set():
+            speed = float(self.speed.value.rstrip("x"))
+            fps = min(
+                30.0, self.wb.source.fps * speed / 4
+            )  # suite episodes run at 80 Hz: a quarter is watchable
+            if self.playing.value:
+                self.step(1)
+            time.sleep(1.0 / max(1.0, fps))
+
+    def close(self) -> None:
+        self._stop.set()
+
+
+def build(wb) -> ReplayPanel:
+    return ReplayPanel(wb)

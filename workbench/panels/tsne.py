@@ -1,0 +1,133 @@
+"""t-SNE of per-head outputs (one point per head per frame), coloured by head group; clicking a point jumps to
+its episode and frame.
+
+viser's plotly element reports no clicks, so a small script (sent once, like viser's own plotly.min.js) listens
+for `plotly_click` on this figure and types "episode:frame" into the "Jump to" field; the server parses that text
+as two integers and nothing else."""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import plotly.graph_objects as go
+from viser import _messages
+
+TITLE = "t-SNE"
+JUMP_LABEL = "Jump to (episode:frame)"
+GROUP_COLOURS = {"object": "#e6550d", "skill": "#3182bd", "depth": "#31a354", "free": "#969696"}
+MAX_FRAMES = 400
+
+_CLICK_SCRIPT = """
+(function () {
+  function jumpInput() {
+    for (const label of document.querySelectorAll('label')) {
+      if (label.textContent.trim() === %(label)s) {
+        const box = label.closest('.mantine-InputWrapper-root') || label.parentElement.parentElement;
+        const input = (label.htmlFor && document.getElementById(label.htmlFor)) || box.querySelector('input');
+        if (input) return input;
+      }
+    }
+    return null;
+  }
+  function hook() {
+    document.querySelectorAll('.js-plotly-plot').forEach(function (div) {
+      const title = div.layout && div.layout.title && (div.layout.title.text || div.layout.title);
+      if (!div.on || String(title || '').indexOf('t-SNE') < 0 || div.__wbHooked === div.data) return;
+      div.__wbHooked = div.data;
+      if (div.removeAllListeners) div.removeAllListeners('plotly_click');
+      div.on('plotly_click', function (ev) {
+        const p = ev.points && ev.points[0];
+        const input = jumpInput();
+        if (!p || !p.customdata || !input) return;
+        const setter = Object.getOwnPropertyDescriptor(HTMLInputElement.prototype, 'value').set;
+        setter.call(input, p.customdata[0] + ':' + p.customdata[1]);
+        input.dispatchEvent(new Event('input', {bubbles: true}));
+      });
+    });
+  }
+  setInterval(hook, 300);
+})();
+"""
+
+
+class TsnePanel:
+    def __init__(self, wb):
+        gui = wb.server.gui
+        self.wb = wb
+        self.run = gui.add_button("Compute t-SNE of head outputs")
+        self.plot = gui.add_plotly(go.Figure(layout={"title": "t-SNE: press the button"}), aspect=1.0)
+        self.jump = gui.add_text(JUMP_LABEL, "", hint="click a point, or type e.g. 0:12")
+        self.info = gui.add_markdown("")
+        wb.server.scene._websock_interface.queue_message(  # as viser sends plotly.min.js
+            _messages.RunJavascriptMessage(source=_CLICK_SCRIPT % {"label": repr(JUMP_LABEL)})
+        )
+        self.run.on_click(lambda _: wb.worker.submit("tsne", self._compute))
+        self.jump.on_update(lambda _: self._jump(self.jump.value))
+
+    def _jump(self, text: str) -> None:
+        match = re.fullmatch(r"\s*(\d{1,6})\s*:\s*(\d{1,7})\s*", text or "")
+        if match is None:
+            return
+        e, t = int(match.group(1)), int(match.group(2))
+        if not 0 <= e < len(self.wb.episodes):
+            self.wb.notify(f"episode {e} is out of range 0..{len(self.wb.episodes) - 1}")
+            return
+        self.wb.panels["replay"].go_to(e, t)
+
+    def _compute(self, ticket) -> None:
+        """Head outputs of the guided layers (probes' records), one point per (frame, layer, head), embedded
+        with probes.embed.tsne; each point remembers its episode and frame."""
+        from probes.embed import tsne
+        from probes.grounding import head_groups, probe_layers
+        from workbench.panels.skill import probe_records
+
+        wb = self.wb
+        pairs = probe_records(
+            wb,
+            lambda done, total: setattr(
+                self.info, "content", f"extracting head outputs, episode {done}/{total}…"
+            ),
+        )
+        model = pairs[0][1]
+        N = model.config.expert.num_heads
+        names = head_groups(model.guidance, N)
+        total = sum(r.num_frames for r, _ in pairs)
+        stride = max(1, -(-total // MAX_FRAMES))
+        feats, meta = [], []
+        for record, _ in pairs:
+            rows = [record.layers.index(layer) for layer in probe_layers(model.guidance, len(record.layers))]
+            for t in range(0, record.num_frames, stride):
+                for row in rows:
+                    for h in range(N):
+                        feats.append(record.head_out[t, row, h])
+                        meta.append((record.episode, t, h, names[h]))
+        self.info.content = f"t-SNE of {len(feats)} head outputs (every {stride} frames)…"
+        xy = tsne(np.stack(feats))
+        if ticket.stale:
+            return
+        fig = go.Figure()
+        for group in dict.fromkeys(m[3] for m in meta):
+            rows = [i for i, m in enumerate(meta) if m[3] == group]
+            fig.add_trace(
+                go.Scattergl(
+                    x=xy[rows, 0],
+                    y=xy[rows, 1],
+                    mode="markers",
+                    marker={"size": 5, "color": GROUP_COLOURS.get(group, "#444")},
+                    name=f"{group} heads",
+                    customdata=[list(meta[i][:3]) for i in rows],
+                    hovertemplate="episode %{customdata[0]} frame %{customdata[1]} head %{customdata[2]}",
+                )
+            )
+        fig.update_layout(
+            title="t-SNE of head outputs (click a point to jump)", margin={"l": 10, "r": 10, "t": 40}
+        )
+        self.plot.figure = fig
+        self.info.content = (
+            f"{len(feats)} points: one per head per guided layer per frame, {len(pairs)} episodes"
+        )
+
+
+def build(wb) -> TsnePanel:
+    return TsnePanel(wb)

@@ -1,0 +1,95 @@
+"""What if: edit the forward at a named place (zero a head group, clamp the object heads' mass, mix the depth
+features with noise, switch the control branch off) and see the recomputed action chunk against the original."""
+
+from __future__ import annotations
+
+import numpy as np
+import plotly.graph_objects as go
+import torch
+
+from guidedvla.capture import ClampObjectMass, ControlOff, MixDepth, ScaleHeads
+from guidedvla.data import annotate
+from workbench import analysis, lift
+
+TITLE = "What if"
+
+
+class WhatIfPanel:
+    def __init__(self, wb):
+        gui = wb.server.gui
+        self.wb = wb
+        handle = wb.models[0]
+        g = handle.model.guidance
+        groups = ["none"] + [x for x in handle.groups if x != "all"]
+        self.zero = gui.add_dropdown("Zero head group", groups, initial_value="none")
+        self.clamp = gui.add_checkbox("Clamp object mass", False, disabled=not g.enabled)
+        self.alpha = gui.add_slider("Object mass α", min=0.0, max=1.0, step=0.05, initial_value=1.0)
+        self.delta = gui.add_slider(
+            "Depth mix δ",
+            min=0.0,
+            max=1.0,
+            step=0.05,
+            initial_value=1.0,
+            disabled=not g.uses_depth,
+            hint="f~ = δ f + (1-δ) ε; 1 leaves the depth features untouched",
+        )
+        self.control_off = gui.add_checkbox("Control branch off", False, disabled=not g.enabled)
+        self.run = gui.add_button("Recompute action chunk")
+        self.result = gui.add_markdown("")
+        self.plot = gui.add_plotly(go.Figure(), aspect=1.4)
+        self.run.on_click(lambda _: wb.worker.submit("whatif", self._compute, first=True))
+
+    def interventions(self, episode, t: int) -> list:
+        handle = self.wb.models[0]
+        edits = []
+        if self.zero.value != "none":
+            edits.append(ScaleHeads(heads=self.zero.value, scale=0.0, layers=handle.layers))
+        if self.clamp.value:
+            masks = [episode.masks.get(cam) for cam in handle.cameras]
+            coverage, labelled = annotate.views_coverage(
+                [None if m is None else m[t : t + 1] for m in masks], 1, handle.image_size, handle.patch_size
+            )
+            maps, _ = annotate.object_targets(coverage[0], annotate.DEFAULT_TAU, labelled)
+            full = np.zeros((1, handle.model.config.num_cameras, coverage.shape[-1]), np.float32)
+            full[0, : len(masks)] = maps
+            edits.append(ClampObjectMass(alpha=float(self.alpha.value), object_maps=torch.from_numpy(full)))
+        if float(self.delta.value) < 1.0 and handle.model.guidance.uses_depth:
+            edits.append(MixDepth(delta=float(self.delta.value)))
+        if self.control_off.value:
+            edits.append(ControlOff())
+        return edits
+
+    def _compute(self, ticket) -> None:
+        wb = self.wb
+        handle, episode, t = wb.models[0], wb.episode(), wb.view.frame
+        edits = self.interventions(episode, t)
+        original = analysis.sample(handle, episode, [t])[0]
+        edited = analysis.sample(handle, episode, [t], edits)[0] if edits else original
+        if ticket.stale:
+            return
+        change = np.linalg.norm(edited - original, axis=-1)
+        start = episode.state[t, :3]
+        end_shift = lift.chunk_trajectory(start, edited)[-1] - lift.chunk_trajectory(start, original)[-1]
+        names = [type(e).__name__ for e in edits] or ["no edit"]
+        self.result.content = (
+            f"frame {t}, edits: {', '.join(names)}  \n"
+            f"mean |Δa| per step **{change.mean():.4f}**, max {change.max():.4f} (dataset action units)  \n"
+            f"end of chunk moves **{100 * np.linalg.norm(end_shift):.2f} cm**"
+        )
+        wb.panels["scene"].whatif = lift.chunk_trajectory(start, edited) if edits else None
+        fig = go.Figure()
+        dims = ["dx", "dy", "dz", "grip"][: original.shape[1]]
+        for d, name in enumerate(dims):
+            fig.add_trace(go.Scatter(y=original[:, d], name=f"{name} original", line={"dash": "solid"}))
+            fig.add_trace(go.Scatter(y=edited[:, d], name=f"{name} edited", line={"dash": "dot"}))
+        fig.update_layout(
+            title="action chunk: original vs edited",
+            xaxis_title="step in chunk",
+            margin={"l": 40, "r": 10, "t": 40, "b": 30},
+        )
+        self.plot.figure = fig
+        wb.render()
+
+
+def build(wb) -> WhatIfPanel:
+    return WhatIfPanel(wb)

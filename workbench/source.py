@@ -1,0 +1,124 @@
+"""Where episodes come from: a LeRobot v3 dataset folder (what `guidedvla collect` writes), read lazily.
+
+An `Episode` holds what one replay needs, at the dataset's own resolution: RGB per camera, front depth in
+metres, the stage-aware object mask per camera, raw state / action vectors, skill ids and the episode's
+metadata (task, instruction, expert success, perturbation). Axes: T time, H/W pixels, D raw dims.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import threading
+from pathlib import Path
+
+import numpy as np
+
+from guidedvla.data.batches import PRIMARY_DEPTH, mask_key
+from guidedvla.data.lerobot_v3 import LeRobotV3Dataset
+from guidedvla.errors import UserError
+
+SKILL_KEY = "observation.skill_id"
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeInfo:
+    """One row of the episode list."""
+
+    index: int
+    length: int
+    task: str
+    instruction: str
+    expert_success: bool | None
+    perturbation: str
+
+    def label(self) -> str:
+        ok = {True: "ok", False: "fail", None: "?"}[self.expert_success]
+        return f"{self.index}: {self.task} [{self.perturbation}] expert {ok} ({self.length} f)"
+
+
+@dataclasses.dataclass
+class Episode:
+    info: EpisodeInfo
+    cameras: dict[str, np.ndarray]  # short name ("front") -> uint8 [T, H, W, 3]
+    depth: np.ndarray | None  # float32 [T, H, W] metres, primary camera
+    masks: dict[str, np.ndarray]  # short name -> uint8 [T, H, W]
+    state: np.ndarray  # [T, D]
+    actions: np.ndarray  # [T, D]
+    skill_ids: np.ndarray | None  # int [T]
+
+    @property
+    def length(self) -> int:
+        return len(self.state)
+
+
+class DatasetSource:
+    """Episodes of one LeRobot v3 dataset; decoded episodes are kept in a small LRU (thread-safe)."""
+
+    def __init__(self, root: str | Path):
+        self.root = Path(root).expanduser().resolve()
+        if not (self.root / "meta" / "info.json").is_file():
+            raise UserError(
+                f"{self.root} is not a LeRobot v3 dataset (no meta/info.json); pass the folder "
+                "`guidedvla collect` wrote, or use --demo"
+            )
+        self.dataset = LeRobotV3Dataset(self.root, cache_episodes=4)
+        if self.dataset.num_episodes == 0:
+            raise UserError(f"{self.root} holds no episodes yet; collect some first")
+        self.camera_keys = list(self.dataset.camera_keys)
+        self.cameras = [k.rsplit(".", 1)[-1] for k in self.camera_keys]
+        self.fps = self.dataset.fps
+        suite = self.root / "meta" / "suite.json"
+        self.skill_names: list[str] = json.loads(suite.read_text())["skills"] if suite.is_file() else []
+        self._lock = threading.Lock()
+
+    @property
+    def stats(self) -> dict:
+        return self.dataset.stats
+
+    @property
+    def tasks(self) -> list[str]:
+        return list(self.dataset.tasks)
+
+    def episodes(self) -> list[EpisodeInfo]:
+        return [self.info(e) for e in range(self.dataset.num_episodes)]
+
+    def info(self, e: int) -> EpisodeInfo:
+        row = self.dataset.episode(e)
+        success = row.get("success")
+        return EpisodeInfo(
+            index=e,
+            length=int(row["length"]),
+            task=str(row.get("task_name") or row["tasks"][0]),
+            instruction=str(row.get("instruction") or row["tasks"][0]),
+            expert_success=None if success is None else bool(success),
+            perturbation=str(row.get("perturbation") or "none"),
+        )
+
+    def load(self, e: int) -> Episode:
+        """Decode episode `e` (UserError naming the valid range when out of range)."""
+        with self._lock:
+            ds = self.dataset
+            info = self.info(e)
+            cameras = {
+                name: ds.read_video(e, key) for name, key in zip(self.cameras, self.camera_keys, strict=True)
+            }
+            keys = ["observation.state", "action"]
+            keys += [k for k in (PRIMARY_DEPTH, SKILL_KEY) if k in ds.features]
+            keys += [mask_key(k) for k in self.camera_keys if mask_key(k) in ds.features]
+            cols = ds.read_episode(e, keys)
+            masks = {
+                name: cols[mask_key(key)]
+                for name, key in zip(self.cameras, self.camera_keys, strict=True)
+                if mask_key(key) in cols
+            }
+            skill = cols.get(SKILL_KEY)
+            return Episode(
+                info=info,
+                cameras=cameras,
+                depth=cols.get(PRIMARY_DEPTH),
+                masks=masks,
+                state=np.asarray(cols["observation.state"], np.float32),
+                actions=np.asarray(cols["action"], np.float32),
+                skill_ids=None if skill is None else np.asarray(skill).reshape(-1).astype(np.int64),
+            )
