@@ -229,8 +229,11 @@ def import_pi0(
 
 
 def load_checkpoint(path: str | Path) -> tuple[Pi0Model, dict[str, str]]:
-    """Our checkpoint -> (model, extras); an openpi / lerobot pi0 checkpoint -> (plain pi0 model, {})."""
-    path = Path(path)
+    """Our checkpoint -> (model, extras); an openpi / lerobot pi0 checkpoint -> (plain pi0 model, {}).
+    `demo:pi0` / `demo:guidedvla` name the shipped demo checkpoints."""
+    from guidedvla.demo import resolve
+
+    path = resolve(path)
     if path.is_dir():
         return import_pi0(path), {}
     state, meta = _read(path)
