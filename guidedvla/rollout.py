@@ -145,19 +145,21 @@ def _env_worker(conn) -> None:
     """A worker process: serves reset/act requests for one env at a time."""
     env: SuiteEnv | None = None
     horizon = 0
+    conn.send("ready")  # imports done
     try:
         while True:
             msg = conn.recv()
             if msg[0] == "reset":
                 _, task, condition, seed, max_steps = msg
+                t0 = time.perf_counter()
                 if env is None or (env.task.name, env.perturbation.name) != (task, condition):
                     if env is not None:
                         env.close()
                     env = SuiteEnv(task, Perturbation.parse(condition), annotations=False)
                 horizon = max_steps or env.task.max_steps
-                t0 = time.perf_counter()
+                t1 = time.perf_counter()
                 frame = env.reset(seed)
-                conn.send((frame, env.instruction, time.perf_counter() - t0))
+                conn.send((frame, env.instruction, t1 - t0, time.perf_counter() - t1))
             elif msg[0] == "act":
                 t0, success, steps = time.perf_counter(), False, 0
                 actions, done_steps = msg[1], msg[2]
@@ -190,6 +192,8 @@ class _EnvPool:
             child.close()
             self.conns.append(parent)
             self.procs.append(proc)
+        for conn in self.conns:
+            conn.recv()
 
     def close(self) -> None:
         for conn in self.conns:
@@ -310,13 +314,21 @@ def evaluate(
         for i, (c, t, j) in enumerate((c, t, j) for c in conditions for t in tasks for j in range(episodes))
     ]
     queue = list(reversed(specs))
+    started = time.perf_counter()
     pool = _EnvPool(max(1, min(workers, len(specs))))
+    startup = time.perf_counter() - started
     slots: list[dict | None] = [None] * len(pool.conns)
     results: list[dict] = []
-    timing = {"policy_s": 0.0, "processor_s": 0.0, "env_wait_s": 0.0, "env_step_s": 0.0, "env_reset_s": 0.0}
+    timing = {
+        "policy_s": 0.0,
+        "processor_s": 0.0,
+        "env_wait_s": 0.0,
+        "env_step_s": 0.0,
+        "env_reset_s": 0.0,
+        "env_build_s": 0.0,
+    }
     policy_steps = chunks = 0
     bar = tqdm(total=len(specs), disable=not progress, unit="ep")
-    started = time.perf_counter()
     try:
         while queue or any(slots):
             idle = [w for w, s in enumerate(slots) if s is None and queue]
@@ -326,8 +338,9 @@ def evaluate(
                 slots[w] = {"spec": spec, "steps": 0}
             t0 = time.perf_counter()
             for w in idle:
-                frame, instruction, reset_s = pool.conns[w].recv()
+                frame, instruction, build_s, reset_s = pool.conns[w].recv()
                 slots[w].update(frame=frame, instruction=instruction)
+                timing["env_build_s"] += build_s
                 timing["env_reset_s"] += reset_s
             timing["env_wait_s"] += time.perf_counter() - t0
 
@@ -379,9 +392,10 @@ def evaluate(
     wall = time.perf_counter() - started
     timing.update(
         wall_s=wall,
+        startup_s=startup,
         policy_steps=policy_steps,
         policy_calls=chunks,
-        steps_per_s=policy_steps / wall if wall else 0.0,
+        steps_per_s=policy_steps / (wall - startup),  # after the workers' start-up (spawn + imports)
     )
     config = {
         "tasks": [t.name for t in tasks],

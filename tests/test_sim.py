@@ -61,6 +61,7 @@ def test_collected_episodes_read_back_with_every_annotation(dataset):
     T = int(meta[0]["length"])
     assert episode["observation.state"].shape == (T, 4) and episode["action"].shape == (T, 4)
     assert episode["observation.depth"].shape == (T, IMAGE_SIZE, IMAGE_SIZE)
+    assert episode["next.success"].tolist() == [False] * (T - 1) + [True]  # episodes end when solved
     table_depth = episode["observation.depth"][0, IMAGE_SIZE // 2, IMAGE_SIZE // 2]
     assert 0.3 < table_depth < 1.5  # metres from the front camera to the table
     for cam in CAMERAS:

@@ -50,6 +50,7 @@ def dataset_features(size: int = IMAGE_SIZE) -> dict[str, dict]:
     }
     features["action"] = {"dtype": "float32", "shape": [4], "names": ["dx", "dy", "dz", "grip"]}
     features["observation.skill_id"] = {"dtype": "int64", "shape": [1], "names": None}
+    features["next.success"] = {"dtype": "bool", "shape": [1], "names": None}
     return features
 
 
@@ -96,12 +97,10 @@ def _run_job(job: Job) -> Episode:
         if _worker_env is not None:
             _worker_env.close()
         _worker_env = SuiteEnv(job.task, Perturbation.parse(job.condition))
+        # close the renderer before EGL's own exit hook (registered with the first context) terminates the display
+        atexit.unregister(_close_worker_env)
+        atexit.register(_close_worker_env)
     return run_expert(_worker_env, job.seed, max_steps=job.max_steps)
-
-
-def _init_worker() -> None:
-    # close the renderer before the interpreter tears EGL down (notes/simulation.md 1.1)
-    atexit.register(_close_worker_env)
 
 
 def _close_worker_env() -> None:
@@ -166,7 +165,7 @@ def collect(
         report.skipped = sum(1 for (t, s, _c) in done if (t, s) in wanted)
         tried: set[tuple[str, int, str]] = set()
         bar = tqdm(total=episodes * len(tasks), initial=report.skipped, disable=not progress, unit="ep")
-        pool = multiprocessing.get_context("spawn").Pool(workers, _init_worker) if workers > 1 else None
+        pool = multiprocessing.get_context("spawn").Pool(workers) if workers > 1 else None
         try:
             while jobs := _rounds(tasks, episodes, seed, conditions, max_steps, done, tried):
                 tried |= {(j.task, j.seed, j.condition) for j in jobs}

@@ -184,7 +184,7 @@ def run_expert(env: SuiteEnv, seed: int, *, max_steps: int | None = None) -> Epi
     render = env.renderer is not None
     tracer = BranchTracer(make_expert(task))
     frame = env.reset(seed)
-    frames, states, actions, keys = [], [], [], []
+    frames, states, actions, keys, solved = [], [], [], [], []
     success = False
     for _ in range(horizon):
         action, key = tracer.act(env.expert_obs())
@@ -193,6 +193,7 @@ def run_expert(env: SuiteEnv, seed: int, *, max_steps: int | None = None) -> Epi
         actions.append(action)
         keys.append(key)
         frame, success = env.step(action, observe=render)
+        solved.append(success)
         if success:
             break
     raw = np.array([SKILL_IDS[branch_skill(task, k)] for k in keys], dtype=np.int64)
@@ -201,6 +202,7 @@ def run_expert(env: SuiteEnv, seed: int, *, max_steps: int | None = None) -> Epi
         "observation.state": np.stack(states).astype(np.float32),
         "action": np.clip(np.stack(actions), -1, 1).astype(np.float32),
         "observation.skill_id": skill_ids,
+        "next.success": np.array(solved, dtype=bool),  # the task is solved after this step's action
     }
     if render:
         for cam in frames[0].rgb:
