@@ -168,21 +168,24 @@ def image_src(page, label: str) -> str:
 
 SCRUB_JS = """async ([label, image, steps, total]) => {
   const thumb = (CONTROL_FN)(label).querySelector('[role=slider]');
-  const findImg = () => {
-    const t = [...document.querySelectorAll('p, div, span')].find(e => e.textContent.trim() === image
-        && e.children.length === 0);
-    let n = t; while (n && !n.querySelector('img')) n = n.parentElement; return n.querySelector('img');
-  };
+  // the status line and the image, found once; observed without reading the whole page on each mutation
+  const status = [...document.querySelectorAll('div, p')]
+      .filter(e => /frame \\d+ \\/ \\d+ shown/.test(e.textContent))
+      .sort((a, b) => a.textContent.length - b.textContent.length)[0].parentElement.parentElement;
+  const caption = [...document.querySelectorAll('p, div, span')].find(e => e.textContent.trim() === image
+      && e.children.length === 0);
+  let box = caption; while (box && !box.querySelector('img')) box = box.parentElement;
   const out = [];
   for (let k = 0; k < steps; k++) {
-    const before = document.body.innerText.match(/frame (\\d+) \\//);
+    const before = status.textContent.match(/frame (\\d+) \\//);
     const want = ((before ? +before[1] : 0) + 1) % total;
-    const img = findImg(); const src0 = img.src;
+    const src0 = box.querySelector('img').src;
     const done = new Promise(res => {
-      const check = () => document.body.innerText.includes('frame ' + want + ' / ') && findImg().src !== src0;
+      const check = () => status.textContent.includes('frame ' + want + ' / ') && box.querySelector('img').src !== src0;
       const o = new MutationObserver(() => { if (check()) { o.disconnect(); res(performance.now()); } });
-      o.observe(document.body, {subtree: true, childList: true, characterData: true, attributes: true,
-                                attributeFilter: ['src']});
+      for (const target of [status, box])
+        o.observe(target, {subtree: true, childList: true, characterData: true, attributes: true,
+                           attributeFilter: ['src']});
     });
     const t0 = performance.now();
     const key = want === 0 ? 'Home' : 'ArrowRight';

@@ -59,11 +59,20 @@ def synthetic_episode(seed: int, length: int, size: int = SIZE) -> dict[str, np.
 
 
 def synthetic_dataset(root: Path, episodes: int = 2, length: int = 12) -> Path:
-    with LeRobotV3Writer.open_or_create(root, fps=FPS, features=dataset_features(SIZE)) as writer:
+    """A dataset with the suite's feature table; features the synthetic scene does not make (e.g. a per-frame
+    success flag) are zeros, set on the last frame."""
+    features = dataset_features(SIZE)
+    with LeRobotV3Writer.open_or_create(root, fps=FPS, features=features) as writer:
         write_suite_meta(root)
         for e in range(episodes):
+            frames = synthetic_episode(e, length)
+            for key, feature in features.items():
+                if key not in frames:
+                    shape = [] if list(feature["shape"]) == [1] else list(feature["shape"])
+                    frames[key] = np.zeros([length, *shape], dtype=feature["dtype"])
+                    frames[key][-1] = 1
             writer.add_episode(
-                synthetic_episode(e, length),
+                frames,
                 task=INSTRUCTIONS[e % len(INSTRUCTIONS)],
                 meta={
                     "task_name": "push",

@@ -76,7 +76,7 @@ class WhatIfPanel:
             f"mean |Δa| per step **{change.mean():.4f}**, max {change.max():.4f} (dataset action units)  \n"
             f"end of chunk moves **{100 * np.linalg.norm(end_shift):.2f} cm**"
         )
-        wb.panels["scene"].whatif = lift.chunk_trajectory(start, edited) if edits else None
+        wb.panels["scene"].show_whatif(lift.chunk_trajectory(start, edited) if edits else None)
         fig = go.Figure()
         dims = ["dx", "dy", "dz", "grip"][: original.shape[1]]
         for d, name in enumerate(dims):
@@ -88,7 +88,6 @@ class WhatIfPanel:
             margin={"l": 40, "r": 10, "t": 40, "b": 30},
         )
         self.plot.figure = fig
-        wb.render()
 
 
 def build(wb) -> WhatIfPanel:
