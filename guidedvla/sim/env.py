@@ -41,6 +41,7 @@ FRONT_VIEW = ((0.0, 0.7, 0.05), 0.75, 150.0, -40.0)
 WRIST_CAMERA = "gripperPOV"
 TABLE_BOUNDS = ((-0.28, 0.28), (0.42, 0.9))  # x, y where objects may be placed
 
+LAYOUT_DRAWS = 8  # layouts tried per reset under the layout knob before taking the last
 DEPTH_RANGE_M = 10.0  # farther than this (the sky) reads 0: no return, as a depth sensor reports it
 GOAL_RGBA = (0.95, 0.8, 0.1, 1.0)  # yellow: no puck has that colour
 CLUTTER_TYPES = (mujoco.mjtGeom.mjGEOM_BOX, mujoco.mjtGeom.mjGEOM_SPHERE, mujoco.mjtGeom.mjGEOM_CYLINDER)
@@ -212,27 +213,18 @@ class SuiteEnv:
     def reset(self, seed: int) -> Frame:
         """The plain scene of `seed`, then the condition's knobs, each from its own random stream."""
         self.seed = int(seed)
-        p, env, m = self.perturbation, self.env, self.model
-        scene_rng = knob_rng(seed, "scene")
-
-        env._random_reset_space = self._layout_space(p.level("layout"))
-        hand = self._orig["hand_init_pos"].copy()
-        if p.level("robot_init"):
-            hand = hand + perturb.hand_offset(knob_rng(seed, "robot_init"), p.level("robot_init"))
-            hand = np.clip(hand, env.mocap_low + 0.02, env.mocap_high - 0.02)
-        env.hand_init_pos = hand
-        env.seed(self.seed)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            env.reset()
-
-        self._place_goal_marker()
-        colour = self._place_lookalikes(scene_rng, p.level("layout"))
-        self._place_clutter(knob_rng(seed, "distractors"))
-        mujoco.mj_forward(m, self.data)
-        self.obs = env._get_obs()
-        env._prev_obs = self.obs[:18].copy()
-        self.obs[18:36] = env._prev_obs
+        p = self.perturbation
+        if p.level("layout"):
+            # A wider range can put objects or goals out of the hand's reach; draw layouts from the knob's
+            # stream until the scripted expert solves one, so the knob changes the scene, not the task.
+            draws = knob_rng(seed, "layout").integers(2**31, size=LAYOUT_DRAWS)
+            for layout_seed in draws:
+                self._build_scene(seed, int(layout_seed))
+                if self._expert_solves():
+                    break
+            colour, scene_rng = self._build_scene(seed, int(layout_seed))
+        else:
+            colour, scene_rng = self._build_scene(seed, self.seed)
 
         train = self.task.instructions[:N_TRAIN_PARAPHRASES]
         text = train[int(scene_rng.integers(len(train)))]
@@ -246,6 +238,43 @@ class SuiteEnv:
         self._set_textures(p.level("texture"), knob_rng(seed, "texture"))
         self._noise_rng = knob_rng(seed, "noise")
         return self.observe()
+
+    def _build_scene(self, seed: int, layout_seed: int) -> tuple[str, np.random.Generator]:
+        """Meta-World's reset (object and goal placement drawn from `layout_seed`), then the suite's bodies.
+        Returns the target colour and the scene stream, positioned for the instruction draw."""
+        p, env = self.perturbation, self.env
+        scene_rng = knob_rng(seed, "scene")
+        env._random_reset_space = self._layout_space(p.level("layout"))
+        hand = self._orig["hand_init_pos"].copy()
+        if p.level("robot_init"):
+            hand = hand + perturb.hand_offset(knob_rng(seed, "robot_init"), p.level("robot_init"))
+            hand = np.clip(hand, env.mocap_low + 0.02, env.mocap_high - 0.02)
+        env.hand_init_pos = hand
+        env.seed(layout_seed)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            env.reset()
+        self._place_goal_marker()
+        colour = self._place_lookalikes(scene_rng, p.level("layout"))
+        self._place_clutter(knob_rng(seed, "distractors"))
+        mujoco.mj_forward(self.model, self.data)
+        self.obs = env._get_obs()
+        env._prev_obs = self.obs[:18].copy()
+        self.obs[18:36] = env._prev_obs
+        return colour, scene_rng
+
+    def _expert_solves(self) -> bool:
+        """Run the scripted expert from the current state, without rendering (this consumes the episode)."""
+        from guidedvla.sim.expert import make_expert
+
+        expert = make_expert(self.task)
+        for _ in range(self.task.max_steps):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                _, success = self.step(expert.get_action(self.obs), observe=False)
+            if success:
+                return True
+        return False
 
     def step(self, action: np.ndarray, *, observe: bool = True) -> tuple[Frame | None, bool]:
         """One control step; returns the next frame (None with `observe=False`) and whether the task is solved."""
@@ -382,6 +411,7 @@ class SuiteEnv:
             xy = self._sample_free_xy(rng, box, occupied, 0.07)
             occupied.append(xy)
             self._set_free_body(f"lookalike{i}", xy, 0.02)
+        mujoco.mj_kinematics(m, self.data)  # body positions for the clutter placement that follows
         return colour
 
     def _place_clutter(self, rng: np.random.Generator) -> None:

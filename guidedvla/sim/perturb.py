@@ -4,16 +4,16 @@ A condition is a set of (knob, level) pairs, written `camera:2` or `camera:1+lig
 scene. Every random draw a knob makes comes from its own stream, seeded by (episode seed, knob), so a perturbed
 reset differs from the plain reset of the same seed only in what that knob touches:
 
-| knob        | touches                                     | level L                                        |
-|-------------|---------------------------------------------|------------------------------------------------|
-| camera      | front camera pose (wrist camera untouched)  | azimuth +-8L deg, elevation +-4L deg, dist +-6L% |
-| robot_init  | hand start position                         | offset up to 4L cm per axis                    |
-| language    | instruction text only                       | 1 held-out paraphrase, 2 + filler, 3 + reorder |
-| lighting    | light colour, intensity, direction          | intensity x(1 +- 0.25L), tint +-0.08L          |
-| texture     | table (L>=1), floor and walls (L>=3)        | 1 recolour, 2 checkerboard, 3 noise + floor    |
-| noise       | sensor noise on RGB and depth               | RGB sigma 4L/255, depth sigma 3L mm            |
-| layout      | object and goal placement range             | x/y range widened by 50% per level             |
-| distractors | clutter objects on the table                | 2L primitives                                  |
+| knob        | touches                                    | level L                                          |
+|-------------|--------------------------------------------|--------------------------------------------------|
+| camera      | front camera pose (wrist camera untouched) | azimuth 4-8L deg, elevation +-4L deg, dist +-6L% |
+| robot_init  | hand start position                        | offset 0.3-1 x (4, 4, 3)L cm per axis            |
+| language    | instruction text only                      | 1 held-out paraphrase, 2 + prefix, 3 + suffix    |
+| lighting    | light colour, intensity, direction         | intensity x(1 +- 0.15-0.25L), tint +-0.08L       |
+| texture     | table (L>=1), floor and walls (L>=3)       | 1 recolour, 2 + checkerboard, 3 + noise textures |
+| noise       | sensor noise on RGB and depth              | RGB sigma 4L/255, depth sigma 3L mm              |
+| layout      | object and goal placement                  | x/y range +50% per level, expert-solvable draws  |
+| distractors | clutter objects on the table               | 2L primitives of random colour                   |
 """
 
 from __future__ import annotations
