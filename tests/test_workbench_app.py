@@ -73,6 +73,17 @@ def test_names_from_the_browser_never_leave_their_folder(tmp_path):
             resolve_inside(tmp_path, bad)
 
 
+def test_values_the_page_could_not_offer_are_refused(workbench):
+    before = workbench.view.group
+    for change in ({"group": "../../etc"}, {"head": "99"}, {"step": 10_000}, {"colormap": "__import__"}):
+        workbench.update_view(**change)
+    assert workbench.view.group == before and workbench.view.head == "mean" and workbench.view.step == 0
+    assert "not one of the values this page offers" in workbench.panels["status"].note.content
+    workbench.update_view(group="depth", head="4")
+    assert (workbench.view.group, workbench.view.head) == ("depth", "4")
+    workbench.update_view(group="object", head="mean")
+
+
 def test_the_worker_runs_only_the_latest_job_of_a_key():
     ran, gate = [], threading.Event()
     worker = Worker()

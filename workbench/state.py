@@ -203,11 +203,35 @@ class Workbench:
             self.view.frame = int(np.clip(t, 0, self.episodes[self.view.episode].length - 1))
         self.render()
 
+    def allowed(self, field: str) -> tuple | None:
+        """The values a view field may take (None: any bool / number in range, checked by type)."""
+        handle = self.models[0]
+        return {
+            "group": tuple(handle.groups),
+            "layer": ("mean", *map(str, handle.layers)),
+            "head": ("mean", *map(str, range(handle.model.config.expert.num_heads))),
+            "colormap": overlay.COLORMAPS,
+            "normalise": ("frame", "absolute"),
+        }.get(field)
+
     def update_view(self, **changes: Any) -> None:
+        """Change what is shown. Values come from the browser: anything the page could not have offered is
+        refused with a note, never used."""
+        steps = self.models[0].model.config.num_steps
+        for k, v in changes.items():
+            allowed = self.allowed(k)
+            ok = hasattr(self.view, k) and (
+                v in allowed
+                if allowed is not None
+                else (k == "step" and isinstance(v, int) and 0 <= v < steps)
+                or (k == "opacity" and isinstance(v, float) and 0.0 <= v <= 1.0)
+                or (k in ("show_mask", "show_overlay", "compare") and isinstance(v, bool))
+            )
+            if not ok:
+                self.notify(f"ignored {k}={v!r}: not one of the values this page offers")
+                return
         with self.lock:
             for k, v in changes.items():
-                if not hasattr(self.view, k):
-                    raise AttributeError(k)
                 setattr(self.view, k, v)
         self.render()
 

@@ -1,6 +1,6 @@
 """The real app in real headless Chromium: open it on a dataset and two checkpoints, scrub the timeline and see the
-overlay change, switch head group, run the linear skill probe, toggle compare, export an .rrd that `rerun rrd
-verify` accepts. Screenshots go to test-artifacts/e2e/."""
+overlay change, switch head group, run the linear skill probe, jump from a t-SNE point to its frame, toggle
+compare, export an .rrd that `rerun rrd verify` accepts. Screenshots go to test-artifacts/e2e/."""
 
 from __future__ import annotations
 
@@ -74,18 +74,32 @@ def test_researcher_session_in_the_browser(app, tmp_path):
         assert "paper f-bar" in page.inner_text("body")
         page.screenshot(path=ARTIFACTS / "04_skill_probe.png")
 
+        # t-SNE of the head outputs; a click on a point (plotly's click event) jumps to its episode and frame
+        browser.click_tab(page, "t-SNE")
+        browser.click_button(page, "Compute t-SNE of head outputs")
+        browser.wait_text(page, "points: one per head", timeout=45)
+        page.wait_for_function(
+            "() => [...document.querySelectorAll('.js-plotly-plot')].some(d => d.__wbHooked)"
+        )
+        page.evaluate(
+            """() => [...document.querySelectorAll('.js-plotly-plot')].find(d => d.__wbHooked)
+                 .emit('plotly_click', {points: [{customdata: [1, 7, 0]}]})"""
+        )
+        browser.wait_text(page, f"episode 1 · frame 7 / {LENGTH - 1} shown")
+        page.screenshot(path=ARTIFACTS / "05_tsne_jump.png")
+
         # compare: the second checkpoint's cameras appear beside the first, with numbers
         browser.click_tab(page, "Compare")
         browser.check(page, "Side by side")
         browser.wait_text(page, "front · pi0")
         browser.wait_text(page, "action chunks differ by")
-        page.screenshot(path=ARTIFACTS / "05_compare.png")
+        page.screenshot(path=ARTIFACTS / "06_compare.png")
 
         # export the episode to .rrd; the page reports the verification, and we check the file ourselves
         browser.click_tab(page, "Export")
         browser.click_button(page, "Export episode to .rrd")
         browser.wait_text(page, "rrd verify: OK", timeout=45)
-        page.screenshot(path=ARTIFACTS / "06_exported.png")
+        page.screenshot(path=ARTIFACTS / "07_exported.png")
     recordings = list((session / "recordings").glob("*.rrd"))
     assert len(recordings) == 1
     ok, text = export.verify_rrd(recordings[0])

@@ -4,6 +4,7 @@ into the session's recordings/ and figures/ folders."""
 from __future__ import annotations
 
 from workbench import export
+from workbench.state import resolve_inside
 
 TITLE = "Export"
 
@@ -12,6 +13,9 @@ class ExportPanel:
     def __init__(self, wb):
         gui = wb.server.gui
         self.wb = wb
+        self.name = gui.add_text(
+            "Name", "", hint="file name inside the session (default: checkpoint_episodeNNN)"
+        )
         self.rrd = gui.add_button("Export episode to .rrd")
         self.grid = gui.add_button("Save keyframe grid PNG")
         self.result = gui.add_markdown("")
@@ -19,7 +23,10 @@ class ExportPanel:
         self.grid.on_click(lambda _: wb.worker.submit("export-grid", self._grid))
 
     def _name(self) -> str:
-        return f"{self.wb.models[0].name}_episode{self.wb.view.episode:03d}"
+        """The typed name (a plain name: it must stay inside the session folder) or the default."""
+        name = self.name.value.strip() or f"{self.wb.models[0].name}_episode{self.wb.view.episode:03d}"
+        resolve_inside(self.wb.session.root / "recordings", name)
+        return name
 
     def _rrd(self, ticket) -> None:
         wb, e = self.wb, self.wb.view.episode

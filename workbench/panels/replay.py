@@ -24,12 +24,19 @@ class ReplayPanel:
             self.playing = gui.add_checkbox("Playing", False)
             self.speed = gui.add_dropdown("Speed", SPEEDS, initial_value="1x")
             self.step_buttons = gui.add_button_group("Step", ("◀ prev", "next ▶"))
-        self.episode.on_update(lambda _: wb.select_episode(self._by_label[self.episode.value]))
+        self.episode.on_update(lambda _: self._pick(self.episode.value))
         self.frame.on_update(lambda _: wb.set_frame(int(self.frame.value)))
         self.step_buttons.on_click(lambda ev: self.step(-1 if "prev" in ev.target.value else 1))
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._play, name="workbench-playback", daemon=True)
         self._thread.start()
+
+    def _pick(self, label: str) -> None:
+        e = self._by_label.get(label)
+        if e is None:
+            self.wb.notify(f"ignored episode {label!r}: not in the list")
+            return
+        self.wb.select_episode(e)
 
     def step(self, delta: int) -> None:
         T = self.wb.episodes[self.wb.view.episode].length

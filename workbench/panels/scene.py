@@ -68,7 +68,8 @@ class ScenePanel:
         wb.record_listeners.append(lambda wb, m: self._add_predictions(wb, m))
         self._wake = threading.Event()
         self._stop = threading.Event()
-        threading.Thread(target=self._follow, args=(wb,), name="workbench-3d", daemon=True).start()
+        self._thread = threading.Thread(target=self._follow, args=(wb,), name="workbench-3d", daemon=True)
+        self._thread.start()
 
     def camera(self, wb) -> lift.PinholeCamera | None:
         episode = wb.episode()
@@ -212,6 +213,8 @@ class ScenePanel:
                 self._wake.clear()
                 while self._wake.wait(REST_S):  # still moving: wait for it to rest
                     self._wake.clear()
+            if self._stop.is_set():
+                return
             try:
                 self.show(wb)
                 if self.colour.value == "attention":
@@ -221,6 +224,8 @@ class ScenePanel:
 
     def close(self) -> None:
         self._stop.set()
+        self._wake.set()
+        self._thread.join(timeout=2)
 
 
 def build(wb) -> ScenePanel:

@@ -21,12 +21,11 @@ MAX_FRAMES = 400
 _CLICK_SCRIPT = """
 (function () {
   function jumpInput() {
-    for (const label of document.querySelectorAll('label')) {
-      if (label.textContent.trim() === %(label)s) {
-        const box = label.closest('.mantine-InputWrapper-root') || label.parentElement.parentElement;
-        const input = (label.htmlFor && document.getElementById(label.htmlFor)) || box.querySelector('input');
-        if (input) return input;
-      }
+    const label = [...document.querySelectorAll('label')].find(l => l.textContent.trim() === %(label)s);
+    let row = label;
+    for (let i = 0; row && i < 6; i++, row = row.parentElement) {
+      const input = row.querySelector('input[type=text], input:not([type])');
+      if (input) return input;
     }
     return null;
   }
