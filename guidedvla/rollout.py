@@ -22,6 +22,7 @@ import math
 import multiprocessing
 import os
 import time
+import traceback
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Protocol
@@ -141,41 +142,52 @@ class EpisodeSpec:
 # --- env workers ---
 
 
-def _env_worker(conn) -> None:
-    """A worker process: serves reset/act requests for one env at a time."""
-    env: SuiteEnv | None = None
-    horizon = 0
-    conn.send("ready")  # imports done
-    try:
-        while True:
-            msg = conn.recv()
-            if msg[0] == "reset":
-                _, task, condition, seed, max_steps = msg
-                t0 = time.perf_counter()
-                if env is None or (env.task.name, env.perturbation.name) != (task, condition):
-                    if env is not None:
-                        env.close()
-                    env = SuiteEnv(task, Perturbation.parse(condition), annotations=False)
-                horizon = max_steps or env.task.max_steps
-                t1 = time.perf_counter()
-                frame = env.reset(seed)
-                conn.send((frame, env.instruction, t1 - t0, time.perf_counter() - t1))
-            elif msg[0] == "act":
-                t0, success, steps = time.perf_counter(), False, 0
-                actions, done_steps = msg[1], msg[2]
-                for k, action in enumerate(actions):
-                    last = k == len(actions) - 1 or done_steps + k + 1 >= horizon
-                    _, success = env.step(action, observe=False)
-                    steps += 1
-                    if success or last:
-                        break
-                frame = env.observe()
-                conn.send((frame, success, done_steps + steps >= horizon, steps, time.perf_counter() - t0))
-            else:
+class _EnvServer:
+    """The worker side: one env at a time (rebuilt when the task or condition changes), stepped in chunks."""
+
+    def __init__(self):
+        self.env: SuiteEnv | None = None
+        self.horizon = 0
+
+    def reset(self, task: str, condition: str, seed: int, max_steps: int | None):
+        t0 = time.perf_counter()
+        if self.env is None or (self.env.task.name, self.env.perturbation.name) != (task, condition):
+            self.close()
+            self.env = SuiteEnv(task, Perturbation.parse(condition), annotations=False)
+        self.horizon = max_steps or self.env.task.max_steps
+        t1 = time.perf_counter()
+        frame = self.env.reset(seed)
+        return frame, self.env.instruction, t1 - t0, time.perf_counter() - t1
+
+    def act(self, actions: np.ndarray, done_steps: int):
+        """Execute actions until the chunk ends, the task is solved or time is up; render only the last state."""
+        t0, success, steps = time.perf_counter(), False, 0
+        for action in actions:
+            _, success = self.env.step(action, observe=False)
+            steps += 1
+            if success or done_steps + steps >= self.horizon:
                 break
+        frame = self.env.observe()
+        return frame, success, done_steps + steps >= self.horizon, steps, time.perf_counter() - t0
+
+    def close(self) -> None:
+        if self.env is not None:
+            self.env.close()
+            self.env = None
+
+
+def _env_worker(conn) -> None:
+    """A worker process: answers ("reset", ...) and ("act", ...) with ("ok", result) or ("error", traceback)."""
+    server = _EnvServer()
+    conn.send(("ok", None))  # imports done
+    try:
+        while (msg := conn.recv())[0] != "close":
+            try:
+                conn.send(("ok", getattr(server, msg[0])(*msg[1:])))
+            except Exception:
+                conn.send(("error", traceback.format_exc()))
     finally:
-        if env is not None:
-            env.close()
+        server.close()
         conn.close()
 
 
@@ -192,8 +204,17 @@ class _EnvPool:
             child.close()
             self.conns.append(parent)
             self.procs.append(proc)
-        for conn in self.conns:
-            conn.recv()
+        for w in range(workers):
+            self.recv(w)
+
+    def send(self, w: int, *msg) -> None:
+        self.conns[w].send(msg)
+
+    def recv(self, w: int):
+        status, payload = self.conns[w].recv()
+        if status == "error":
+            raise RuntimeError(f"env worker {w} failed:\n{payload}")
+        return payload
 
     def close(self) -> None:
         for conn in self.conns:
@@ -334,11 +355,11 @@ def evaluate(
             idle = [w for w, s in enumerate(slots) if s is None and queue]
             for w in idle:
                 spec = queue.pop()
-                pool.conns[w].send(("reset", spec.task, spec.condition, spec.seed, max_steps))
+                pool.send(w, "reset", spec.task, spec.condition, spec.seed, max_steps)
                 slots[w] = {"spec": spec, "steps": 0}
             t0 = time.perf_counter()
             for w in idle:
-                frame, instruction, build_s, reset_s = pool.conns[w].recv()
+                frame, instruction, build_s, reset_s = pool.recv(w)
                 slots[w].update(frame=frame, instruction=instruction)
                 timing["env_build_s"] += build_s
                 timing["env_reset_s"] += reset_s
@@ -361,10 +382,10 @@ def evaluate(
             chunks += 1
 
             for row, w in enumerate(active):
-                pool.conns[w].send(("act", actions[row], slots[w]["steps"]))
+                pool.send(w, "act", actions[row], slots[w]["steps"])
             t0 = time.perf_counter()
             for w in active:
-                frame, success, out_of_time, steps, step_s = pool.conns[w].recv()
+                frame, success, out_of_time, steps, step_s = pool.recv(w)
                 slot = slots[w]
                 slot["steps"] += steps
                 slot["frame"] = frame

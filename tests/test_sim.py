@@ -17,7 +17,7 @@ from guidedvla.sim.collect import collect
 from guidedvla.sim.env import CAMERAS, IMAGE_SIZE, SuiteEnv
 from guidedvla.sim.expert import MIN_SEGMENT, BranchTracer, make_expert, phase_segments
 from guidedvla.sim.perturb import KNOB_TOUCHES, KNOBS, NONE, Perturbation, parse_conditions
-from guidedvla.sim.tasks import SKILL_ROLE, SKILLS, SUITES, TASKS, resolve_tasks
+from guidedvla.sim.tasks import PUCK_COLOURS, SKILL_ROLE, SKILLS, SUITES, TASKS, resolve_tasks
 
 TASK_PAIR = ["pick-place", "button-press-topdown"]
 
@@ -123,6 +123,26 @@ def test_masks_cover_the_target_wherever_it_is_visible():
                 break
     assert checked["object"] > 10 and checked["destination"] > 10
     assert SKILL_ROLE["reach"] == "object" and SKILL_ROLE["transport"] == "destination"
+
+
+def test_grounding_tasks_name_the_target_colour_among_look_alike_pucks():
+    """In pick-place the target puck and two look-alikes share a shape; only the instruction's colour tells them
+    apart, and the object mask holds the target alone."""
+    with SuiteEnv("pick-place", NONE) as env:
+        colours = set()
+        for seed in range(4):
+            frame = env.reset(seed)
+            colour = next(c for c in PUCK_COLOURS if f" {c} " in env.instruction)
+            colours.add(colour)
+            target = env.model.geom_rgba[env._obj_geoms[0], :3]
+            lookalikes = [tuple(env.model.geom_rgba[g, :3]) for g in env._lookalike_geoms]
+            assert np.allclose(target, PUCK_COLOURS[colour])
+            assert sorted(lookalikes) == sorted(v for c, v in PUCK_COLOURS.items() if c != colour)
+            pixels = frame.rgb["front"][frame.masks["front"]["object"] > 0].astype(float)
+            assert len(pixels) > 5
+            dominant = int(np.argmax(PUCK_COLOURS[colour]))
+            assert (pixels.argmax(-1) == dominant).mean() > 0.8  # the masked pixels are the target's colour
+    assert len(colours) > 1  # the target's colour varies with the seed
 
 
 def _outputs(env: SuiteEnv, seed: int) -> dict:
