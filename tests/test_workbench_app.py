@@ -137,6 +137,19 @@ def test_zeroing_the_object_heads_changes_the_action_chunk(workbench):
     assert np.abs(edited - original).max() > 1e-4
 
 
+def test_each_what_if_edit_recomputes_a_different_chunk(workbench):
+    panel, episode = workbench.panels["whatif"], workbench.episode(0)
+    handle = workbench.models[0]
+    original = analysis.sample(handle, episode, [3])
+    for control, value in [(panel.clamp, True), (panel.delta, 0.0), (panel.control_off, True)]:
+        control.value = value
+        edits = panel.interventions(episode, 3)
+        assert len(edits) == 1
+        assert np.abs(analysis.sample(handle, episode, [3], edits) - original).max() > 1e-4
+        control.value = {True: False, 0.0: 1.0}[value]
+    assert panel.interventions(episode, 3) == []
+
+
 def test_export_writes_an_rrd_that_rerun_verifies_and_a_keyframe_grid(workbench, tmp_path):
     path = export.export_rrd(workbench, 0, tmp_path / "episode.rrd")
     ok, text = export.verify_rrd(path)

@@ -91,7 +91,7 @@ def test_researcher_session_in_the_browser(app, tmp_path):
         # compare: the second checkpoint's cameras appear beside the first, with numbers
         browser.click_tab(page, "Compare")
         browser.check(page, "Side by side")
-        browser.wait_text(page, "front · pi0")
+        browser.wait_text(page, "front · guided | pi0")
         browser.wait_text(page, "action chunks differ by")
         page.screenshot(path=ARTIFACTS / "06_compare.png")
 

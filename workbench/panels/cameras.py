@@ -1,4 +1,5 @@
-"""Every camera of the frame, with the selected overlay; a second row for the compared checkpoint."""
+"""Every camera of the frame with the selected overlay; with compare on, each camera shows the two checkpoints
+side by side (same frame, same overlay settings), left the primary, right the compared one."""
 
 from __future__ import annotations
 
@@ -6,26 +7,33 @@ import numpy as np
 
 from workbench.state import DISPLAY_SIZE
 
+GAP = 6  # white pixels between the two checkpoints' images
+
 
 class CamerasPanel:
     def __init__(self, wb):
         gui = wb.server.gui
         blank = np.zeros((DISPLAY_SIZE, DISPLAY_SIZE, 3), np.uint8)
-        self.rows = []
-        for m, handle in enumerate(wb.models):
-            with gui.add_folder(f"Cameras · {handle.name}", visible=m == 0) as folder:
-                images = [
-                    gui.add_image(blank, label=f"{cam} · {handle.name}", format="jpeg", jpeg_quality=90)
-                    for cam in handle.cameras
-                ]
-            self.rows.append((folder, images))
+        self.names = [m.name for m in wb.models]
+        self.cameras = wb.models[0].cameras
+        with gui.add_folder("Cameras"):
+            self.images = [
+                gui.add_image(blank, label=self._label(cam, False), format="jpeg", jpeg_quality=90)
+                for cam in self.cameras
+            ]
+
+    def _label(self, cam: str, compare: bool) -> str:
+        return f"{cam} · {' | '.join(self.names) if compare else self.names[0]}"
 
     def show(self, wb, view) -> None:
-        for m, (folder, images) in enumerate(self.rows):
-            visible = m == 0 or view.compare
-            if folder.visible != visible:
-                folder.visible = visible
-            if not visible:
-                continue
-            for cam, image in enumerate(images):
-                image.image = wb.frame_image(m, cam, view)
+        compare = view.compare and len(wb.models) > 1
+        for cam, image in enumerate(self.images):
+            label = self._label(self.cameras[cam], compare)
+            if image.label != label:
+                image.label = label
+            frame = wb.frame_image(0, cam, view)
+            if compare:
+                other = wb.frame_image(1, cam, view)
+                gap = np.full((frame.shape[0], GAP, 3), 255, np.uint8)
+                frame = np.concatenate([frame, gap, other], axis=1)
+            image.image = frame
