@@ -51,8 +51,6 @@ class ScenePanel:
         self._shown: int | None = None
         scene = wb.server.scene
         scene.set_up_direction("+z")
-        wb.server.initial_camera.position = (0.9, 0.1, 0.75)  # behind and above the front camera
-        wb.server.initial_camera.look_at = (0.0, 0.65, 0.05)
         scene.add_grid("/grid", width=1.5, height=1.5, cell_size=0.1, position=(0.0, 0.6, 0.0))
         self._whatif_node = scene.add_line_segments(
             "/whatif",
@@ -90,11 +88,14 @@ class ScenePanel:
         self._frames, self._clouds, self._pixels, self._predicted, self._shown = [], [], [], {}, None
         cam = self.camera(wb)
         if cam is not None and not hasattr(self, "_frustum"):
+            # the viewer starts behind and above the front camera, looking where it looks
+            wb.server.initial_camera.position = tuple(cam.position - 0.35 * cam.forward + 0.25 * cam.up)
+            wb.server.initial_camera.look_at = tuple(cam.position + 0.8 * cam.forward)
             self._frustum = scene.add_camera_frustum(
                 "/front_camera",
                 fov=math.radians(cam.fovy),
                 aspect=cam.width / cam.height,
-                scale=0.08,
+                scale=0.03,
                 wxyz=cam.wxyz(),
                 position=cam.position,
                 color=(200, 200, 200),
