@@ -129,7 +129,7 @@ def rerun_binary() -> Path:
 
 
 def verify_rrd(path: Path) -> tuple[bool, str]:
-    """Run `rerun rrd verify PATH` (analytics and config kept out of $HOME); (ok, its output)."""
+    """Run `rerun rrd verify PATH` (analytics and config kept out of $HOME); (ok, its last line)."""
     with tempfile.TemporaryDirectory(prefix="rerun-home-") as home:
         env = dict(os.environ, HOME=home, XDG_CONFIG_HOME=f"{home}/config", XDG_DATA_HOME=f"{home}/data")
         done = subprocess.run(
@@ -139,7 +139,8 @@ def verify_rrd(path: Path) -> tuple[bool, str]:
             env=env,
             timeout=120,
         )
-    return done.returncode == 0, (done.stdout + done.stderr).strip()
+    lines = [line for line in (done.stdout + done.stderr).splitlines() if line.strip()]
+    return done.returncode == 0, lines[-1].strip() if lines else ""  # the verdict, without the first-run banner
 
 
 def keyframe_grid(wb, e: int, path: Path, columns: int = 6) -> Path:
