@@ -66,6 +66,17 @@ def test_bad_input_is_one_sentence_not_a_traceback(inputs, tmp_path, capsys):
     )
 
 
+def test_demo_opens_the_shipped_guidedvla_and_pi0_checkpoints_on_the_demo_episodes(inputs, monkeypatch):
+    from guidedvla import demo
+
+    data, guided, pi0, _ = inputs
+    shipped = {"demo:guidedvla": guided, "demo:pi0": pi0, "demo:data": data}
+    monkeypatch.setattr(demo, "resolve", lambda name: shipped[name])
+    assert app.resolve_inputs(app.build_parser().parse_args(["--demo"])) == (guided, data, pi0)
+    args = app.build_parser().parse_args(["--demo", "--ckpt", str(pi0)])  # an explicit path still wins
+    assert app.resolve_inputs(args)[0] == pi0
+
+
 def test_names_from_the_browser_never_leave_their_folder(tmp_path):
     assert resolve_inside(tmp_path, "a.rrd") == (tmp_path / "a.rrd").resolve()
     for bad in ("../x", "/etc/passwd", "a/../../b", ""):
@@ -148,6 +159,24 @@ def test_each_what_if_edit_recomputes_a_different_chunk(workbench):
         assert np.abs(analysis.sample(handle, episode, [3], edits) - original).max() > 1e-4
         control.value = {True: False, 0.0: 1.0}[value]
     assert panel.interventions(episode, 3) == []
+
+
+def test_a_sweep_launched_from_the_page_fills_its_cells_and_curve_once(workbench):
+    panel, calls = workbench.panels["sweep"], []
+
+    def evaluate(model, *, intervene, episodes, **_):  # stands in for closed-loop rollouts
+        calls.append(intervene[0].delta)
+        return {"successes": round(episodes * intervene[0].delta), "episodes": episodes}
+
+    panel.evaluate_fn = evaluate
+    panel.levels.value = "0, 1"
+    for _ in range(2):  # the second launch reads the finished cells back
+        workbench.worker.submit("sweep", panel._run)
+        assert workbench.worker.wait_idle(120)
+    assert calls == [0.0, 1.0], panel.rows
+    assert [panel.rows[level]["success"] for level in (0.0, 1.0)] == [0.0, 1.0]
+    assert panel.rows[1.0]["quality"]["metric"] == "depth probe R^2"
+    assert len(panel.plot.figure.data[0].x) == 2 and "| 1 | done |" in panel.cells.content
 
 
 def test_export_writes_an_rrd_that_rerun_verifies_and_a_keyframe_grid(workbench, tmp_path):

@@ -35,6 +35,8 @@ class SweepPanel:
         self.cells = gui.add_markdown("")
         self.plot = gui.add_plotly(go.Figure(layout={"title": "success vs factor quality"}), aspect=1.4)
         self.launch.on_click(lambda _: wb.worker.submit("sweep", self._run))
+        self.evaluate_fn = None  # probes' closed-loop rollout by default; tests put a stand-in here
+        self.rows: dict[float, dict | str] = {}
 
     def _run(self, ticket) -> None:
         from probes.sweep import SweepConfig, run_cell
@@ -47,13 +49,15 @@ class SweepPanel:
             episodes=int(self.episodes.value),
         )
         checkpoint, data = str(wb.models[0].path), str(wb.source.root)
-        rows: dict[float, dict | str] = {level: "pending" for level in config.levels}
+        rows = self.rows = {level: "pending" for level in config.levels}
         self._show(config, rows)
         for level in config.levels:
             rows[level] = "running"
             self._show(config, rows)
             try:
-                state = run_cell(str(wb.session.root), checkpoint, data, config, level)
+                state = run_cell(
+                    str(wb.session.root), checkpoint, data, config, level, evaluate_fn=self.evaluate_fn
+                )
             except UserError:
                 raise
             except Exception as err:
