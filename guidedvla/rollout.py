@@ -527,6 +527,11 @@ def load_policy(ckpt: str | Path):
             "checkpoint trained on a suite dataset, or save one with extras={'processor': processor.to_json()}."
         )
     processor = SuiteProcessor.from_json(extras[PROCESSOR_KEY])
-    processor.max_token_len = model.config.max_token_len
+    if len(processor.cameras) > model.config.num_cameras:
+        raise UserError(
+            f"--ckpt {path}: its processor feeds {len(processor.cameras)} cameras to a model with "
+            f"{model.config.num_cameras} camera slots; the checkpoint is inconsistent, retrain or re-save it."
+        )
+    processor.num_views, processor.max_token_len = model.config.num_cameras, model.config.max_token_len
     model.eval()
     return model, processor
