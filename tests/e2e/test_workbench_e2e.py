@@ -22,7 +22,10 @@ pytestmark = pytest.mark.e2e
 def app(tmp_path_factory):
     if not Path(browser.CHROMIUM).exists():
         pytest.fail(f"{browser.CHROMIUM} is missing; run scripts/setup.sh (it installs Debian's chromium)")
-    pytest.importorskip("playwright", reason="playwright is a dev dependency: pip install -e '.[dev]'")
+    try:
+        import playwright  # noqa: F401
+    except ImportError:
+        pytest.fail("playwright is missing; it is a dev dependency: pip install -e '.[dev]'")
     root = tmp_path_factory.mktemp("workbench")
     data = synthetic_dataset(root / "data", episodes=2, length=LENGTH)
     guided, pi0 = checkpoints(root / "ckpt")

@@ -8,6 +8,7 @@ import numpy as np
 from workbench.state import DISPLAY_SIZE
 
 GAP = 6  # white pixels between the two checkpoints' images
+PANEL_WIDTH = 2 * DISPLAY_SIZE + GAP + 24  # room for the two checkpoints side by side
 
 
 class CamerasPanel:
@@ -16,7 +17,11 @@ class CamerasPanel:
         blank = np.zeros((DISPLAY_SIZE, DISPLAY_SIZE, 3), np.uint8)
         self.names = [m.name for m in wb.models]
         self.cameras = wb.models[0].cameras
-        with gui.add_folder("Cameras"):
+        # a panel of its own, docked left: the images get the width, the controls stay on the right
+        self.panel = gui.add_panel()
+        self.panel.dock_left()
+        self.panel.set_width(PANEL_WIDTH)
+        with self.panel.add_tab("Cameras"):
             self.images = [
                 gui.add_image(blank, label=self._label(cam, False), format="jpeg", jpeg_quality=90)
                 for cam in self.cameras
