@@ -26,7 +26,12 @@ DEFAULT_SESSION = "workbench-session"
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="guidedvla-workbench", description=__doc__.splitlines()[0], epilog=None
+        prog="guidedvla-workbench",
+        description="Open a checkpoint and a dataset of episodes in the browser: replay with per-head attention "
+        "overlays, 3D, skill probe, t-SNE, what-if edits, comparison of two checkpoints, sweeps, rerun export.",
+        epilog="examples:\n  guidedvla-workbench --ckpt run/guidedvla.safetensors --data data/suite "
+        "--compare run/pi0.safetensors\n  guidedvla-workbench --demo",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--ckpt", help="checkpoint (.safetensors file, lerobot folder, or demo:NAME)")
     parser.add_argument("--data", help="LeRobot v3 dataset folder (what `guidedvla collect` writes)")
