@@ -21,7 +21,7 @@ from pathlib import Path
 
 from guidedvla.errors import UserError
 
-DEFAULT_SESSION = "workbench-session"
+DEFAULT_SESSION = "runs/workbench"  # runs/ holds analyses (gitignored)
 
 
 def build_parser() -> argparse.ArgumentParser:
