@@ -143,7 +143,7 @@ class EpisodeSpec:
 
 
 class _EnvServer:
-    """The worker side: one env at a time (rebuilt when the task or condition changes), stepped in chunks."""
+    """The worker side: one env at a time (rebuilt only when the task or the model's clutter changes)."""
 
     def __init__(self):
         self.env: SuiteEnv | None = None
@@ -151,9 +151,12 @@ class _EnvServer:
 
     def reset(self, task: str, condition: str, seed: int, max_steps: int | None):
         t0 = time.perf_counter()
-        if self.env is None or (self.env.task.name, self.env.perturbation.name) != (task, condition):
+        perturbation = Perturbation.parse(condition)
+        if self.env is not None and self.env.serves(task, perturbation):
+            self.env.set_perturbation(perturbation)
+        else:
             self.close()
-            self.env = SuiteEnv(task, Perturbation.parse(condition), annotations=False)
+            self.env = SuiteEnv(task, perturbation, annotations=False)
         self.horizon = max_steps or self.env.task.max_steps
         t1 = time.perf_counter()
         frame = self.env.reset(seed)
@@ -330,9 +333,10 @@ def evaluate(
     """Run `episodes` closed-loop episodes per task and condition; returns every outcome and the summary."""
     tasks = [TASKS[t] if isinstance(t, str) else t for t in tasks]
     conditions = list(conditions) or [NONE]
+    # task-major, so a worker's env serves consecutive conditions without a rebuild
     specs = [
         EpisodeSpec(i, t.name, c.name, seed + j)
-        for i, (c, t, j) in enumerate((c, t, j) for c in conditions for t in tasks for j in range(episodes))
+        for i, (t, c, j) in enumerate((t, c, j) for t in tasks for c in conditions for j in range(episodes))
     ]
     queue = list(reversed(specs))
     started = time.perf_counter()

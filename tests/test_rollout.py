@@ -82,7 +82,7 @@ def test_expert_replay_through_the_eval_loop_reaches_the_expert_success(processo
     result.write(tmp_path / "results.json")
     saved = json.loads((tmp_path / "results.json").read_text())
     assert [(e["task"], e["condition"], e["seed"]) for e in saved["episodes"]] == [
-        (t, c.name, 100) for c in conditions for t in TASK_PAIR
+        (t, c.name, 100) for t in TASK_PAIR for c in conditions
     ]
     row = next(r for r in saved["summary"] if r["task"] == "all" and r["condition"] == "none")
     assert row["ci95"] == pytest.approx(list(wilson_interval(2, 2)))

@@ -181,8 +181,8 @@ def test_a_perturbed_reset_differs_from_the_plain_one_only_where_its_knob_says()
             changed = {k for k in plain if _differs(perturbed[k], plain[k])}
             assert changed, f"{knob}:2 changed nothing"
             assert changed <= KNOB_TOUCHES[knob], f"{knob}:2 also changed {changed - KNOB_TOUCHES[knob]}"
-        env.set_perturbation(Perturbation((("camera", 1),)))
-        assert {k for k, v in _outputs(env, seed).items() if _differs(v, plain[k])} >= {"rgb.front", "depth"}
+        env.set_perturbation(NONE)  # an env reused across conditions restores everything a knob touched
+        assert not any(_differs(v, plain[k]) for k, v in _outputs(env, seed).items())
 
 
 def test_conditions_parse_with_levels_and_bare_knobs():

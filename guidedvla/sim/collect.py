@@ -90,13 +90,15 @@ _worker_env: SuiteEnv | None = None
 
 
 def _run_job(job: Job) -> Episode:
-    """In a worker: keep one env (rebuilt only when the task or condition changes) and run one episode."""
+    """In a worker: keep one env (rebuilt only when the task or the model's clutter changes), run one episode."""
     global _worker_env
-    key = (job.task, job.condition)
-    if _worker_env is None or (_worker_env.task.name, _worker_env.perturbation.name) != key:
+    condition = Perturbation.parse(job.condition)
+    if _worker_env is not None and _worker_env.serves(job.task, condition):
+        _worker_env.set_perturbation(condition)
+    else:
         if _worker_env is not None:
             _worker_env.close()
-        _worker_env = SuiteEnv(job.task, Perturbation.parse(job.condition))
+        _worker_env = SuiteEnv(job.task, condition)
         # close the renderer before EGL's own exit hook (registered with the first context) terminates the display
         atexit.unregister(_close_worker_env)
         atexit.register(_close_worker_env)

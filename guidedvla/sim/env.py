@@ -178,9 +178,13 @@ class SuiteEnv:
         self.seed: int | None = None
         self._noise_rng: np.random.Generator | None = None
 
+    def serves(self, task: str, perturbation: Perturbation) -> bool:
+        """Whether this env's model fits (task, perturbation), so `set_perturbation` can stand in for a rebuild."""
+        return self.task.name == task and _clutter_count(perturbation.level("distractors")) == self.n_clutter
+
     def set_perturbation(self, perturbation: Perturbation) -> None:
         """Switch condition for the next reset; one that needs another number of clutter bodies needs a new env."""
-        if _clutter_count(perturbation.level("distractors")) != self.n_clutter:
+        if not self.serves(self.task.name, perturbation):
             raise ValueError(f"{perturbation.name} needs another model; build a new SuiteEnv for it")
         self.perturbation = perturbation
 
