@@ -114,7 +114,7 @@ def test_episode_records_have_the_documented_axes(workbench):
     assert rec["image_attn"].shape == (LENGTH, cfg.num_steps, L, N, cfg.num_cameras, cfg.tokens_per_view)
     assert rec["depth_attn"].shape == (LENGTH, cfg.num_steps, L, 2, handle.model.guidance.depth_grid**2)
     assert rec["actions"].shape == (LENGTH, cfg.action_horizon, 4)  # un-normalised to the dataset's 4 dims
-    np.testing.assert_allclose(rec["depth_attn"].sum(-1), 1.0, rtol=1e-4)
+    np.testing.assert_allclose(rec["depth_attn"].astype(np.float32).sum(-1), 1.0, rtol=3e-3)  # float16
     assert np.all(rec["image_attn"][:, :, :, [4, 5]] == 0)  # depth heads attend the depth tokens only
 
 

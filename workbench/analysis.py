@@ -5,7 +5,8 @@ Per frame t the record holds, over the captured denoising steps k and the analys
 (the guided layers; for a plain pi0 the same third quartile, so two models compare on the same layers):
 
     image_attn   [T, K, L, N, V, P]  mean over the action queries of each head's attention on camera v patch p
-    depth_attn   [T, K, L, Nd, Td]   depth heads' mean attention over the depth tokens (depth variants)
+                                     (float16; heads that attend only depth tokens are 0 here)
+    depth_attn   [T, K, L, Nd, Td]   depth heads' mean attention over the depth tokens (depth variants, float16)
     skill_probs  [T, K, C]           softmax of the skill head's logits (skill variants)
     head_out     [T, L, N, H]        per-head outputs at the last step, mean over the action queries
     actions      [T, A, D]           the sampled action chunk, un-normalised to the dataset's units
@@ -32,7 +33,7 @@ from guidedvla.observation import Observation
 from guidedvla.tokenizer import WordTokenizer
 from workbench.source import DatasetSource, Episode
 
-RECORD_SCHEMA = 1
+RECORD_SCHEMA = 2  # bump when the record's arrays change (2: attention in float16)
 NAMESPACE = "workbench.episode"
 BATCH = 8
 
@@ -182,7 +183,8 @@ def _analyse_batch(handle: ModelHandle, episode: Episode, frames: list[int]) -> 
         out["depth_attn"] = torch.stack(depth_steps).permute(2, 0, 1, 3, 4)  # [B, K, L, Nd, Td]
     if skill_steps:
         out["skill_probs"] = torch.stack(skill_steps).permute(1, 0, 2)  # [B, K, C]
-    return {k: v.float().numpy() for k, v in out.items()}
+    # attention maps are kept in float16 (they are probabilities; ~1 MB per frame for full-size pi0 in float32)
+    return {k: v.half().numpy() if k.endswith("_attn") else v.float().numpy() for k, v in out.items()}
 
 
 def analyse_episode(
