@@ -253,3 +253,12 @@ def test_collection_resumes_after_an_interrupt_without_half_written_episodes(tmp
         np.testing.assert_array_equal(
             resumed.read_episode(e, ["action"])["action"], reference.read_episode(2 + e, ["action"])["action"]
         )
+
+
+def test_failed_expert_episodes_are_dropped_and_counted(tmp_path):
+    """With a 5-step horizon no expert succeeds: every tried seed is dropped, counted, and none is written."""
+    task = resolve_tasks(tasks="button-press-topdown")
+    report = collect(task, 1, tmp_path / "ds", workers=1, max_steps=5, progress=False)
+    assert report.written == 0 and report.failed == 1 * 3 + 5  # the cap: 3x the wanted episodes, plus 5
+    assert report.short == {"button-press-topdown": 1}
+    assert LeRobotV3Dataset(tmp_path / "ds").num_episodes == 0

@@ -14,7 +14,7 @@ import dataclasses
 import json
 import multiprocessing
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
 from tqdm import tqdm
@@ -112,14 +112,6 @@ def _close_worker_env() -> None:
         _worker_env = None
 
 
-def _run_inline(jobs: Iterator[Job]) -> Iterator[Episode]:
-    try:
-        for job in jobs:
-            yield _run_job(job)
-    finally:
-        _close_worker_env()
-
-
 # --- parent side ---
 
 
@@ -171,7 +163,7 @@ def collect(
         try:
             while jobs := _rounds(tasks, episodes, seed, conditions, max_steps, done, tried):
                 tried |= {(j.task, j.seed, j.condition) for j in jobs}
-                results = pool.imap(_run_job, jobs) if pool else _run_inline(iter(jobs))
+                results = pool.imap(_run_job, jobs) if pool else map(_run_job, jobs)
                 for episode in results:  # in job order: the dataset's order is the seeds' order
                     if not episode.success:
                         report.failed += 1
@@ -191,6 +183,8 @@ def collect(
             if pool is not None:
                 pool.close()
                 pool.join()
+            else:
+                _close_worker_env()
     for task in tasks:
         have = sum(1 for (t, _s, _c) in done if t == task.name)
         if have < episodes:
