@@ -140,7 +140,9 @@ def verify_rrd(path: Path) -> tuple[bool, str]:
             timeout=120,
         )
     lines = [line for line in (done.stdout + done.stderr).splitlines() if line.strip()]
-    return done.returncode == 0, lines[-1].strip() if lines else ""  # the verdict, without the first-run banner
+    return done.returncode == 0, lines[
+        -1
+    ].strip() if lines else ""  # the verdict, without the first-run banner
 
 
 def keyframe_grid(wb, e: int, path: Path, columns: int = 6) -> Path:

@@ -31,10 +31,13 @@ class EpisodeInfo:
     instruction: str
     expert_success: bool | None
     perturbation: str
+    policy_success: bool | None = None  # when the episode was rolled out by a policy (meta "policy_success")
 
     def label(self) -> str:
-        ok = {True: "ok", False: "fail", None: "?"}[self.expert_success]
-        return f"{self.index}: {self.task} [{self.perturbation}] expert {ok} ({self.length} f)"
+        ok = {True: "ok", False: "fail", None: "?"}
+        policy = "" if self.policy_success is None else f", policy {ok[self.policy_success]}"
+        expert = ok[self.expert_success]
+        return f"{self.index}: {self.task} [{self.perturbation}] expert {expert}{policy} ({self.length} f)"
 
 
 @dataclasses.dataclass
@@ -85,7 +88,7 @@ class DatasetSource:
 
     def info(self, e: int) -> EpisodeInfo:
         row = self.dataset.episode(e)
-        success = row.get("success")
+        success, policy = row.get("success"), row.get("policy_success")
         return EpisodeInfo(
             index=e,
             length=int(row["length"]),
@@ -93,6 +96,7 @@ class DatasetSource:
             instruction=str(row.get("instruction") or row["tasks"][0]),
             expert_success=None if success is None else bool(success),
             perturbation=str(row.get("perturbation") or "none"),
+            policy_success=None if policy is None else bool(policy),
         )
 
     def load(self, e: int) -> Episode:

@@ -50,10 +50,11 @@ class ReplayPanel:
 
     def on_episode(self, wb) -> None:
         info = wb.episodes[wb.view.episode]
+        word = {True: "success", False: "failure", None: "?"}
+        policy = "" if info.policy_success is None else f" · policy: {word[info.policy_success]}"
         self.info.content = (
             f"**{info.task}** — “{info.instruction}”  \n"
-            f"expert: {'success' if info.expert_success else 'failure' if info.expert_success is False else '?'}"
-            f" · perturbation: {info.perturbation} · {info.length} frames"
+            f"expert: {word[info.expert_success]}{policy} · perturbation: {info.perturbation} · {info.length} frames"
         )
         self.frame.max = max(1, info.length - 1)
         if self.frame.value != 0:
