@@ -353,6 +353,8 @@ def evaluate(
         "env_build_s": 0.0,
     }
     policy_steps = chunks = 0
+    parameter = next(policy.parameters(), None) if isinstance(policy, torch.nn.Module) else None
+    device = parameter.device if parameter is not None and parameter.device.type != "cpu" else None
     bar = tqdm(total=len(specs), disable=not progress, unit="ep")
     try:
         while queue or any(slots):
@@ -378,7 +380,7 @@ def evaluate(
             if hasattr(policy, "on_batch"):
                 policy.on_batch([slots[w]["spec"] for w in active])
             with torch.no_grad():
-                chunk = policy.sample_actions(obs)
+                chunk = policy.sample_actions(obs.to(device) if device else obs)
             t2 = time.perf_counter()
             actions = processor.env_action(chunk)[:, :replan_every]
             timing["processor_s"] += (t1 - t0) + (time.perf_counter() - t2)
