@@ -29,11 +29,24 @@ def export_rrd(wb, e: int, path: Path, progress=None) -> Path:
     rec = wb.record(0, e)
     view = dataclasses.replace(wb.view, episode=e)
     cams = handle.cameras
-    stream = rr.RecordingStream("guidedvla-workbench", recording_id=f"{handle.name}-episode-{e}")
+    camera = None
+    if episode.depth is not None:
+        H, W = episode.depth.shape[1:]
+        camera = lift.front_camera(W, H, wb.source.dataset.info)
+    eye = None
+    if camera is not None:  # the 3D view starts behind and above the front camera, looking where it looks
+        eye = rrb.EyeControls3D(
+            position=camera.position - 0.35 * camera.forward + 0.25 * camera.up,
+            look_target=camera.position + 0.8 * camera.forward,
+            eye_up=(0.0, 0.0, 1.0),
+        )
     blueprint = rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Vertical(*[rrb.Spatial2DView(origin=f"cameras/{c}", name=c) for c in cams]),
-            rrb.Spatial3DView(origin="world", name="3D"),
+            rrb.Vertical(
+                *[rrb.Spatial2DView(origin=f"cameras/{c}", name=c) for c in cams],
+                rrb.Spatial2DView(origin="depth", name="front depth"),
+            ),
+            rrb.Spatial3DView(origin="world", name="3D", eye_controls=eye),
             rrb.Vertical(
                 rrb.TimeSeriesView(origin="actions", name="actions"),
                 rrb.TimeSeriesView(origin="metrics", name="metrics"),
@@ -42,14 +55,12 @@ def export_rrd(wb, e: int, path: Path, progress=None) -> Path:
         ),
         collapse_panels=True,
     )
+    stream = rr.RecordingStream("guidedvla-workbench", recording_id=f"{handle.name}-episode-{e}")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp")
     stream.save(str(tmp), default_blueprint=blueprint)
     stream.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-    camera = None
-    if episode.depth is not None:
-        H, W = episode.depth.shape[1:]
-        camera = lift.front_camera(W, H, wb.source.dataset.info)
+    if camera is not None:
         stream.log(
             "world/front",
             rr.Transform3D(translation=camera.position, mat3x3=camera.rotation),
@@ -91,7 +102,7 @@ def export_rrd(wb, e: int, path: Path, progress=None) -> Path:
                         stream.log(f"metrics/object_mass/{cam}", rr.Scalars(mass))
         if camera is not None:
             depth = episode.depth[t]
-            stream.log("world/front/depth", rr.DepthImage(depth, meter=1.0))
+            stream.log("depth/front", rr.DepthImage(depth, meter=1.0))  # 2D only: the 3D cloud is RGB
             points, pixels = lift.unproject(depth, camera, POINT_STRIDE)
             colours = episode.cameras[cams[0]][t].reshape(-1, 3)[pixels]
             stream.log("world/cloud", rr.Points3D(points, colors=colours, radii=0.003))
