@@ -137,3 +137,20 @@ def test_episode_subset_and_bad_requests(tmp_path):
         FrameDataset(SAMPLE, cameras=["observation.images.top"])
     with pytest.raises(UserError, match="meta/info.json does not exist"):
         FrameDataset(tmp_path)
+
+
+def test_dataloader_workers_decode_after_the_parent_has_decoded(frames):
+    # a thread pool left by decoding in the parent once deadlocked forked workers
+    frames[0]
+    fresh = FrameDataset(SAMPLE, cameras=CAMERAS, horizon=10, num_skills=13)
+    fresh[0]
+    loader = torch.utils.data.DataLoader(
+        fresh,
+        batch_size=8,
+        sampler=EpisodeBlockSampler(fresh, 1),
+        collate_fn=Collate(WordTokenizer.from_texts(fresh.source.tasks), 16),
+        num_workers=1,
+        multiprocessing_context="fork",
+        timeout=30,
+    )
+    assert sum(len(batch.prompts) for batch in loader) == 56

@@ -118,6 +118,7 @@ class FrameDataset(torch.utils.data.Dataset):
         for e in self.episodes:
             self.source.episode(e)
         lengths = [int(self.source.episode(e)["length"]) for e in self.episodes]
+        self._slots = {e: slot for slot, e in enumerate(self.episodes)}
         self._starts = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
         self._cache: collections.OrderedDict[int, EpisodeArrays] = collections.OrderedDict()
         self.cache_episodes = cache_episodes
@@ -131,6 +132,13 @@ class FrameDataset(torch.utils.data.Dataset):
             raise IndexError(index)
         slot = int(np.searchsorted(self._starts, index, side="right") - 1)
         return self.episodes[slot], index - int(self._starts[slot])
+
+    def episode_items(self, episode: int) -> range:
+        """The item indices of one episode's frames."""
+        if episode not in self._slots:
+            raise UserError(f"episode {episode} is not among this FrameDataset's episodes; pick one of them.")
+        slot = self._slots[episode]
+        return range(int(self._starts[slot]), int(self._starts[slot + 1]))
 
     def preload(self) -> None:
         """Decode and annotate every episode now and keep them all (memory: ~T*V*S*S*3 bytes per episode)."""
@@ -225,12 +233,11 @@ class EpisodeBlockSampler(torch.utils.data.Sampler[int]):
     def __iter__(self) -> Iterator[int]:
         rng = np.random.default_rng((self.seed, self.epoch))
         self.epoch += 1
-        starts = self.dataset._starts
-        slots = rng.permutation(len(self.dataset.episodes))
-        for b in range(0, len(slots), self.episodes_per_block):
-            block = np.concatenate(
-                [np.arange(starts[s], starts[s + 1]) for s in slots[b : b + self.episodes_per_block]]
-            )
+        episodes = rng.permutation(self.dataset.episodes).tolist()
+        for b in range(0, len(episodes), self.episodes_per_block):
+            block = [
+                i for e in episodes[b : b + self.episodes_per_block] for i in self.dataset.episode_items(e)
+            ]
             yield from rng.permutation(block).tolist()
 
 
@@ -267,8 +274,8 @@ class Collate:
         prompts = [item["prompt"] for item in items]
         tokens, token_masks = self.tokenizer(prompts, self.max_token_len)
 
-        def stack(key: str) -> torch.Tensor:
-            return torch.stack([item[key] for item in items])
+        def stack(key: str) -> torch.Tensor:  # numpy copies, unlike torch's, never wait on intra-op threads
+            return torch.from_numpy(np.stack([item[key].numpy() for item in items]))
 
         return TrainingBatch(
             observation=Observation(

@@ -69,6 +69,10 @@ VIDEO_CODEC = {
     "g": 10,
 }
 
+# swscale's default thread pool, once made, deadlocks a forked child (a DataLoader worker, a collection
+# worker) that converts frames again; these frames are small, so one thread costs nothing.
+SWSCALE_THREADS = 1
+
 
 def is_depth_feature(feature: Mapping) -> bool:
     return bool((feature.get("info") or {}).get("is_depth_map"))
@@ -133,7 +137,8 @@ def decode_video(path: Path, from_timestamp: float, length: int, fps: float) -> 
                 continue
             if i >= length:
                 break
-            rgb = frame.to_ndarray(format="rgb24")  # swscale defaults, as lerobot's pyav backend
+            # swscale defaults, as lerobot's pyav backend, on one thread (see SWSCALE_THREADS)
+            rgb = frame.to_ndarray(format="rgb24", threads=SWSCALE_THREADS)
             if frames is None:
                 frames = np.empty((length, *rgb.shape), dtype=np.uint8)
             frames[i] = rgb
@@ -168,10 +173,7 @@ class LeRobotV3Dataset:
             k for k, f in self.features.items() if f["dtype"] == "image" and is_depth_feature(f)
         ]
         self.tasks = read_tasks(self.root)
-        self.episodes = [
-            {k: v for k, v in row.items() if not k.startswith("stats/")}
-            for row in read_episode_rows(self.root)
-        ]
+        self.episodes = read_episode_rows(self.root, with_stats=False)
         stats_path = self.root / "meta" / "stats.json"
         raw_stats = json.loads(stats_path.read_text()) if stats_path.exists() else {}
         self.stats = {k: {s: np.asarray(v) for s, v in d.items()} for k, d in raw_stats.items()}
@@ -328,10 +330,15 @@ def read_tasks(root: Path) -> list[str]:
     return [by_index[i] for i in range(len(by_index))]
 
 
-def read_episode_rows(root: Path) -> list[dict]:
-    """All rows of meta/episodes/*/*.parquet, ordered by episode_index (which must run 0..N-1)."""
+def read_episode_rows(root: Path, with_stats: bool = True) -> list[dict]:
+    """All rows of meta/episodes/*/*.parquet, ordered by episode_index (which must run 0..N-1); the
+    per-episode `stats/...` columns only when asked for."""
     files = sorted((Path(root) / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
-    rows = [row for f in files for row in pq.read_table(f).to_pylist()]
+    rows = []
+    for f in files:
+        names = pq.read_schema(f).names
+        columns = names if with_stats else [c for c in names if not c.startswith("stats/")]
+        rows += pq.read_table(f, columns=columns).to_pylist()
     rows.sort(key=lambda r: r["episode_index"])
     if [r["episode_index"] for r in rows] != list(range(len(rows))):
         raise UserError(
@@ -534,6 +541,7 @@ def _encode_video(path: Path, frames: np.ndarray, fps: int) -> None:
         stream.options = {k: str(VIDEO_CODEC[k]) for k in ("crf", "preset", "g")}
         for i, rgb in enumerate(frames):
             frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(rgb), format="rgb24")
+            frame = frame.reformat(format=VIDEO_CODEC["pix_fmt"], threads=SWSCALE_THREADS)
             frame.pts = i
             container.mux(stream.encode(frame))
         container.mux(stream.encode())
