@@ -107,6 +107,25 @@ def test_the_worker_runs_only_the_latest_job_of_a_key():
     assert ran == [19]
 
 
+def test_a_cancelled_job_stops_and_waiting_ones_are_dropped():
+    steps, started = [], threading.Event()
+
+    def long_job(ticket):
+        started.set()
+        while not ticket.stale:
+            time.sleep(0.01)
+        steps.append("stopped")
+
+    worker = Worker()
+    worker.submit("analyse:0:1", long_job)
+    worker.submit("analyse:0:2", lambda t: steps.append("ran"))
+    assert started.wait(5)
+    worker.cancel(lambda key: key.startswith("analyse:"))
+    assert worker.wait_idle(5)
+    worker.stop()
+    assert steps == ["stopped"]
+
+
 def test_episode_records_have_the_documented_axes(workbench):
     rec, handle = workbench.record(0, 0), workbench.models[0]
     cfg = handle.model.config

@@ -28,6 +28,7 @@ from workbench.worker import Ticket, Worker
 
 log = logging.getLogger("workbench")
 DISPLAY_SIZE = 224  # camera images are shown upscaled (nearest) to about this size
+RENDER_CACHE = 400  # rendered images kept (150 KB each at 224 px): two cameras x two checkpoints x 100 frames
 
 
 @dataclasses.dataclass
@@ -191,6 +192,8 @@ class Workbench:
             )
         with self.lock:
             self.view.episode, self.view.frame = e, 0
+        # the episode on screen comes first: analyses of others stop (their partial records are not saved)
+        self.worker.cancel(lambda key: key.startswith("analyse:") and not key.endswith(f":{e}"))
         self.episode(e)
         for panel in self.panels.values():
             if hasattr(panel, "on_episode"):
@@ -303,7 +306,7 @@ class Workbench:
         image = overlay.upscale(rgb, max(1, DISPLAY_SIZE // rgb.shape[0]))
         with self.lock:
             self._rendered[key] = image
-            while len(self._rendered) > 1024:
+            while len(self._rendered) > RENDER_CACHE:
                 self._rendered.popitem(last=False)
         return image
 

@@ -49,6 +49,14 @@ class Worker:
                 self._pending.move_to_end(key, last=False)
             self._cond.notify()
 
+    def cancel(self, keys: Callable[[str], bool]) -> None:
+        """Drop waiting jobs whose key matches, and mark a running one stale (it stops at its next check)."""
+        with self._cond:
+            for key in [k for k in self._pending if keys(k)]:
+                del self._pending[key]
+            for key in [k for k in self._generation if keys(k)]:
+                self._generation[key] += 1
+
     def busy(self, key: str | None = None) -> bool:
         with self._cond:
             if key is None:
