@@ -77,6 +77,22 @@ def test_demo_opens_the_shipped_guidedvla_and_pi0_checkpoints_on_the_demo_episod
     assert app.resolve_inputs(args)[0] == pi0
 
 
+def test_a_checkpoint_with_a_training_processor_is_read_with_its_own_stats(inputs, tmp_path):
+    from guidedvla import rollout
+    from guidedvla.checkpoint import load_checkpoint, save_checkpoint
+
+    data, guided, _, _ = inputs
+    model, extras = load_checkpoint(guided)
+    stats = {k: {"mean": np.full(4, 0.5), "std": np.full(4, 2.0)} for k in ("observation.state", "action")}
+    processor = rollout.SuiteProcessor.from_stats(
+        stats, analysis.WordTokenizer.from_json(extras["tokenizer"])
+    )
+    save_checkpoint(tmp_path / "trained.safetensors", model, {"processor": processor.to_json()})
+    handle = analysis.load_model(tmp_path / "trained.safetensors", DatasetSource(data))
+    np.testing.assert_array_equal(handle.action_norm.std, 2.0)
+    assert handle.cameras == ["front", "wrist"]
+
+
 def test_names_from_the_browser_never_leave_their_folder(tmp_path):
     assert resolve_inside(tmp_path, "a.rrd") == (tmp_path / "a.rrd").resolve()
     for bad in ("../x", "/etc/passwd", "a/../../b", ""):

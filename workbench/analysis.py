@@ -90,14 +90,25 @@ def load_model(path: str | Path, source: DatasetSource, name: str | None = None)
     model, extras = load_checkpoint(path)
     model.eval()
     cfg = model.config
-    if "tokenizer" in extras:
-        tokenizer = WordTokenizer.from_json(extras["tokenizer"])
-    else:
-        texts = source.tasks + [i.instruction for i in source.episodes()]
-        tokenizer = WordTokenizer.from_texts(texts)
-    stats = source.stats
-    state_norm = Normalizer.from_stats(stats, "observation.state", dim=cfg.action_dim)
-    action_norm = Normalizer.from_stats(stats, "action", dim=cfg.action_dim)
+    cameras = source.cameras[: cfg.num_cameras]
+    from guidedvla import rollout  # (imports the simulator: only when a checkpoint is opened)
+
+    if rollout.PROCESSOR_KEY in extras:  # what the model was trained with: tokenizer, normalisation, cameras
+        processor = rollout.SuiteProcessor.from_json(extras[rollout.PROCESSOR_KEY])
+        tokenizer, state_norm, action_norm = processor.tokenizer, processor.state_norm, processor.action_norm
+        missing = [c for c in processor.cameras if c not in source.cameras]
+        if missing:
+            raise UserError(
+                f"checkpoint {path} reads cameras {list(processor.cameras)}; dataset {source.root} lacks {missing}"
+            )
+        cameras = list(processor.cameras)
+    else:  # a checkpoint without a processor: the dataset's own stats, and its tokenizer if it has one
+        if "tokenizer" in extras:
+            tokenizer = WordTokenizer.from_json(extras["tokenizer"])
+        else:
+            tokenizer = WordTokenizer.from_texts(source.tasks + [i.instruction for i in source.episodes()])
+        state_norm = Normalizer.from_stats(source.stats, "observation.state", dim=cfg.action_dim)
+        action_norm = Normalizer.from_stats(source.stats, "action", dim=cfg.action_dim)
     return ModelHandle(
         name=name or path.stem,
         path=path.resolve(),
@@ -106,7 +117,7 @@ def load_model(path: str | Path, source: DatasetSource, name: str | None = None)
         tokenizer=tokenizer,
         state_norm=state_norm,
         action_norm=action_norm,
-        cameras=source.cameras[: cfg.num_cameras],
+        cameras=cameras,
     )
 
 
