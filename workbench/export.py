@@ -156,27 +156,22 @@ def verify_rrd(path: Path) -> tuple[bool, str]:
     ].strip() if lines else ""  # the verdict, without the first-run banner
 
 
-def keyframe_grid(wb, e: int, path: Path, columns: int = 6) -> Path:
-    """A PNG grid: one column per keyframe (evenly spaced), rows = each camera's RGB with the current overlay and
-    mask outline for every loaded checkpoint; labelled like the paper's figures."""
+def keyframe_grid(wb, e: int, path: Path, columns: int = 6, group: str | None = None) -> Path:
+    """A PNG grid: one column per keyframe (evenly spaced), one row per camera of every loaded checkpoint, each
+    tile the RGB with the `group`'s attention (default: the group on screen) and the mask outline."""
     episode = wb.episode(e)
     frames = np.linspace(0, episode.length - 1, columns).round().astype(int)
+    base = dataclasses.replace(wb.view, episode=e, group=group or wb.view.group, head="mean")
     rows = []
     for m, handle in enumerate(wb.models):
         for v, cam in enumerate(handle.cameras):
-            rows.append(
-                (
-                    f"{handle.name} · {cam}",
-                    [
-                        wb.frame_image(m, v, dataclasses.replace(wb.view, episode=e, frame=int(t)))
-                        for t in frames
-                    ],
-                )
-            )
+            views = [dataclasses.replace(base, frame=int(t)) for t in frames]
+            rows.append((f"{handle.name} · {cam}", [wb.frame_image(m, v, view) for view in views]))
     tile = rows[0][1][0].shape[0]
     label_w, head_h = 150, 22
     canvas = Image.new("RGB", (label_w + columns * tile, head_h + len(rows) * tile), "white")
     draw = ImageDraw.Draw(canvas)
+    draw.text((4, 4), f"{base.group} heads", fill="black")
     for c, t in enumerate(frames):
         draw.text((label_w + c * tile + 4, 4), f"t = {t}", fill="black")
     for r, (label, tiles) in enumerate(rows):

@@ -102,9 +102,15 @@ def test_researcher_session_in_the_browser(app, tmp_path):
         browser.click_tab(page, "Export")
         browser.click_button(page, "Export episode to .rrd")
         browser.wait_text(page, "rrd verify: OK", timeout=45)
+        browser.click_button(page, "Save keyframe grid PNGs")
+        browser.wait_text(page, "_keyframes_object.png")
         page.screenshot(path=ARTIFACTS / "07_exported.png")
     recordings = list((session / "recordings").glob("*.rrd"))
     assert len(recordings) == 1
     ok, text = export.verify_rrd(recordings[0])
     assert ok, text
+    grids = sorted(p.name.rsplit("_", 1)[-1] for p in (session / "figures").glob("*_keyframes_*.png"))
+    assert grids == ["depth.png", "free.png", "object.png", "skill.png"]
+    for grid in (session / "figures").glob("*.png"):
+        shutil.copy(grid, ARTIFACTS / grid.name)
     assert external == []

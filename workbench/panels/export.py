@@ -17,7 +17,9 @@ class ExportPanel:
             "Name", "", hint="file name inside the session (default: checkpoint_episodeNNN)"
         )
         self.rrd = gui.add_button("Export episode to .rrd")
-        self.grid = gui.add_button("Save keyframe grid PNG")
+        self.grid = gui.add_button(
+            "Save keyframe grid PNGs", hint="one per head group, like the paper's figures"
+        )
         self.result = gui.add_markdown("")
         self.rrd.on_click(lambda _: wb.worker.submit("export-rrd", self._rrd))
         self.grid.on_click(lambda _: wb.worker.submit("export-grid", self._grid))
@@ -44,9 +46,17 @@ class ExportPanel:
         self.result.content = f"wrote `{path}` ({size:.1f} MB) · {verdict}"
 
     def _grid(self, ticket) -> None:
-        wb = self.wb
-        path = export.keyframe_grid(wb, wb.view.episode, wb.session.figure_path(self._name() + "_keyframes"))
-        self.result.content = f"wrote `{path}`"
+        wb, name = self.wb, self._name()
+        groups = [g for g in wb.models[0].groups if g != "all"]
+        paths = [
+            export.keyframe_grid(
+                wb, wb.view.episode, wb.session.figure_path(f"{name}_keyframes_{g}"), group=g
+            )
+            for g in groups
+        ]
+        self.result.content = (
+            "wrote " + ", ".join(f"`{p.name}`" for p in paths) + f" into `{paths[0].parent}`"
+        )
 
 
 def build(wb) -> ExportPanel:
