@@ -53,6 +53,9 @@ class View:
 
 
 class Workbench:
+    """The running app: build it with a started viser server, the dataset, the loaded checkpoints (the first is
+    the primary, a second is the one compared) and a session; it builds every panel and shows episode 0."""
+
     def __init__(
         self,
         server: viser.ViserServer,
