@@ -285,6 +285,21 @@ def test_reopen_continues_indices_and_knows_what_is_done(tmp_path):
     dataset = LeRobotV3Dataset(tmp_path / "ds")
     np.testing.assert_array_equal(dataset.read_episode(2)["index"], np.arange(2 * T, 3 * T))
     assert dataset.tasks == ["task 0", "task 1", "task 2"]
+    actions = np.concatenate([make_frames(seed)["action"] for seed in range(3)]).astype(np.float64)
+    np.testing.assert_allclose(dataset.stats["action"]["std"], actions.std(0), rtol=1e-6)
+    assert dataset.stats["action"]["count"].tolist() == [3 * T]
+
+
+def test_episode_rows_roll_over_into_new_meta_files(tmp_path, monkeypatch):
+    monkeypatch.setattr(lerobot_v3, "EPISODES_PER_META_FILE", 2)
+    write_dataset(tmp_path / "ds", episodes=3)
+    files = sorted(p.name for p in (tmp_path / "ds" / "meta" / "episodes" / "chunk-000").iterdir())
+    assert files == ["file-000.parquet", "file-001.parquet"]
+    dataset = LeRobotV3Dataset(tmp_path / "ds")
+    assert [dataset.episode(e)["meta/episodes/file_index"] for e in range(3)] == [0, 0, 1]
+    writer = LeRobotV3Writer.open_or_create(tmp_path / "ds", fps=10, features=FEATURES)
+    assert writer.add_episode(make_frames(3), task="task 1", meta={"seed": 3}) == 3
+    assert LeRobotV3Dataset(tmp_path / "ds").read_episode(3)["episode_index"].tolist() == [3] * T
 
 
 def test_episode_extras_may_nest_and_first_appear_later(tmp_path):

@@ -45,7 +45,8 @@ from guidedvla.errors import UserError
 
 CODEBASE_VERSION = "v3.0"
 CHUNKS_SIZE = 1000
-EPISODES_PER_META_FILE = 1000
+# each commit rewrites the newest episodes file, so keep those small (lerobot rolls them by size)
+EPISODES_PER_META_FILE = 200
 DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
@@ -564,6 +565,12 @@ def _tasks_table(tasks: list[str]) -> pa.Table:
     return table.replace_schema_metadata({"pandas": json.dumps(pandas_meta)})
 
 
+def _row_stats(row: Mapping[str, Any], key: str) -> dict[str, np.ndarray]:
+    """One feature's stats from an episodes-parquet row (columns `stats/<key>/<stat>`)."""
+    prefix = f"stats/{key}/"
+    return {k[len(prefix) :]: np.asarray(v) for k, v in row.items() if k.startswith(prefix)}
+
+
 def _stats_to_json(stats: Mapping[str, Mapping[str, np.ndarray]]) -> dict:
     return {k: {s: np.asarray(v).tolist() for s, v in d.items()} for k, d in stats.items()}
 
@@ -591,6 +598,10 @@ class LeRobotV3Writer:
                     f"{root} stores several episodes per file (written by another tool); this writer "
                     "only appends to datasets it wrote, so write new episodes to a new folder."
                 )
+        # dataset stats, pooled once here and then one episode at a time (the pooling is associative)
+        self._stats = (
+            {k: aggregate_stats([_row_stats(r, k) for r in rows]) for k in self.features} if rows else {}
+        )
         self._remove_uncommitted()
         self._write_meta()
 
@@ -682,6 +693,9 @@ class LeRobotV3Writer:
             if new_task:
                 del self._tasks[task]
             raise
+        for key in self.features:
+            pooled = [self._stats[key]] if key in self._stats else []
+            self._stats[key] = aggregate_stats([*pooled, _row_stats(row, key)])
         self._write_meta()
         return episode
 
@@ -808,16 +822,9 @@ class LeRobotV3Writer:
         )
         _atomic_write_text(self.root / "meta" / "info.json", json.dumps(self.info, indent=4))
         _atomic_write_table(self.root / "meta" / "tasks.parquet", _tasks_table(list(self._tasks)))
-        if self._rows:
-            stats = {}
-            for key in self.features:
-                prefix = f"stats/{key}/"
-                per_episode = [
-                    {k[len(prefix) :]: np.asarray(v) for k, v in r.items() if k.startswith(prefix)}
-                    for r in self._rows
-                ]
-                stats[key] = aggregate_stats(per_episode)
-            _atomic_write_text(self.root / "meta" / "stats.json", json.dumps(_stats_to_json(stats), indent=2))
+        if self._stats:
+            text = json.dumps(_stats_to_json(self._stats), indent=2)
+            _atomic_write_text(self.root / "meta" / "stats.json", text)
 
     def _remove_uncommitted(self) -> None:
         """Delete temp files and episode files that no committed row names (left by a crash)."""
