@@ -15,9 +15,13 @@ this project's torch: the newest lerobot on PyPI here (0.4.4) pins torch<2.11, a
 The reader handles any v3.0 file layout (shared files, cameras splitting files at different episodes).
 The writer keeps the simplest valid one: episode e gets its own data file and its own video file per camera,
 at chunk e // chunks_size, file e % chunks_size, with from_timestamp 0. That makes each append atomic (write
-temp names, fsync, rename) and costs nothing to read (a whole-file decode *is* the episode). The episodes
-parquet is the commit point: an episode exists once its row is there; files without a row are leftovers of a
-crash and are removed on reopen.
+temp names, fsync, rename) and costs nothing to read (a whole-file decode *is* the episode). Episode rows go
+200 to a meta/episodes file; rewriting the newest one atomically is the commit point: an episode exists once
+its row is there; files without a row are leftovers of a crash and are removed on reopen. Video is h264
+(libx264, yuv420p, crf 18) rather than lerobot's default AV1: both encode ~1.5-2k frames/s at 112 px here,
+but libsvtav1 prints a banner to stderr for every file, which would shred the collector's progress bar.
+lerobot 0.4.4's LeRobotDataset (with torchvision stubbed out and its decoder swapped for PyAV, in a separate
+venv) reads the writer's output frame for frame: tasks, Image/Array2D columns, extras, stats, video spans.
 
 Frames (what `read_episode` returns and `add_episode` takes): leading axis T; cameras uint8 [T,H,W,3]; depth
 float32 metres [T,H,W] (stored as uint16 millimetres in 16-bit TIFF images inside the data parquet, 0 = no
@@ -60,7 +64,6 @@ DEFAULT_FEATURES = {
 DEPTH_UNITS_IN_METRES = {"m": 1.0, "cm": 1e-2, "mm": 1e-3}
 PIXEL_SAMPLES = 50_000
 QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
-# libx264 is in PyAV's bundled FFmpeg and quick at these sizes; lerobot decodes it as it does AV1.
 VIDEO_CODEC = {
     "codec": "libx264",
     "name": "h264",
