@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -154,3 +155,16 @@ def test_dataloader_workers_decode_after_the_parent_has_decoded(frames):
         timeout=30,
     )
     assert sum(len(batch.prompts) for batch in loader) == 56
+
+
+def test_dataset_without_masks_or_skill_labels_is_refused_clearly(tmp_path):
+    root = tmp_path / "bare"
+    shutil.copytree(SAMPLE, root)
+    info = json.loads((root / "meta" / "info.json").read_text())
+    del info["features"]["observation.skill_id"], info["features"]["observation.object_mask.front"]
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+    with pytest.raises(UserError, match="has no object masks"):
+        FrameDataset(root, cameras=CAMERAS)
+    with pytest.raises(UserError, match="no feature 'observation.skill_id'"):
+        FrameDataset(root, cameras=CAMERAS, num_skills=13, object_targets=False)
+    assert FrameDataset(root, cameras=CAMERAS, horizon=4, object_targets=False)[0]["object_valid"].sum() == 0
