@@ -260,6 +260,8 @@ class Workbench:
         episode = self.episode(view.episode)
         H, W = episode.cameras[handle.cameras[cam]].shape[1:3]
         layers = list(handle.layers)
+        if view.layer != "mean" and int(view.layer) not in layers:
+            return None  # a compared checkpoint of another size may not have this layer
         layer_rows = slice(None) if view.layer == "mean" else [layers.index(int(view.layer))]
         heads = handle.heads(view.group)
         if view.head != "mean":
