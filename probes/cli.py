@@ -1,0 +1,199 @@
+"""Console scripts `guidedvla-probe` (report, extract) and `guidedvla-sweep` (factor-quality sweeps).
+
+Bad input (a missing checkpoint, a dataset without masks or skill labels, an episode out of range, NaNs) is
+printed as one sentence on stderr with exit status 2, never as a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import torch
+
+from guidedvla.cli import run
+from guidedvla.errors import UserError
+from probes.embed import DEFAULT_TSNE
+from probes.extract import ExtractSpec, extract, load_model, open_frames
+from probes.sweep import DEFAULT_LEVELS, FACTORS, SweepConfig, run_sweep
+from sessions import Session
+
+
+def _step(text: str) -> str | int:
+    return int(text) if text.isdigit() else text
+
+
+def _episodes(text: str | None) -> list[int] | None:
+    if text is None:
+        return None
+    try:
+        if ".." in text:
+            lo, hi = text.split("..")
+            return list(range(int(lo), int(hi) + 1))
+        return [int(e) for e in text.split(",") if e]
+    except ValueError:
+        raise UserError(f"--episodes {text!r} must be a list like 0,1,2 or a range like 0..9") from None
+
+
+def _levels(text: str | None, factor: str) -> tuple[float, ...]:
+    if text is None:
+        return DEFAULT_LEVELS[factor]
+    try:
+        return tuple(float(v) for v in text.split(",") if v)
+    except ValueError:
+        raise UserError(
+            f"--levels {text!r} must be comma-separated numbers, e.g. 0.25,0.5,0.75,1.0"
+        ) from None
+
+
+def _spec(args) -> ExtractSpec:
+    return ExtractSpec(step=_step(args.step), seed=args.seed, batch_size=args.batch_size)
+
+
+def cmd_report(args) -> int:
+    from probes.report import build_report
+
+    results = build_report(
+        args.ckpt,
+        args.data,
+        args.out,
+        compare=args.compare,
+        session_dir=args.session,
+        spec=_spec(args),
+        episodes=_episodes(args.episodes),
+        keyframe_episode=args.keyframe_episode,
+        tsne_method=args.tsne,
+        progress=not args.quiet,
+    )
+    for label, m in results["models"].items():
+        obj = m["grounding"]["object"]
+        print(
+            f"{label} {m['checkpoint']['variant']}: object heads mass {obj['mass']:.3f} hit {obj['hit']:.3f} "
+            f"(chance {m['grounding']['mask_fraction']:.3f}); head-group kNN {m['decoupling']['knn_accuracy']:.3f}"
+        )
+    print(f"wrote {args.out}/report.html and results.json")
+    return 0
+
+
+def cmd_extract(args) -> int:
+    session = Session.open(args.session, create=True)
+    model = load_model(session, args.ckpt)
+    frames = open_frames(args.data, model)
+    records = extract(
+        model, frames, session, _spec(args), episodes=_episodes(args.episodes), progress=not args.quiet
+    )
+    print(f"{len(records)} episodes, {sum(r.num_frames for r in records)} frames cached in {session.root}")
+    return 0
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--ckpt", required=True, help="checkpoint (.safetensors)")
+    p.add_argument("--data", required=True, help="LeRobot v3 dataset with object masks and skill labels")
+    p.add_argument("--episodes", help="episodes to use: 0,1,2 or 0..9 (default: all)")
+    p.add_argument("--step", default="first", help="denoising step recorded: first (t=1), mean, or an index")
+    p.add_argument("--seed", type=int, default=0, help="noise seed (per episode and frame)")
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    _threads(p)
+
+
+def probe_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="guidedvla-probe", description="What the action decoder's heads know."
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    rep = sub.add_parser("report", help="write report.html, results.json and figures")
+    _common(rep)
+    rep.add_argument("--compare", help="a second checkpoint (e.g. the mixture or pi0) probed the same way")
+    rep.add_argument("--out", required=True, help="output folder")
+    rep.add_argument("--session", help="session folder for the cache and sweeps (default OUT/session)")
+    rep.add_argument("--keyframe-episode", type=int, help="episode of the keyframe grid (default: the first)")
+    rep.add_argument("--tsne", default=DEFAULT_TSNE, choices=["opentsne", "sklearn"])
+    rep.set_defaults(func=cmd_report)
+    ext = sub.add_parser("extract", help="cache the extraction of a checkpoint over a dataset in a session")
+    _common(ext)
+    ext.add_argument("--session", required=True)
+    ext.set_defaults(func=cmd_extract)
+    return parser
+
+
+def _threads(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch threads (default 1: on a shared 2-core machine 2 threads "
+        "made extraction 2.5x slower, see benchmarks/bench_probes.py)",
+    )
+
+
+def probe_main(argv: list[str] | None = None) -> int:
+    args = probe_parser().parse_args(argv)
+    torch.set_num_threads(args.threads)
+    return run(args.func, args)
+
+
+def cmd_sweep(args) -> int:
+    config = SweepConfig(
+        factor=args.factor,
+        levels=_levels(args.levels, args.factor),
+        mode=args.mode or ("inference" if args.factor == "depth" else "finetune"),
+        episodes=args.episodes,
+        probe_episodes=args.probe_episodes,
+        tasks=tuple(args.tasks.split(",")) if args.tasks else None,
+        condition=args.condition,
+        finetune_steps=args.steps,
+        batch_size=args.batch_size,
+        seed=args.seed,
+    )
+    rows = run_sweep(config, args.ckpt, args.data, args.session, workers=args.workers, ray_address=args.ray)
+    for row in rows:
+        if "error" in row:
+            print(f"level {row['level']:g}: failed: {row['error']}")
+        else:
+            q = row["quality"]
+            print(
+                f"level {row['level']:g}: {q['metric']} {q['value']:.3f}, success {row['success']:.3f} "
+                f"[{row['ci'][0]:.3f}, {row['ci'][1]:.3f}] over {row['episodes']} episodes"
+            )
+    if args.json:
+        print(json.dumps(rows))
+    return 0 if all("error" not in r for r in rows) else 1
+
+
+def sweep_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="guidedvla-sweep", description="Factor-quality sweeps (paper appendix)."
+    )
+    parser.add_argument("factor", choices=FACTORS)
+    parser.add_argument("--ckpt", required=True)
+    parser.add_argument("--data", required=True, help="dataset to fine-tune on and to measure the quality on")
+    parser.add_argument("--levels", help="comma-separated levels in [0, 1] (default: the paper's)")
+    parser.add_argument("--episodes", type=int, default=20, help="closed-loop episodes per cell")
+    parser.add_argument("--session", required=True, help="session folder (cells, cache, fine-tuned models)")
+    parser.add_argument("--mode", choices=["finetune", "inference"], help="default: inference for depth")
+    parser.add_argument("--tasks", help="comma-separated suite tasks to roll out (default: the dataset's)")
+    parser.add_argument("--condition", default="none", help="perturbation of the rollouts, e.g. layout:2")
+    parser.add_argument("--probe-episodes", type=int, help="dataset episodes used to measure the quality")
+    parser.add_argument("--steps", type=int, default=300, help="fine-tuning steps per cell")
+    parser.add_argument("--batch-size", type=int, default=16)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--workers", type=int, default=2, help="local worker processes (default 2)")
+    parser.add_argument(
+        "--ray", metavar="ADDRESS", help="run cells on this Ray cluster ('local': a local one)"
+    )
+    parser.add_argument("--json", action="store_true", help="also print the rows as JSON")
+    _threads(parser)
+    parser.set_defaults(func=cmd_sweep)
+    return parser
+
+
+def sweep_main(argv: list[str] | None = None) -> int:
+    args = sweep_parser().parse_args(argv)
+    torch.set_num_threads(args.threads)
+    return run(args.func, args)
+
+
+if __name__ == "__main__":
+    sys.exit(probe_main())

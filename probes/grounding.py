@@ -1,0 +1,136 @@
+"""Object grounding: the mass of the action queries' attention inside the object mask (the paper's m) and the
+argmax-hit accuracy (the image key an action query attends most lies inside the mask), per head, per layer and
+per head group.
+
+m uses the loss's own definition (`guidedvla.losses.object_key_mask`: labelled patches of valid views weigh 1,
+every other key 0; m is the raw attention probability on them, not renormalised over the image) and its validity
+rule: a frame with no valid view (every mask empty or unlabelled) does not count. Chance level is reported
+beside: `mask_fraction` is the m of attention spread uniformly over the image keys.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from guidedvla.config import GuidanceConfig
+from guidedvla.errors import UserError
+from guidedvla.losses import object_key_mask
+from probes.extract import EpisodeRecord
+
+GROUPS = ("object", "skill", "depth", "free")
+
+
+def head_groups(guidance: GuidanceConfig, num_heads: int) -> list[str]:
+    """The group of each head index under the head partition of `guidance` (for "pi0" and "mixture", the
+    partition a GuidedVLA model with the same fields would use, so models are compared head for head)."""
+    groups = ["free"] * num_heads
+    for name in ("object", "skill", "depth"):
+        for h in getattr(guidance, f"{name}_heads"):
+            if h < num_heads:
+                groups[h] = name
+    return groups
+
+
+def probe_layers(guidance: GuidanceConfig, depth: int) -> tuple[int, ...]:
+    """The layers a head-group summary is taken over: the guided layers, or for a plain pi0 the layers a
+    GuidedVLA model of its size would guide (the third quartile)."""
+    return GuidanceConfig(variant="all", guided_layers=guidance.guided_layers).layers(depth)
+
+
+def frame_masses(record: EpisodeRecord) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per frame: m [T, L, N], argmax-hit [T, L, N] and the validity [T] of the frame (the loss's rule)."""
+    T, L, N, V, P = record.attn.shape
+    maps = torch.from_numpy(record.object_maps.astype(np.float32))
+    valid_views = torch.from_numpy(record.object_valid)
+    key_mask = object_key_mask(maps, valid_views, V * P).numpy()  # [T, V*P]
+    flat = record.attn.astype(np.float32).reshape(T, L, N, V * P)
+    mass = np.einsum("tlnk,tk->tln", flat, key_mask)
+    hits = np.take_along_axis(key_mask[:, None, None, :], record.argmax.astype(np.int64), axis=-1).mean(-1)
+    return mass, hits, key_mask.sum(-1) > 0
+
+
+def _require_masks(records: Sequence[EpisodeRecord]) -> None:
+    if not records:
+        raise UserError("no episodes were extracted; pass a dataset with at least one episode")
+    if not any(r.object_valid.any() for r in records):
+        raise UserError(
+            "the dataset has no labelled object mask on any frame, so object grounding cannot be measured; "
+            "collect it with object masks"
+        )
+
+
+def grounding(records: Sequence[EpisodeRecord], guidance: GuidanceConfig) -> dict:
+    """Mass inside the mask and argmax-hit accuracy over the valid frames of `records`.
+
+    Returns {"frames", "mask_fraction", "per_head": rows ranked by mass (layer, head, group, place, mass, hit),
+    "per_layer": rows (layer, place, mass, hit over the heads that attend the image), "per_group": rows (group,
+    layers, heads, mass, hit over `probe_layers`), "object": the object-head row of per_group}."""
+    _require_masks(records)
+    masses, hits, key_fracs = [], [], []
+    for r in records:
+        m, h, valid = frame_masses(r)
+        masses.append(m[valid])
+        hits.append(h[valid])
+        V, P = r.attn.shape[-2:]
+        keys = object_key_mask(
+            torch.from_numpy(r.object_maps.astype(np.float32)), torch.from_numpy(r.object_valid), V * P
+        ).numpy()
+        attendable = r.image_masks.sum(-1) * P  # uniform attention over the present cameras' patches
+        key_fracs.append(keys.sum(-1)[valid] / np.maximum(attendable[valid], 1))
+    mass, hit = np.concatenate(masses), np.concatenate(hits)  # [F, L, N]
+    first = records[0]
+    heads_ok = first.attn_heads  # [L, N]
+    N = heads_ok.shape[1]
+    groups = head_groups(guidance, N)
+    per_head = [
+        {
+            "layer": int(layer),
+            "head": h,
+            "group": groups[h],
+            "place": first.places[i],
+            "mass": float(mass[:, i, h].mean()),
+            "hit": float(hit[:, i, h].mean()),
+        }
+        for i, layer in enumerate(first.layers)
+        for h in range(N)
+        if heads_ok[i, h]
+    ]
+    per_head.sort(key=lambda row: -row["mass"])
+    per_layer = []
+    for i, layer in enumerate(first.layers):
+        hs = np.flatnonzero(heads_ok[i])
+        per_layer.append(
+            {
+                "layer": int(layer),
+                "place": first.places[i],
+                "mass": float(mass[:, i, hs].mean()),
+                "hit": float(hit[:, i, hs].mean()),
+            }
+        )
+    layers = probe_layers(guidance, len(first.layers))
+    rows = [first.layers.index(layer) for layer in layers]
+    per_group = []
+    for name in GROUPS:
+        hs = [h for h in range(N) if groups[h] == name and heads_ok[rows, h].all()]
+        if not hs:
+            continue
+        per_group.append(
+            {
+                "group": name,
+                "layers": list(layers),
+                "heads": hs,
+                "mass": float(mass[:, rows][:, :, hs].mean()),
+                "hit": float(hit[:, rows][:, :, hs].mean()),
+            }
+        )
+    return {
+        "frames": int(mass.shape[0]),
+        "mask_fraction": float(np.concatenate(key_fracs).mean()),
+        "per_head": per_head,
+        "per_layer": per_layer,
+        "per_group": per_group,
+        "object": next((g for g in per_group if g["group"] == "object"), None),
+    }

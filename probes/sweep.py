@@ -1,0 +1,429 @@
+"""Factor-quality sweeps (paper Fig. factor_quality_analysis and appendix, factor-quality ablation): vary one
+factor's strength, measure the factor quality the model actually reaches, and its closed-loop success.
+
+- object: fine-tune with the clamped-mass loss to a target alpha (`GuidanceConfig(object_loss="clamped",
+  object_alpha=alpha)`); quality = the object heads' measured mass inside the mask (and argmax-hit accuracy).
+- skill: fine-tune with the soft-accuracy control loss to a target gamma (`skill_control_gamma=gamma`);
+  quality = the skill head's measured soft accuracy on the labels (and the paper's linear probe on f-bar).
+- depth: mix the depth features with matched noise, f~ = delta f + (1 - delta) eps (`MixDepth(delta)`), at
+  inference only or also while fine-tuning; quality = R^2 of a ridge probe reading the true depth of each
+  depth-token cell from the depth heads' outputs (held-out episodes), beside the nominal delta.
+
+Each (factor, level, mode) is a `sessions` cell (claim -> finish | fail) whose params hold everything the result
+depends on, so a finished cell is never rerun and an interrupted one (its process died) is rerun from its last
+saved stage: a fine-tuned model is saved into the session before it is measured and evaluated. Cells run in a
+local process pool by default and as Ray tasks with `ray_address`; results are deterministic for their params.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import dataclasses
+import inspect
+import math
+import multiprocessing
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from guidedvla.capture import MixDepth
+from guidedvla.checkpoint import save_checkpoint
+from guidedvla.config import GuidanceConfig
+from guidedvla.errors import UserError
+from guidedvla.model import Pi0Model
+from probes.extract import ExtractSpec, extract, load_model, model_extras, open_frames
+from probes.grounding import grounding, probe_layers
+from probes.skill import linear_kl_probe, skill_features, skill_head, split_by_episode
+from sessions import Session
+
+FACTORS = ("object", "skill", "depth")
+DEFAULT_LEVELS = {"object": (0.25, 0.5, 0.75, 1.0), "skill": (0.25, 0.5, 0.75, 1.0), "depth": (0.0, 0.5, 1.0)}
+
+# finetune_fn(model, data_root, *, guidance, steps, batch_size, seed[, intervene]) -> fine-tuned copy
+FinetuneFn = Callable[..., Pi0Model]
+# evaluate_fn(model, *, extras, intervene, tasks, condition, episodes, seed) -> {"successes": int, "episodes": int}
+EvaluateFn = Callable[..., dict]
+
+
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a success rate."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepConfig:
+    """One sweep: a factor, its levels, and how each cell is made and measured.
+
+    mode: "finetune" (object and skill must be) or "inference" (depth only: MixDepth at test time).
+    episodes: closed-loop episodes per task and cell, on `tasks` (None: the suite tasks the dataset was
+    collected on) under `condition` (a perturbation, e.g. "layout:2"; the paper's sweeps use the layout track).
+    probe_episodes: dataset episodes used to measure the quality (None: all). finetune_steps / batch_size /
+    seed go to the fine-tuning call.
+    """
+
+    factor: str
+    levels: tuple[float, ...]
+    mode: str = "finetune"
+    episodes: int = 20
+    tasks: tuple[str, ...] | None = None
+    condition: str = "none"
+    probe_episodes: int | None = None
+    finetune_steps: int = 300
+    batch_size: int = 16
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.factor not in FACTORS:
+            raise UserError(f"unknown sweep factor {self.factor!r}; choose one of {', '.join(FACTORS)}")
+        if self.mode not in ("finetune", "inference"):
+            raise UserError(f"sweep mode {self.mode!r} must be 'finetune' or 'inference'")
+        if self.mode == "inference" and self.factor != "depth":
+            raise UserError(
+                f"the {self.factor} factor is set by fine-tuning; only depth has an inference mode"
+            )
+        bad = [v for v in self.levels if not 0.0 <= float(v) <= 1.0]
+        if bad or not self.levels:
+            raise UserError(
+                f"sweep levels must be a non-empty list of numbers in [0, 1], got {list(self.levels)}"
+            )
+        object.__setattr__(self, "levels", tuple(float(v) for v in self.levels))
+        if self.tasks is not None:
+            object.__setattr__(self, "tasks", tuple(self.tasks))
+
+    @property
+    def name(self) -> str:
+        return f"{self.factor}-{self.mode}"
+
+
+# --- what a cell does ------------------------------------------------------------------------------------------
+
+
+def cell_guidance(base: GuidanceConfig, factor: str, level: float) -> GuidanceConfig:
+    """The guidance a cell fine-tunes with (a plain pi0 gains the factor's heads)."""
+    if factor == "object":
+        g = base if base.uses_object else GuidanceConfig(variant="object")
+        return dataclasses.replace(g, object_loss="clamped", object_alpha=level)
+    if factor == "skill":
+        g = base if base.uses_skill else GuidanceConfig(variant="skill")
+        return dataclasses.replace(g, skill_control_gamma=level)
+    if not base.uses_depth:
+        raise UserError("the depth sweep needs a checkpoint with depth heads (variant depth, all or mixture)")
+    return base
+
+
+def cell_interventions(config: SweepConfig, level: float) -> list:
+    return [MixDepth(level, seed=config.seed)] if config.factor == "depth" else []
+
+
+def depth_probe(records, guidance: GuidanceConfig, seed: int = 0) -> float:
+    """Held-out-episode R^2 of a ridge regression from the depth heads' outputs (guided layers, concatenated)
+    to the true mean depth of each depth-token cell."""
+    from sklearn.linear_model import Ridge
+
+    if any(r.depth_target is None for r in records):
+        raise UserError("the dataset has no depth (observation.depth), so depth quality cannot be measured")
+    layers = probe_layers(guidance, len(records[0].layers))
+    rows = [records[0].layers.index(layer) for layer in layers]
+    heads = list(guidance.heads("depth", records[0].head_out.shape[2]))
+    x = np.concatenate([r.head_out[:, rows][:, :, heads].reshape(r.num_frames, -1) for r in records])
+    y = np.concatenate([r.depth_target for r in records])
+    groups = np.concatenate([np.full(r.num_frames, r.episode) for r in records])
+    train, test = split_by_episode(groups, seed=seed)
+    fit = Ridge(alpha=1.0).fit(x[train], y[train])
+    residual = ((fit.predict(x[test]) - y[test]) ** 2).sum()
+    total = ((y[test] - y[train].mean(0)) ** 2).sum()
+    return float(1.0 - residual / max(total, 1e-12))
+
+
+def measure(config: SweepConfig, model: Pi0Model, data: str | Path, session: Session, level: float) -> dict:
+    """The factor quality `model` reaches on the dataset (see the module docstring)."""
+    frames = open_frames(data, model)
+    episodes = frames.episodes[: config.probe_episodes] if config.probe_episodes else frames.episodes
+    spec = ExtractSpec(seed=config.seed, depth_delta=level if config.factor == "depth" else None)
+    records = extract(model, frames, session, spec, episodes=episodes, progress=False)
+    if config.factor == "object":
+        obj = grounding(records, model.guidance)["object"]
+        return {"value": obj["mass"], "metric": "object mass in mask", "argmax_hit": obj["hit"]}
+    if config.factor == "skill":
+        head = skill_head(records)
+        groups = np.concatenate([np.full(r.num_frames, r.episode) for r in records])
+        soft = np.concatenate([r.skill_soft for r in records])
+        layers = probe_layers(model.guidance, len(records[0].layers))
+        fbar = skill_features(records, layers, model.guidance.heads("skill", model.config.expert.num_heads))
+        probe = linear_kl_probe(fbar, soft, groups, seed=config.seed)
+        return {
+            "value": head["soft_accuracy"] if head else probe["soft_accuracy"],
+            "metric": "skill head soft accuracy" if head else "linear probe soft accuracy",
+            "linear_probe": probe["soft_accuracy"],
+            "linear_probe_shuffled": probe["shuffled"],
+        }
+    return {
+        "value": depth_probe(records, model.guidance, config.seed),
+        "metric": "depth probe R^2",
+        "delta": level,
+    }
+
+
+class InterventionPolicy(torch.nn.Module):
+    """A model whose `sample_actions` always applies `intervene` (how an inference-time cell is rolled out)."""
+
+    def __init__(self, model: Pi0Model, intervene: Sequence):
+        super().__init__()
+        self.model, self.intervene = model, list(intervene)
+
+    def __getattr__(self, name: str):
+        try:
+            return super().__getattr__(name)
+        except AttributeError:
+            return getattr(self.model, name)
+
+    def sample_actions(self, obs, noise=None, num_steps=None, capture=None, intervene=()):
+        return self.model.sample_actions(obs, noise, num_steps, capture, [*self.intervene, *intervene])
+
+
+def dataset_tasks(data: str | Path) -> tuple[str, ...]:
+    """The suite tasks a dataset was collected on (its episodes' `task_name`)."""
+    from guidedvla.data.lerobot_v3 import LeRobotV3Dataset
+
+    source = LeRobotV3Dataset(data, cache_episodes=1)
+    names = {source.episode(e).get("task_name") for e in range(source.num_episodes)}
+    if None in names or not names:
+        raise UserError(
+            f"{data} does not say which suite tasks it holds (no task_name); pass the tasks to evaluate"
+        )
+    return tuple(sorted(names))
+
+
+def rollout_success(
+    model: Pi0Model,
+    *,
+    extras: dict[str, str],
+    intervene: Sequence,
+    tasks: Sequence[str],
+    condition: str,
+    episodes: int,
+    seed: int,
+) -> dict:
+    """Closed-loop success on the built-in suite (`guidedvla.rollout.evaluate`, the checkpoint's processor)."""
+    from guidedvla import rollout
+    from guidedvla.sim.perturb import Perturbation
+
+    if rollout.PROCESSOR_KEY not in extras:
+        raise UserError(
+            "the checkpoint carries no processor (tokenizer and dataset stats) to roll it out with; "
+            "sweep a checkpoint written by `guidedvla train`"
+        )
+    processor = rollout.SuiteProcessor.from_json(extras[rollout.PROCESSOR_KEY])
+    processor.max_token_len = model.config.max_token_len
+    result = rollout.evaluate(
+        InterventionPolicy(model, intervene),
+        processor,
+        list(tasks),
+        [Perturbation.parse(condition)],
+        episodes,
+        seed=rollout.DEFAULT_EVAL_SEED + seed,
+        workers=1,
+        progress=False,
+    )
+    row = next(r for r in result.summary() if r["task"] == "all")
+    return {"successes": int(row["successes"]), "episodes": int(row["episodes"])}
+
+
+def default_finetune(model: Pi0Model, data: str | Path, **kwargs) -> Pi0Model:
+    """`guidedvla.train.finetune` (prefix frozen, the guided heads' losses from `guidance`)."""
+    from guidedvla.train import finetune
+
+    return finetune(model, data, **kwargs)
+
+
+def _finetune(fn: FinetuneFn, model, data, config: SweepConfig, level: float) -> Pi0Model:
+    kwargs: dict[str, Any] = {
+        "guidance": cell_guidance(model.guidance, config.factor, level),
+        "steps": config.finetune_steps,
+        "batch_size": config.batch_size,
+        "seed": config.seed,
+    }
+    if config.factor == "depth":
+        if "intervene" not in inspect.signature(fn).parameters:
+            raise UserError(
+                "this fine-tuning function cannot mix depth features; run the depth sweep with --mode inference"
+            )
+        kwargs["intervene"] = cell_interventions(config, level)
+    return fn(model, data, **kwargs)
+
+
+def run_cell(
+    session_root: str,
+    checkpoint: str,
+    data: str,
+    config: SweepConfig,
+    level: float,
+    finetune_fn: FinetuneFn | None = None,
+    evaluate_fn: EvaluateFn | None = None,
+) -> dict:
+    """Run one cell if it is not done and no live process runs it; returns its stored state."""
+    session = Session.open(session_root)
+    cell = session.cell(config.name, cell_params(session, checkpoint, data, config, level))
+    if not cell.claim():
+        return cell.state()
+    try:
+        model = load_model(session, checkpoint)
+        extras = model_extras(model)
+        if config.mode == "finetune":
+            tuned = session.root / "models" / f"{config.name}-{cell.key}.safetensors"
+            if not tuned.exists():  # else an interrupted cell resumes after its fine-tuning
+                fitted = _finetune(finetune_fn or default_finetune, model, data, config, level)
+                save_checkpoint(tuned, fitted.eval(), extras)
+            model = load_model(session, tuned)
+        quality = measure(config, model, data, session, level)
+        evaluate = evaluate_fn or rollout_success
+        outcome = evaluate(
+            model,
+            extras=extras,
+            intervene=cell_interventions(config, level) if config.mode == "inference" else [],
+            tasks=config.tasks or dataset_tasks(data),
+            condition=config.condition,
+            episodes=config.episodes,
+            seed=config.seed,
+        )
+        k, n = int(outcome["successes"]), int(outcome["episodes"])
+        cell.finish(
+            {
+                "factor": config.factor,
+                "mode": config.mode,
+                "level": level,
+                "quality": quality,
+                "success": k / n if n else 0.0,
+                "successes": k,
+                "episodes": n,
+                "ci": list(wilson(k, n)),
+            }
+        )
+    except BaseException as err:
+        cell.fail(f"{type(err).__name__}: {err}")
+        raise
+    return cell.state()
+
+
+def cell_params(session: Session, checkpoint: str, data: str, config: SweepConfig, level: float) -> dict:
+    """Everything a cell's result depends on (content ids, not paths)."""
+    params = {k: v for k, v in dataclasses.asdict(config).items() if k != "levels"}
+    return params | {
+        "level": float(level),
+        "checkpoint": session.bind_checkpoint(checkpoint),
+        "dataset": session.bind_dataset(data),
+    }
+
+
+def _worker_init() -> None:
+    torch.set_num_threads(1)  # workers share the cores
+
+
+def run_sweep(
+    config: SweepConfig,
+    checkpoint: str | Path,
+    data: str | Path,
+    session_dir: str | Path,
+    *,
+    workers: int = 2,
+    ray_address: str | None = None,
+    finetune_fn: FinetuneFn | None = None,
+    evaluate_fn: EvaluateFn | None = None,
+) -> list[dict]:
+    """Run the sweep's pending cells (done ones are read back) and return the curve: one row per level,
+    sorted by level, with the measured quality, success and its Wilson interval.
+
+    workers: local processes (0 or 1: in this process). ray_address: run cells as Ray tasks on that cluster
+    ("local" starts a 2-CPU local one). A cell that fails is recorded as failed and reported as an error."""
+    checkpoint, data = str(Path(checkpoint).resolve()), str(Path(data).resolve())
+    if not Path(checkpoint).exists():
+        raise UserError(f"checkpoint {checkpoint} does not exist; pass a .safetensors file")
+    session = Session.open(session_dir, create=True)
+    pending = [
+        level
+        for level in config.levels
+        if session.cell(config.name, cell_params(session, checkpoint, data, config, level)).status != "done"
+    ]
+    args = [
+        (str(session.root), checkpoint, data, config, level, finetune_fn, evaluate_fn) for level in pending
+    ]
+    errors = []
+    if ray_address is not None:
+        errors = _run_ray(ray_address, args)
+    elif workers <= 1:
+        for a in args:
+            try:
+                run_cell(*a)
+            except UserError:
+                raise
+            except Exception as err:
+                errors.append(f"level {a[4]}: {type(err).__name__}: {err}")
+    else:
+        context = multiprocessing.get_context("spawn")
+        with concurrent.futures.ProcessPoolExecutor(
+            workers, mp_context=context, initializer=_worker_init
+        ) as pool:
+            futures = {pool.submit(run_cell, *a): a[4] for a in args}
+            for future in concurrent.futures.as_completed(futures):
+                err = future.exception()
+                if isinstance(err, UserError):
+                    raise err
+                if err is not None:
+                    errors.append(f"level {futures[future]}: {type(err).__name__}: {err}")
+    rows = []
+    for level in config.levels:
+        cell = session.cell(config.name, cell_params(session, checkpoint, data, config, level))
+        state = cell.state()
+        rows.append(
+            state["result"] if state["status"] == "done" else {"level": level, "error": state["error"]}
+        )
+    if errors and all("error" in r for r in rows):
+        raise UserError(f"every cell of the {config.name} sweep failed; first error: {errors[0]}")
+    return rows
+
+
+def _run_ray(address: str, args: list[tuple]) -> list[str]:
+    try:
+        import ray
+    except ImportError:
+        raise UserError("--ray needs the ray package; pip install 'guidedvla-workbench[dev]'") from None
+    started = not ray.is_initialized()
+    if started:
+        if address == "local":
+            ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+        else:
+            ray.init(address=address, log_to_driver=False)
+    try:
+        task = ray.remote(num_cpus=1)(run_cell)
+        refs = {task.remote(*a): a[4] for a in args}
+        errors = []
+        for ref, level in refs.items():
+            try:
+                ray.get(ref)
+            except Exception as err:
+                cause = getattr(err, "cause", None)
+                if isinstance(cause, UserError):
+                    raise cause from None
+                errors.append(f"level {level}: {type(err).__name__}: {err}")
+        return errors
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def sweep_rows(session: Session) -> dict[str, list[dict]]:
+    """The done cells of every sweep in `session`, by sweep name, sorted by level (for reports)."""
+    out: dict[str, list[dict]] = {}
+    for cell in session.cells():
+        result = cell.result
+        if result is not None:
+            out.setdefault(cell.sweep, []).append(result | {"checkpoint": cell.params["checkpoint"]})
+    return {name: sorted(rows, key=lambda r: r["level"]) for name, rows in sorted(out.items())}

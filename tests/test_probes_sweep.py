@@ -1,0 +1,133 @@
+"""Factor-quality sweeps: cells run once, resume after a kill, and run in a process pool and on Ray."""
+
+from __future__ import annotations
+
+import copy
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+import torch
+
+from guidedvla.checkpoint import save_checkpoint
+from guidedvla.errors import UserError
+from probes.sweep import SweepConfig, run_sweep, wilson
+from sessions import Session
+from tests.helpers import guided, perturb_weights, random_observation
+from tests.test_probes import write_dataset
+
+REPO = Path(__file__).resolve().parents[1]
+CALLS = {"finetune": 0, "evaluate": 0}
+
+
+def fake_finetune(model, data, *, guidance, steps, batch_size, seed):
+    """Stands in for guidedvla.train.finetune: a deterministic weight change per target level."""
+    CALLS["finetune"] += 1
+    tuned = copy.deepcopy(model)
+    tuned.guidance = guidance
+    perturb_weights(tuned, scale=0.02, seed=int(1000 * guidance.object_alpha) + steps + seed)
+    return tuned
+
+
+def fake_evaluate(model, *, extras, intervene, tasks, condition, episodes, seed):
+    """Stands in for closed-loop rollouts: a success count that depends on the policy's actions."""
+    CALLS["evaluate"] += 1
+    obs = random_observation(model.config, batch=1, seed=seed)
+    noise = torch.randn(1, model.config.action_horizon, 32, generator=torch.Generator().manual_seed(seed))
+    actions = model.sample_actions(obs, noise=noise, num_steps=2, intervene=intervene)
+    return {"successes": int(actions.abs().sum() * 1000) % (episodes + 1), "episodes": episodes}
+
+
+def killed_evaluate(model, **kwargs):
+    os._exit(9)  # the process dies mid-cell, after its fine-tuned model was saved
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sweep")
+    data = write_dataset(root / "data", episodes=2, length=6)
+    model = guided("all")
+    perturb_weights(model)
+    save_checkpoint(root / "model.safetensors", model)
+    return root, root / "model.safetensors", data
+
+
+def strip(rows):
+    return [{k: v for k, v in r.items() if k != "checkpoint"} for r in rows]
+
+
+def test_wilson_interval_matches_hand_computation():
+    lo, hi = wilson(8, 10)
+    assert lo == pytest.approx(0.4902, abs=1e-4) and hi == pytest.approx(0.9433, abs=1e-4)
+    assert wilson(0, 0) == (0.0, 1.0)
+
+
+def test_interrupted_cell_resumes_to_the_result_of_a_straight_run_and_done_cells_never_rerun(setup):
+    root, ckpt, data = setup
+    config = SweepConfig("object", levels=(0.5,), episodes=4, finetune_steps=3)
+    straight = run_sweep(
+        config, ckpt, data, root / "straight", workers=0, finetune_fn=fake_finetune, evaluate_fn=fake_evaluate
+    )
+    script = f"""
+        from probes.sweep import SweepConfig, run_sweep
+        from tests.test_probes_sweep import fake_finetune, killed_evaluate
+        config = SweepConfig("object", levels=(0.5,), episodes=4, finetune_steps=3)
+        run_sweep(config, {str(ckpt)!r}, {str(data)!r}, {str(root / "resumed")!r}, workers=0,
+                  finetune_fn=fake_finetune, evaluate_fn=killed_evaluate)
+    """
+    proc = subprocess.run([sys.executable, "-c", textwrap.dedent(script)], cwd=REPO)
+    assert proc.returncode == 9
+    (cell,) = Session.open(root / "resumed").cells("object-finetune")
+    assert cell.interrupted
+    CALLS.update(finetune=0, evaluate=0)
+    resumed = run_sweep(
+        config, ckpt, data, root / "resumed", workers=0, finetune_fn=fake_finetune, evaluate_fn=fake_evaluate
+    )
+    assert CALLS == {"finetune": 0, "evaluate": 1}  # resumed after the saved fine-tuning
+    assert strip(resumed) == strip(straight)
+    assert cell.state()["attempts"] == 2 and cell.status == "done"
+    row = straight[0]
+    assert row["quality"]["metric"] == "object mass in mask" and 0 <= row["quality"]["value"] <= 1
+    assert row["ci"][0] <= row["success"] <= row["ci"][1]
+    run_sweep(
+        config, ckpt, data, root / "resumed", workers=0, finetune_fn=fake_finetune, evaluate_fn=fake_evaluate
+    )
+    assert CALLS == {"finetune": 0, "evaluate": 1}  # a finished cell is never rerun
+
+
+def test_depth_cells_run_in_a_process_pool_like_inline(setup):
+    root, ckpt, data = setup
+    config = SweepConfig("depth", levels=(0.0, 1.0), mode="inference", episodes=3)
+    pooled = run_sweep(config, ckpt, data, root / "pool", workers=2, evaluate_fn=fake_evaluate)
+    inline = run_sweep(config, ckpt, data, root / "inline", workers=0, evaluate_fn=fake_evaluate)
+    assert strip(pooled) == strip(inline)
+    assert [r["level"] for r in pooled] == [0.0, 1.0]
+    assert all(r["quality"]["metric"] == "depth probe R^2" for r in pooled)
+
+
+def test_cells_run_as_ray_tasks_on_a_local_cluster(setup):
+    ray = pytest.importorskip("ray")
+    root, ckpt, data = setup
+    config = SweepConfig("depth", levels=(0.5,), mode="inference", episodes=2)
+    ray.init(num_cpus=2, include_dashboard=False, runtime_env={"env_vars": {"PYTHONPATH": str(REPO)}})
+    try:
+        rows = run_sweep(config, ckpt, data, root / "ray", ray_address="local", evaluate_fn=fake_evaluate)
+    finally:
+        ray.shutdown()
+    inline = run_sweep(config, ckpt, data, root / "ray-inline", workers=0, evaluate_fn=fake_evaluate)
+    assert strip(rows) == strip(inline)
+
+
+def test_bad_sweeps_are_user_errors(setup):
+    root, ckpt, data = setup
+    with pytest.raises(UserError, match="only depth has an inference mode"):
+        SweepConfig("object", levels=(0.5,), mode="inference")
+    with pytest.raises(UserError, match=r"in \[0, 1\]"):
+        SweepConfig("skill", levels=(1.5,))
+    with pytest.raises(UserError, match="does not exist"):
+        run_sweep(
+            SweepConfig("depth", (0.5,), mode="inference"), root / "missing.safetensors", data, root / "s"
+        )
