@@ -4,7 +4,7 @@
 2. t-SNE of 10k points: openTSNE vs scikit-learn (the ratio decides `probes.embed.DEFAULT_TSNE`);
 3. probe fit time: the paper's linear KL probe and the logistic regression on 5k frames.
 
-    .venv/bin/python benchmarks/bench_probes.py [--repeats 3] [--points 10000]
+    .venv/bin/python benchmarks/bench_probes.py [--repeats 3] [--points 10000] [--parts extraction,tsne,probes]
 """
 
 from __future__ import annotations
@@ -63,39 +63,54 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--points", type=int, default=10_000)
     parser.add_argument("--batch", type=int, default=16)
+    parser.add_argument("--parts", default="extraction,tsne,probes", help="which measurements to run")
     args = parser.parse_args()
+    parts = set(args.parts.split(","))
 
-    model, obs, noise = tiny_batch(args.batch)
+    if "extraction" in parts:
+        extraction_rate(args.batch, args.repeats)
+    if "tsne" in parts:
+        compare_tsne(args.points, args.repeats)
+    if "probes" in parts:
+        probe_fits(args.repeats)
+
+
+def extraction_rate(batch: int, repeats: int) -> None:
+    model, obs, noise = tiny_batch(batch)
     for threads in (1, 2):
         torch.set_num_threads(threads)
         for step in ("first", "mean"):
             spec = ExtractSpec(step=step)
             run_batch(model, obs, noise, spec)  # warm-up
-            seconds = median_seconds(lambda spec=spec: run_batch(model, obs, noise, spec), args.repeats)
+            seconds = median_seconds(lambda spec=spec: run_batch(model, obs, noise, spec), repeats)
             print(
-                f"extraction tiny, 2 cameras, batch {args.batch}, step={step}, {threads} torch thread(s): "
-                f"{args.batch / seconds:.1f} frames/s",
+                f"extraction tiny, 2 cameras, batch {batch}, step={step}, {threads} torch thread(s): "
+                f"{batch / seconds:.1f} frames/s",
                 flush=True,
             )
 
-    x, labels = clusters(args.points)
-    t_open = median_seconds(lambda: tsne(x, "opentsne"), args.repeats)
-    t_sk = median_seconds(lambda: tsne(x, "sklearn"), args.repeats)
+
+def compare_tsne(points: int, repeats: int) -> None:
+    x, _ = clusters(points)
+    t_open = median_seconds(lambda: tsne(x, "opentsne"), repeats)
+    t_sk = median_seconds(lambda: tsne(x, "sklearn"), repeats)
     print(
-        f"t-SNE {args.points} points x {x.shape[1]} dims (1 thread each): openTSNE {t_open:.1f} s, "
+        f"t-SNE {points} points x {x.shape[1]} dims (1 thread each): openTSNE {t_open:.1f} s, "
         f"scikit-learn {t_sk:.1f} s, sklearn/openTSNE = {t_sk / t_open:.2f}x",
         flush=True,
     )
 
+
+def probe_fits(repeats: int) -> None:
     frames, k = 5000, 10
     feats, hard = clusters(frames, groups=k, seed=1)
     soft = np.eye(k, dtype=np.float32)[hard]
     episodes = np.arange(frames) // 100
-    t_kl = median_seconds(lambda: linear_kl_probe(feats, soft, episodes), args.repeats)
-    t_lr = median_seconds(lambda: logistic_probe(feats, hard, episodes), args.repeats)
+    t_kl = median_seconds(lambda: linear_kl_probe(feats, soft, episodes), repeats)
+    t_lr = median_seconds(lambda: logistic_probe(feats, hard, episodes), repeats)
     print(
         f"probe fit on {frames} frames x {feats.shape[1]} dims, K={k} (probe + shuffled control): "
-        f"linear KL (L-BFGS) {t_kl:.2f} s, logistic regression {t_lr:.2f} s"
+        f"linear KL (scipy L-BFGS) {t_kl:.2f} s, logistic regression {t_lr:.2f} s"
     )
 
 

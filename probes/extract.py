@@ -332,18 +332,18 @@ def run_batch(
         if key in ("attn_heads", "depth_heads"):
             out[key] = reduced[0][key]
         elif key == "argmax":
-            out[key] = _mean_step_argmax(records, model, layers)
+            out[key] = _mean_step_argmax(records, model, layers, torch.zeros_like(reduced[0][key]))
         else:
             out[key] = torch.stack([r[key] for r in reduced]).mean(0)
     return out
 
 
-def _mean_step_argmax(records: list[Record], model: Pi0Model, layers: list[int]) -> torch.Tensor:
-    """Argmax over image keys of the step-averaged attention of each action query."""
+def _mean_step_argmax(
+    records: list[Record], model: Pi0Model, layers: list[int], out: torch.Tensor
+) -> torch.Tensor:
+    """Argmax over image keys of the step-averaged attention of each action query, into `out` [B, L, N, A]."""
     layout = model.key_layout()
     q0 = layout.actions.start - layout.prefix_len
-    first = _reduce(model, records[0], layers)["argmax"]
-    out = torch.zeros_like(first)
     for i, layer in enumerate(layers):
         place = records[0].place_for(layer, "head_out")
         if "pattern" not in records[0].places[place]:

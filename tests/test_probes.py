@@ -153,6 +153,31 @@ def test_records_do_not_depend_on_batching(model, data, records, tmp_path):
     np.testing.assert_array_equal(a.argmax, b.argmax)
 
 
+def test_mean_over_steps_is_the_mean_of_the_step_records(model, data, tmp_path):
+    frames = open_frames(data, model)
+    session = Session.open(tmp_path / "s", create=True)
+    steps = [extract_episode(model, frames, 2, session, ExtractSpec(step=k, num_steps=2)) for k in (0, 1)]
+    mean = extract_episode(model, frames, 2, session, ExtractSpec(step="mean", num_steps=2))
+    np.testing.assert_allclose(mean.head_out, (steps[0].head_out + steps[1].head_out) / 2, atol=1e-5)
+    np.testing.assert_allclose(
+        mean.skill_logits, (steps[0].skill_logits + steps[1].skill_logits) / 2, atol=1e-5
+    )
+    first = extract_episode(model, frames, 2, session, ExtractSpec(num_steps=2))  # t=1 alone
+    np.testing.assert_allclose(first.head_out, steps[0].head_out, atol=1e-5)
+
+
+def test_plain_pi0_is_ranked_over_every_head_of_every_layer(data, session):
+    pi0 = guided("pi0")
+    perturb_weights(pi0)
+    records = extract(pi0, open_frames(data, pi0), session, episodes=[0], progress=False)
+    table = grounding(records, pi0.guidance)
+    L, N = pi0.config.expert.depth, pi0.config.expert.num_heads
+    assert len(table["per_head"]) == L * N and records[0].places == [f"expert.{i}.attn" for i in range(L)]
+    masses = [r["mass"] for r in table["per_head"]]
+    assert masses == sorted(masses, reverse=True)
+    assert table["object"]["layers"] == [4, 5] and table["object"]["heads"] == [0, 1]
+
+
 def test_extracted_mass_equals_the_loss_definition(model, data, records):
     """m from the reduced record == guidedvla.losses.object_mass on the full captured pattern."""
     frames = open_frames(data, model)
