@@ -85,7 +85,8 @@ def test_report_writes_html_figures_and_the_documented_keys(setup):
     figures += list(on_disk["figures"]["sweeps"].values())
     assert len(figures) == 9 and all((root / "out" / f).stat().st_size > 1000 for f in figures)
     sources = re.findall(r'(?:src|href)="([^"]*)"', html)
-    assert len(sources) == 9 and all(s.startswith("data:image/png;base64,") for s in sources)  # self-contained
+    # self-contained: every image is inline, nothing is fetched
+    assert len(sources) == 9 and all(s.startswith("data:image/png;base64,") for s in sources)
 
 
 def test_probe_cli_prints_a_user_error_in_one_line(setup, capsys, tmp_path):
