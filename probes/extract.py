@@ -181,11 +181,10 @@ def model_id(session: Session, model: Pi0Model) -> str:
 # --- datasets --------------------------------------------------------------------------------------------------
 
 
-def _suite_skills(root: Path) -> int | None:
-    suite = root / "meta" / "suite.json"
-    if suite.is_file():
-        return len(json.loads(suite.read_text())["skills"])
-    return None
+def skill_names(root: str | Path) -> list[str] | None:
+    """The dataset's skill vocabulary (ids index it) from `meta/suite.json`, if it has one."""
+    suite = Path(root) / "meta" / "suite.json"
+    return list(json.loads(suite.read_text())["skills"]) if suite.is_file() else None
 
 
 def open_frames(root: str | Path, model: Pi0Model, cameras: Sequence[str] | None = None) -> FrameDataset:
@@ -195,7 +194,7 @@ def open_frames(root: str | Path, model: Pi0Model, cameras: Sequence[str] | None
     cameras = list(cameras or DEFAULT_CAMERAS[: cfg.num_cameras])
     num_skills = model.guidance.skill_num_classes if model.guidance.uses_skill else None
     if num_skills is None:
-        num_skills = _suite_skills(Path(root)) or model.guidance.skill_num_classes
+        num_skills = len(skill_names(root) or ()) or model.guidance.skill_num_classes
     try:
         return FrameDataset(
             root,

@@ -22,7 +22,7 @@ import torch
 from guidedvla.errors import UserError
 from guidedvla.model import Pi0Model
 from probes.embed import DEFAULT_TSNE, decoupling
-from probes.extract import EpisodeRecord, ExtractSpec, extract, load_model, open_frames
+from probes.extract import EpisodeRecord, ExtractSpec, extract, load_model, open_frames, skill_names
 from probes.grounding import GROUPS, grounding, head_groups, probe_layers
 from probes.skill import fit_linear_probe, skill_features, skill_head, skill_probes
 from probes.sweep import sweep_rows
@@ -179,17 +179,20 @@ def predicted_skills(
     return torch.softmax(probe.logits(x), -1).numpy(), "linear probe on f-bar"
 
 
-def skill_timeline(records, episode: int, model: Pi0Model, label: str, out: Path) -> str:
+def skill_timeline(
+    records, episode: int, model: Pi0Model, names: list[str] | None, label: str, out: Path
+) -> str:
     plt = _plt()
     rec = next(r for r in records if r.episode == episode)
     pred, source = predicted_skills(records, episode, model)
     K = pred.shape[1]
+    names = names if names and len(names) == K else [f"skill {k}" for k in range(K)]
     fig, axes = plt.subplots(2, 1, figsize=(8, 4), sharex=True)
     t = np.arange(rec.num_frames)
     colours = plt.get_cmap("tab10")(np.arange(K) % 10)
     axes[0].stackplot(t, rec.skill_soft.T, colors=colours)
     axes[0].set(ylabel="label", ylim=(0, 1), title=f"{label}: skill over episode {episode}")
-    axes[1].stackplot(t, pred.T, colors=colours, labels=[f"skill {k}" for k in range(K)])
+    axes[1].stackplot(t, pred.T, colors=colours, labels=names)
     axes[1].set(ylabel=source, ylim=(0, 1), xlabel="frame")
     axes[1].legend(fontsize=6, ncol=min(K, 5), loc="upper right")
     return _save(fig, out, f"{label}_skills")
@@ -246,7 +249,7 @@ def analyse(
     figures = {
         "heads": head_heatmaps(records, table, label, out),
         "tsne": embedding_figure(dec, label, out),
-        "skills": skill_timeline(records, keyframe_episode, model, label, out),
+        "skills": skill_timeline(records, keyframe_episode, model, skill_names(data), label, out),
     }
     figures["keyframes"], picks = keyframe_grid(
         model, frames, next(r for r in records if r.episode == keyframe_episode), label, out

@@ -24,7 +24,7 @@ CAMERAS = ("front", "wrist")
 SIZE = 56  # tests.helpers.MINI: 56 px at patch 14 -> 4x4 patches per view
 
 
-def dataset_features(masks: bool = True) -> dict[str, dict]:
+def dataset_features(masks: bool = True, skills: bool = True) -> dict[str, dict]:
     out: dict[str, dict] = {}
     for cam in CAMERAS:
         out[f"observation.images.{cam}"] = {"dtype": "video", "shape": [SIZE, SIZE, 3], "names": None}
@@ -34,15 +34,18 @@ def dataset_features(masks: bool = True) -> dict[str, dict]:
             out[f"observation.object_mask.{cam}"] = {"dtype": "uint8", "shape": [SIZE, SIZE], "names": None}
     out["observation.state"] = {"dtype": "float32", "shape": [4], "names": None}
     out["action"] = {"dtype": "float32", "shape": [4], "names": None}
-    out["observation.skill_id"] = {"dtype": "int64", "shape": [1], "names": None}
+    if skills:
+        out["observation.skill_id"] = {"dtype": "int64", "shape": [1], "names": None}
     return out
 
 
-def write_dataset(root: Path, episodes: int = 3, length: int = 8, masks: bool = True) -> Path:
+def write_dataset(
+    root: Path, episodes: int = 3, length: int = 8, masks: bool = True, skills: bool = True
+) -> Path:
     """A tiny annotated LeRobot v3 dataset written with the real writer (parquet + mp4): a bright square moves
     over a dark front view and its pixels are the object mask; the wrist view's mask is empty (unlabelled);
     skill ids run through 1, 2, 3 in consecutive segments (K = 4 with the null class 0)."""
-    with LeRobotV3Writer.open_or_create(root, fps=10, features=dataset_features(masks)) as writer:
+    with LeRobotV3Writer.open_or_create(root, fps=10, features=dataset_features(masks, skills)) as writer:
         for e in range(episodes):
             rng = np.random.default_rng(e)
             rgb = (rng.random((length, SIZE, SIZE, 3)) * 60).astype(np.uint8)
@@ -59,6 +62,8 @@ def write_dataset(root: Path, episodes: int = 3, length: int = 8, masks: bool = 
                 "action": rng.normal(size=(length, 4)).astype(np.float32),
                 "observation.skill_id": np.minimum(1 + 3 * np.arange(length) // length, 3),
             }
+            if not skills:
+                del frames["observation.skill_id"]
             if masks:
                 frames["observation.object_mask.front"] = mask
                 frames["observation.object_mask.wrist"] = np.zeros_like(mask)
@@ -229,9 +234,12 @@ def test_uniform_attention_gives_the_mask_fraction():
         assert row["mass"] == pytest.approx(table["mask_fraction"], rel=1e-3)
 
 
-def test_dataset_without_masks_is_a_user_error(model, tmp_path):
+def test_dataset_without_masks_or_skill_labels_is_a_user_error(model, tmp_path):
     root = write_dataset(tmp_path / "nomask", episodes=1, length=3, masks=False)
     with pytest.raises(UserError, match="no object masks"):
+        open_frames(root, model)
+    root = write_dataset(tmp_path / "noskill", episodes=1, length=3, skills=False)
+    with pytest.raises(UserError, match="no feature 'observation.skill_id'"):
         open_frames(root, model)
 
 
