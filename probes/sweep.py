@@ -6,8 +6,9 @@ factor's strength, measure the factor quality the model actually reaches, and it
 - skill: fine-tune with the soft-accuracy control loss to a target gamma (`skill_control_gamma=gamma`);
   quality = the skill head's measured soft accuracy on the labels (and the paper's linear probe on f-bar).
 - depth: mix the depth features with matched noise, f~ = delta f + (1 - delta) eps (`MixDepth(delta)`), at
-  inference only or also while fine-tuning; quality = R^2 of a ridge probe reading the true depth of each
-  depth-token cell from the depth heads' outputs (held-out episodes), beside the nominal delta.
+  inference only, or also while fine-tuning (fresh noise per batch, `NoisyDepthEncoder`); the fine-tuned model
+  is measured and rolled out with the same mixing. Quality = R^2 of a ridge probe reading the true depth of
+  each depth-token cell from the depth heads' outputs (held-out episodes), beside the nominal delta.
 
 Each (factor, level, mode) is a `sessions` cell (claim -> finish | fail) whose params hold everything the result
 depends on, so a finished cell is never rerun and an interrupted one (its process died) is rerun from its last
@@ -19,7 +20,6 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
-import inspect
 import math
 import multiprocessing
 from collections.abc import Callable, Sequence
@@ -34,6 +34,7 @@ from guidedvla.checkpoint import save_checkpoint
 from guidedvla.config import GuidanceConfig
 from guidedvla.errors import UserError
 from guidedvla.model import Pi0Model
+from guidedvla.model.depth import mix_with_noise
 from probes.extract import ExtractSpec, extract, load_model, model_extras, open_frames
 from probes.grounding import grounding, probe_layers
 from probes.skill import linear_kl_probe, skill_features, skill_head, split_by_episode
@@ -244,6 +245,20 @@ def default_finetune(model: Pi0Model, data: str | Path, **kwargs) -> Pi0Model:
     return finetune(model, data, **kwargs)
 
 
+class NoisyDepthEncoder(torch.nn.Module):
+    """The frozen depth encoder with its features mixed with matched noise, `mix_with_noise(f, delta)`, fresh
+    noise on every call (seeded by seed + call count): what a depth cell fine-tunes on."""
+
+    def __init__(self, inner: torch.nn.Module, delta: float, seed: int):
+        super().__init__()
+        self.inner, self.delta, self.seed, self.calls = inner, float(delta), int(seed), 0
+        self.feature_dim = inner.feature_dim
+
+    def features(self, images: torch.Tensor) -> torch.Tensor:
+        self.calls += 1
+        return mix_with_noise(self.inner.features(images), self.delta, self.seed + self.calls)
+
+
 def _finetune(fn: FinetuneFn, model, data, config: SweepConfig, level: float) -> Pi0Model:
     kwargs: dict[str, Any] = {
         "guidance": cell_guidance(model.guidance, config.factor, level),
@@ -251,13 +266,16 @@ def _finetune(fn: FinetuneFn, model, data, config: SweepConfig, level: float) ->
         "batch_size": config.batch_size,
         "seed": config.seed,
     }
-    if config.factor == "depth":
-        if "intervene" not in inspect.signature(fn).parameters:
-            raise UserError(
-                "this fine-tuning function cannot mix depth features; run the depth sweep with --mode inference"
-            )
-        kwargs["intervene"] = cell_interventions(config, level)
-    return fn(model, data, **kwargs)
+    if config.factor != "depth":
+        return fn(model, data, **kwargs)
+    clean = model.depth_encoder
+    model.depth_encoder = NoisyDepthEncoder(clean, level, config.seed)
+    try:
+        tuned = fn(model, data, **kwargs)
+    finally:
+        model.depth_encoder = clean
+    tuned.depth_encoder = clean  # the checkpoint keeps the clean encoder; measure and evaluate mix it again
+    return tuned
 
 
 def run_cell(
@@ -288,7 +306,7 @@ def run_cell(
         outcome = evaluate(
             model,
             extras=extras,
-            intervene=cell_interventions(config, level) if config.mode == "inference" else [],
+            intervene=cell_interventions(config, level),
             tasks=config.tasks or dataset_tasks(data),
             condition=config.condition,
             episodes=config.episodes,

@@ -41,6 +41,15 @@ def fake_evaluate(model, *, extras, intervene, tasks, condition, episodes, seed)
     return {"successes": int(actions.abs().sum() * 1000) % (episodes + 1), "episodes": episodes}
 
 
+def depth_finetune(model, data, *, guidance, steps, batch_size, seed):
+    """Records whether the features the depth heads read while fine-tuning are the clean ones."""
+    images = torch.zeros(1, 3, 56, 56)
+    CALLS["noisy_features"] = not torch.equal(
+        model.depth_encoder.features(images), model.depth_encoder.inner.features(images)
+    )
+    return copy.deepcopy(model)
+
+
 def killed_evaluate(model, **kwargs):
     os._exit(9)  # the process dies mid-cell, after its fine-tuned model was saved
 
@@ -106,6 +115,26 @@ def test_depth_cells_run_in_a_process_pool_like_inline(setup):
     assert strip(pooled) == strip(inline)
     assert [r["level"] for r in pooled] == [0.0, 1.0]
     assert all(r["quality"]["metric"] == "depth probe R^2" for r in pooled)
+
+
+def test_depth_finetune_cells_train_on_mixed_features_and_keep_the_clean_encoder(setup):
+    root, ckpt, data = setup
+    config = SweepConfig("depth", levels=(0.25,), episodes=2, finetune_steps=1)
+    (row,) = run_sweep(
+        config,
+        ckpt,
+        data,
+        root / "depth-ft",
+        workers=0,
+        finetune_fn=depth_finetune,
+        evaluate_fn=fake_evaluate,
+    )
+    assert CALLS["noisy_features"] and row["mode"] == "finetune"
+    (saved,) = (root / "depth-ft" / "models").glob("depth-finetune-*.safetensors")
+    from guidedvla.checkpoint import load_checkpoint
+
+    tuned, _ = load_checkpoint(saved)
+    assert type(tuned.depth_encoder).__name__ == "TinyDepthNet"
 
 
 def test_cells_run_as_ray_tasks_on_a_local_cluster(setup):
