@@ -19,7 +19,8 @@ from guidedvla.errors import UserError
 from probes.extract import EpisodeRecord
 from probes.grounding import head_groups, probe_layers
 
-# bench_probes.py measures both on 10k points side by side; openTSNE (FFT-accelerated gradients) was the faster.
+# benchmarks/bench_probes.py, 10k points x 16 dims, one thread each, medians of 3 on the shared 2-core machine:
+# openTSNE 111 s, scikit-learn 334 s (3.0x): openTSNE is the default.
 DEFAULT_TSNE = "opentsne"
 
 

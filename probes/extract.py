@@ -85,29 +85,19 @@ class EpisodeRecord:
     task: str
     layers: list[int]  # [L] expert layer indices
     places: list[str]  # [L] canonical place of each layer's record
-    attn: (
-        np.ndarray
-    )  # [T, L, N, V, P] float16: action queries' attention over image patches, mean over queries
+    attn: np.ndarray  # [T, L, N, V, P] float16: attention over image patches, mean over action queries
     attn_heads: np.ndarray  # [L, N] bool: the head attends the joint keys at that layer (depth heads do not)
-    argmax: (
-        np.ndarray
-    )  # [T, L, N, A] int16: per action query, the image key (v*P + p) with the most attention
+    argmax: np.ndarray  # [T, L, N, A] int16: per action query, the image key v*P + p it attends most
     head_out: np.ndarray  # [T, L, N, H] float32: per-head outputs before o_proj, mean over action queries
-    depth_attn: (
-        np.ndarray | None
-    )  # [T, L, N, Td] float16: attention over depth tokens, mean over action queries
+    depth_attn: np.ndarray | None  # [T, L, N, Td] float16: over the depth tokens, mean over action queries
     depth_heads: np.ndarray | None  # [L, N] bool: the head attends the depth tokens at that layer
     skill_logits: np.ndarray | None  # [T, K] the skill head's logits (GuidedVLA with a skill head)
     object_maps: np.ndarray  # [T, V, P] bool: patch targets of the frame (stage-aware mask >= tau)
-    object_valid: (
-        np.ndarray
-    )  # [T, V] bool: the view has a labelled, non-empty mask (the loss's validity rule)
+    object_valid: np.ndarray  # [T, V] bool: the view has a labelled, non-empty mask (loss validity rule)
     image_masks: np.ndarray  # [T, V] bool: the camera is present (a missing camera's keys are never attended)
     skill_soft: np.ndarray | None  # [T, K] soft skill labels (histogram over the action chunk)
     skill_id: np.ndarray | None  # [T] int64 the skill id at the frame
-    depth_target: (
-        np.ndarray | None
-    )  # [T, Td] mean metric depth of the primary camera in each depth-token cell
+    depth_target: np.ndarray | None  # [T, Td] mean depth (m) of camera 0 in each depth-token cell
 
     @property
     def num_frames(self) -> int:

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from guidedvla.demo import resolve
 from guidedvla.errors import UserError
 from guidedvla.model import Pi0Model
 from probes.embed import DEFAULT_TSNE, decoupling
@@ -233,6 +234,7 @@ def analyse(
     progress: bool,
 ) -> dict:
     """Every probe on one checkpoint; returns its results.json section (figure names included)."""
+    path = resolve(path)
     model = load_model(session, path)
     frames = open_frames(data, model)
     started = time.perf_counter()
