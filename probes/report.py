@@ -62,7 +62,7 @@ def head_heatmaps(records: Sequence[EpisodeRecord], table: dict, label: str, out
         i = records[0].layers.index(row["layer"])
         for k in grids:
             grids[k][i, row["head"]] = row[k]
-    fig, axes = plt.subplots(1, 2, figsize=(2 + 0.6 * N * 2, 1.5 + 0.35 * L))
+    fig, axes = plt.subplots(1, 2, figsize=(3 + 1.3 * N, 1.5 + 0.35 * L), layout="constrained")
     for ax, (k, title) in zip(axes, (("mass", "mass inside mask m"), ("hit", "argmax-hit")), strict=True):
         im = ax.imshow(grids[k], vmin=0, vmax=1, cmap="viridis", aspect="auto")
         ax.set(title=f"{label}: {title}", xlabel="head", ylabel="layer", xticks=range(N), yticks=range(L))
