@@ -45,7 +45,8 @@ DEFAULT_LEVELS = {"object": (0.25, 0.5, 0.75, 1.0), "skill": (0.25, 0.5, 0.75, 1
 
 # finetune_fn(model, data_root, *, guidance, steps, batch_size, seed[, intervene]) -> fine-tuned copy
 FinetuneFn = Callable[..., Pi0Model]
-# evaluate_fn(model, *, extras, intervene, tasks, condition, episodes, seed) -> {"successes": int, "episodes": int}
+# evaluate_fn(model, *, extras, intervene, data, tasks (None: the dataset's), condition, episodes, seed)
+#   -> {"successes": int, "episodes": int}
 EvaluateFn = Callable[..., dict]
 
 
@@ -208,12 +209,14 @@ def rollout_success(
     *,
     extras: dict[str, str],
     intervene: Sequence,
-    tasks: Sequence[str],
+    data: str | Path,
+    tasks: Sequence[str] | None,
     condition: str,
     episodes: int,
     seed: int,
 ) -> dict:
-    """Closed-loop success on the built-in suite (`guidedvla.rollout.evaluate`, the checkpoint's processor)."""
+    """Closed-loop success on the built-in suite (`guidedvla.rollout.evaluate`, the checkpoint's processor) on
+    `tasks`, by default the suite tasks the dataset was collected on."""
     from guidedvla import rollout
     from guidedvla.sim.perturb import Perturbation
 
@@ -227,7 +230,7 @@ def rollout_success(
     result = rollout.evaluate(
         InterventionPolicy(model, intervene),
         processor,
-        list(tasks),
+        list(tasks or dataset_tasks(data)),
         [Perturbation.parse(condition)],
         episodes,
         seed=rollout.DEFAULT_EVAL_SEED + seed,
@@ -307,7 +310,8 @@ def run_cell(
             model,
             extras=extras,
             intervene=cell_interventions(config, level),
-            tasks=config.tasks or dataset_tasks(data),
+            data=data,
+            tasks=config.tasks,
             condition=config.condition,
             episodes=config.episodes,
             seed=config.seed,

@@ -32,7 +32,7 @@ def fake_finetune(model, data, *, guidance, steps, batch_size, seed):
     return tuned
 
 
-def fake_evaluate(model, *, extras, intervene, tasks, condition, episodes, seed):
+def fake_evaluate(model, *, extras, intervene, data, tasks, condition, episodes, seed):
     """Stands in for closed-loop rollouts: a success count that depends on the policy's actions."""
     CALLS["evaluate"] += 1
     obs = random_observation(model.config, batch=1, seed=seed)
