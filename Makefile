@@ -10,7 +10,7 @@ setup: .venv/.setup-done
 	touch $@
 
 demo: setup
-	$(PY) -m guidedvla.cli demo
+	.venv/bin/guidedvla-workbench --demo
 
 test: setup
 	$(PY) -m pytest -q -x --durations=15

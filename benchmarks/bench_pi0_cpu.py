@@ -6,7 +6,7 @@ Weights are random (no checkpoint can be fetched): built on the meta device, the
 N(0, 0.02). The expert's `lm_head` (263M parameters that pi0 never uses; loaders tolerate its absence) is left
 unallocated, which is one of the memory savings.
 
-    .venv/bin/python benchmarks/bench_pi0_cpu.py
+    .venv/bin/python benchmarks/bench_pi0_cpu.py [THREADS]
 """
 
 from __future__ import annotations
@@ -30,6 +30,8 @@ def peak_rss_gb() -> float:
 
 
 def main() -> None:
+    if len(sys.argv) > 1:
+        torch.set_num_threads(int(sys.argv[1]))
     cfg = preset("pi0")
     t0 = time.perf_counter()
     with torch.device("meta"):

@@ -42,6 +42,9 @@ def atomic_save_file(tensors: dict[str, torch.Tensor], path: str | Path, metadat
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a checkpoint is an ordinary shareable file
     try:
         save_file(tensors, tmp, metadata=metadata)
         with open(tmp, "rb") as f:
