@@ -128,10 +128,23 @@ def _threads(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def _resolving_data(func):
+    """`--data demo:data` names the shipped demo episodes (guidedvla.demo); resolve it before the command runs."""
+
+    def command(args) -> int:
+        if getattr(args, "data", None):
+            from guidedvla.demo import resolve
+
+            args.data = str(resolve(args.data))
+        return func(args)
+
+    return command
+
+
 def probe_main(argv: list[str] | None = None) -> int:
     args = probe_parser().parse_args(argv)
     torch.set_num_threads(args.threads)
-    return run(args.func, args)
+    return run(_resolving_data(args.func), args)
 
 
 def cmd_sweep(args) -> int:
@@ -192,7 +205,7 @@ def sweep_parser() -> argparse.ArgumentParser:
 def sweep_main(argv: list[str] | None = None) -> int:
     args = sweep_parser().parse_args(argv)
     torch.set_num_threads(args.threads)
-    return run(args.func, args)
+    return run(_resolving_data(args.func), args)
 
 
 if __name__ == "__main__":

@@ -15,12 +15,24 @@ from pathlib import Path
 
 def load(path: Path) -> tuple[str, dict]:
     data = json.loads(path.read_text())
-    name = path.stem.removeprefix("eval_")
+    name = path.stem.removeprefix("eval_").removeprefix("perturb_")
     return name, {(r["task"], r["condition"]): r for r in data["summary"]}
 
 
+def merged(files: list[Path]) -> list[tuple[str, dict]]:
+    """One entry per variant; where two files hold the same cell, the one with more episodes wins."""
+    runs: dict[str, dict] = {}
+    for p in files:
+        name, cells = load(p)
+        into = runs.setdefault(name, {})
+        for key, r in cells.items():
+            if key not in into or r["episodes"] > into[key]["episodes"]:
+                into[key] = r
+    return list(runs.items())
+
+
 def table(files: list[Path], task: str = "all") -> str:
-    runs = [load(p) for p in files]
+    runs = merged(files)
     conditions = list(dict.fromkeys(c for _, cells in runs for (t, c) in cells if t == task))
     lines = ["| variant | " + " | ".join(conditions) + " |", "|---" * (len(conditions) + 1) + "|"]
     for name, cells in runs:
@@ -37,7 +49,7 @@ def table(files: list[Path], task: str = "all") -> str:
 
 
 def per_task(files: list[Path], condition: str = "none") -> str:
-    runs = [load(p) for p in files]
+    runs = merged(files)
     tasks = list(dict.fromkeys(t for _, cells in runs for (t, c) in cells if c == condition))
     lines = ["| variant | " + " | ".join(tasks) + " |", "|---" * (len(tasks) + 1) + "|"]
     for name, cells in runs:

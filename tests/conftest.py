@@ -7,14 +7,13 @@ import torch
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("LP_NUM_THREADS", "0")
 
-SHARED = Path(__file__).resolve().parents[2] / "shared"
-FIXTURES = Path(os.environ.get("GUIDEDVLA_FIXTURES", SHARED / "fixtures"))
+from tests.fixture_paths import FIXTURES
 
 
 @pytest.fixture(scope="session")
 def fixtures_dir() -> Path:
-    if not FIXTURES.exists():
-        pytest.skip(f"reference fixtures not found at {FIXTURES} (set GUIDEDVLA_FIXTURES)")
+    if FIXTURES is None:
+        pytest.skip("reference fixtures (shared/fixtures) not found; set GUIDEDVLA_FIXTURES")
     return FIXTURES
 
 

@@ -16,11 +16,11 @@ from guidedvla.observation import GuidanceTargets, Observation
 from guidedvla.tokenizer import WordTokenizer
 
 REPO = Path(__file__).resolve().parents[1]
-FIXTURES = next(
-    p / "fixtures" / "lerobot_v3"
-    for p in (REPO / "shared", REPO.parent / "shared")
-    if (p / "fixtures").exists()
-)
+from tests.fixture_paths import FIXTURES as _SHARED  # noqa: E402
+
+if _SHARED is None:
+    pytest.skip("shared/fixtures not found; set GUIDEDVLA_FIXTURES", allow_module_level=True)
+FIXTURES = _SHARED / "lerobot_v3"
 SAMPLE = FIXTURES / "sample_a"
 EXPECTED = json.loads((FIXTURES / "sample_a.expected.json").read_text())
 CAMERAS = ("observation.images.front", "observation.images.wrist", "observation.images.extra")

@@ -164,6 +164,9 @@ class LeRobotV3Dataset:
     """
 
     def __init__(self, root: str | Path, cache_episodes: int = 16):
+        from guidedvla.demo import resolve
+
+        root = resolve(root)  # `demo:data`: the shipped demo episodes
         self.root = Path(root)
         self.info = read_info(self.root)
         self.fps = float(self.info["fps"])
