@@ -22,3 +22,12 @@ def test_bad_checkpoint_is_one_sentence_not_a_traceback(tmp_path, capsys):
 def test_unknown_preset_is_one_sentence(capsys):
     assert main(["inspect", "--preset", "huge"]) == 2
     assert "unknown model preset 'huge'" in capsys.readouterr().err
+
+
+def test_inspect_reads_a_real_dataset_frame(tmp_path, capsys, fixtures_dir):
+    save_checkpoint(tmp_path / "m.safetensors", guided("all"))
+    data = str(fixtures_dir / "lerobot_v3" / "sample_a")
+    assert main(["inspect", "--ckpt", str(tmp_path / "m.safetensors"), "--data", data, "--frame", "3"]) == 0
+    assert "episode 0 frame 3" in capsys.readouterr().out
+    assert main(["inspect", "--ckpt", str(tmp_path / "m.safetensors"), "--data", data, "--episode", "9"]) == 2
+    assert "--episode 9 --frame 0 is not in" in capsys.readouterr().err

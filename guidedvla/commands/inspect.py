@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 
 import torch
 
@@ -17,8 +18,41 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ckpt", help="checkpoint (.safetensors, lerobot folder); default: a random model")
     p.add_argument("--preset", default="tiny", help="model size when no --ckpt is given (default: tiny)")
     p.add_argument("--variant", default="all", help="guidance variant of the random model (default: all)")
+    p.add_argument(
+        "--data", help="a LeRobot v3 dataset (e.g. demo:data): inspect a real frame instead of noise"
+    )
+    p.add_argument("--episode", type=int, default=0)
+    p.add_argument("--frame", type=int, default=0)
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=run)
+
+
+def dataset_observation(model, extras: dict, root: str, episode: int, frame: int) -> tuple[Observation, str]:
+    """One frame of a dataset as the model sees it, tokenised with the checkpoint's own tokenizer."""
+    from guidedvla.data.batches import Collate, FrameDataset
+    from guidedvla.tokenizer import WordTokenizer
+
+    cfg = model.config
+    frames = FrameDataset(
+        root,
+        image_size=cfg.vision.image_size,
+        patch_size=cfg.vision.patch_size,
+        horizon=cfg.action_horizon,
+        object_targets=False,
+    )
+    items = frames.episode_items(episode) if 0 <= episode < frames.source.num_episodes else None
+    if items is None or not 0 <= frame < len(items):
+        raise UserError(
+            f"--episode {episode} --frame {frame} is not in {root}; it has "
+            f"{frames.source.num_episodes} episodes"
+        )
+    if "processor" in extras:
+        tokenizer = WordTokenizer.from_json(json.dumps(json.loads(extras["processor"])["tokenizer"]))
+    else:
+        tokenizer = WordTokenizer.from_texts(list(frames.source.tasks))
+    item = frames[items[frame]]
+    batch = Collate(tokenizer, cfg.max_token_len)([item])
+    return batch.observation, f"episode {episode} frame {frame}: {item['prompt']!r}"
 
 
 def random_observation(model, seed: int) -> Observation:
@@ -104,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
     if args.ckpt:
         from guidedvla.checkpoint import load_checkpoint
 
-        model, _ = load_checkpoint(args.ckpt)
+        model, extras = load_checkpoint(args.ckpt)
         source = args.ckpt
     else:
         try:
@@ -114,11 +148,17 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(str(err)) from None
         model = Pi0Model(cfg, guidance).eval()
         source = f"random {args.preset} model, variant {args.variant}"
-    obs = random_observation(model, args.seed)
+    extras = extras if args.ckpt else {}
+    if args.data:
+        obs, what = dataset_observation(model, extras, args.data, args.episode, args.frame)
+    else:
+        obs, what = random_observation(model, args.seed), "a random observation"
     capture = Capture(heads="all", path="auto")
     actions, trace = model.sample_actions(obs, capture=capture)
     record = trace.first
-    print(f"{source}: guided layers {list(model.guided_layers) or 'none'}, first denoising step (t=1)")
+    print(
+        f"{source} on {what}: guided layers {list(model.guided_layers) or 'none'}, first denoising step (t=1)"
+    )
     print(
         "mean attention mass of the action queries per key block (cam = image patches; depth = depth tokens;"
     )
@@ -126,6 +166,12 @@ def run(args: argparse.Namespace) -> int:
     print(format_table(head_table(model, record)))
     if "skill" in record.places:
         probs = torch.softmax(record.get("skill", "logits")[0], -1)
-        print("skill head distribution:", " ".join(f"{p:.3f}" for p in probs.tolist()))
+        names = json.loads(extras.get("skills", "[]")) or [str(k) for k in range(len(probs))]
+        if len(names) != len(probs):
+            names = [str(k) for k in range(len(probs))]
+        print(
+            "skill head distribution:",
+            " ".join(f"{n}={p:.3f}" for n, p in zip(names, probs.tolist(), strict=True)),
+        )
     print(f"sampled action chunk {tuple(actions.shape)}, first step: {actions[0, 0, :4].tolist()}")
     return 0
