@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from guidedvla.capture import Capture, Intervention, KeyLayout, Record, Trace
+from guidedvla.capture import Capture, Intervention, KeyLayout, MixDepth, Record, Trace
 from guidedvla.config import GuidanceConfig, Pi0Config
 from guidedvla.model.depth import DepthBranch, TinyDepthNet, mix_with_noise
 from guidedvla.model.gemma import (
@@ -256,8 +256,6 @@ class Pi0Model(nn.Module):
     def depth_kv(self, obs: Observation, intervene: Sequence[Intervention] = ()):
         if not self.guidance.uses_depth:
             return None
-        from guidedvla.capture import MixDepth
-
         feats = self.depth_features(obs)
         mix = next((i for i in intervene if isinstance(i, MixDepth)), None)
         if mix is not None:
