@@ -54,7 +54,10 @@ def main() -> None:
             "+head_outputs": Capture(heads="all", head_outputs=True),
             "all steps": Capture(heads="all", steps="all"),
         }
-        fns = {k: (lambda c=c: model.sample_actions(obs, noise=noise, capture=c)) for k, c in groups.items()}
+        fns = {
+            k: (lambda c=c, m=model, o=obs, n=noise: m.sample_actions(o, noise=n, capture=c))
+            for k, c in groups.items()
+        }
         med = interleaved_medians(fns, repeats=args.repeats)
         base = med["off"]
         print(f"{name}: LM {cfg.lm.width}x{cfg.lm.depth}, expert {cfg.expert.width}, guided layers "

@@ -10,7 +10,8 @@ import sys
 
 
 def main(path: str) -> None:
-    r = json.loads(open(path).read())
+    with open(path) as f:
+        r = json.load(f)
     rows = [
         ("object-region attention mass (object heads)", lambda m: m["grounding"]["object"]["mass"]),
         ("argmax-hit accuracy (object heads)", lambda m: m["grounding"]["object"]["hit"]),
@@ -19,7 +20,10 @@ def main(path: str) -> None:
         ("  chance / label-shuffled control", lambda m: (_probe(m)["linear_kl"]["chance"],
                                                           _probe(m)["linear_kl"]["shuffled"])),
         ("logistic regression on f-bar, accuracy", lambda m: _probe(m)["logreg"]["accuracy"]),
-        ("head-group kNN accuracy (chance)", lambda m: (m["decoupling"]["knn_accuracy"], m["decoupling"]["knn_chance"])),
+        (
+            "head-group kNN accuracy (chance)",
+            lambda m: (m["decoupling"]["knn_accuracy"], m["decoupling"]["knn_chance"]),
+        ),
         ("head-group silhouette", lambda m: m["decoupling"]["silhouette"]),
     ]
     models = r["models"]
