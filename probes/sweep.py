@@ -365,7 +365,9 @@ def run_sweep(
 
     workers: local processes (0 or 1: in this process). ray_address: run cells as Ray tasks on that cluster
     ("local" starts a 2-CPU local one). A cell that fails is recorded as failed and reported as an error."""
-    checkpoint, data = str(Path(checkpoint).resolve()), str(Path(data).resolve())
+    from guidedvla.demo import resolve
+
+    checkpoint, data = str(resolve(checkpoint).resolve()), str(resolve(data).resolve())  # demo:NAME too
     if not Path(checkpoint).exists():
         raise UserError(f"checkpoint {checkpoint} does not exist; pass a .safetensors file")
     session = Session.open(session_dir, create=True)
