@@ -1,38 +1,43 @@
 #!/usr/bin/env bash
 # Rebuild every demo asset from scratch: collect the suite, train the depth encoder, train stage 1 once, then
-# stage 2 for each variant, evaluate, and copy the shipped assets into guidedvla/assets/demo/.
+# stage 2 for each variant from it, evaluate, and copy the shipped assets into guidedvla/assets/demo/.
 #   bash scripts/build_demo.sh [RUN_DIR]      (resumable: rerun after an interruption)
-# Knobs (environment): EPISODES (per task, 12), STAGE1 (steps, 3000), STAGE2 (steps, 1500), EVAL_EPISODES (10),
-# VARIANTS ("pi0 object skill depth all mixture"), THREADS (torch threads, 1 on a busy machine).
+# Knobs (environment), defaults = the shipped demo (docs/results.md): EPISODES (per task, 12), STAGE1 (3000 steps),
+# STAGE2 (500 steps), DEPTH_STEPS (600), EVAL_EPISODES (5 per task in-domain; 2 per task and knob for pi0 and
+# GuidedVLA under level-1 perturbations), VARIANTS ("pi0 object skill depth all mixture"), THREADS (torch threads;
+# 1 is faster on a busy 2-core machine).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 RUN=${1:-runs/demo}
 EPISODES=${EPISODES:-12}
 STAGE1=${STAGE1:-3000}
-STAGE2=${STAGE2:-1500}
-EVAL_EPISODES=${EVAL_EPISODES:-10}
+STAGE2=${STAGE2:-500}
+DEPTH_STEPS=${DEPTH_STEPS:-600}
+EVAL_EPISODES=${EVAL_EPISODES:-5}
 VARIANTS=${VARIANTS:-"pi0 object skill depth all mixture"}
-THREADS=${THREADS:-0}
+THREADS=${THREADS:-1}
+PERTURB=camera:1,robot_init:1,language:1,lighting:1,texture:1,noise:1,layout:1,distractors:1
 export MUJOCO_GL=egl LP_NUM_THREADS=0
 G=.venv/bin/guidedvla
 mkdir -p "$RUN"
 
 $G collect --suite mt8 --episodes "$EPISODES" --out "$RUN/data" --workers 2
-[ -f "$RUN/depth_encoder.safetensors" ] || $G train-depth --data "$RUN/data" --out "$RUN/depth_encoder.safetensors"
+[ -f "$RUN/depth_encoder.safetensors" ] || $G train-depth --data "$RUN/data" --out "$RUN/depth_encoder.safetensors" \
+  --steps "$DEPTH_STEPS"
+# stage 1 once (plain flow matching), shared by every variant
+$G train --config demo --data "$RUN/data" --out "$RUN/stage1" --variant pi0 --stage1-steps "$STAGE1" \
+  --stage2-steps 0 --threads "$THREADS"
 for v in $VARIANTS; do
-  init=()
-  [ -f "$RUN/stage1/stage1/model.safetensors" ] && init=(--init "$RUN/stage1/stage1/model.safetensors")
-  if [ ${#init[@]} -eq 0 ]; then
-    # the first variant trains stage 1 (shared by all) in its own folder
-    $G train --config demo --data "$RUN/data" --out "$RUN/stage1" --variant pi0 --stage1-steps "$STAGE1" \
-      --stage2-steps 0 --threads "$THREADS"
-    init=(--init "$RUN/stage1/stage1/model.safetensors")
-  fi
   $G train --config demo --data "$RUN/data" --out "$RUN/$v" --variant "$v" --stage2-steps "$STAGE2" \
-    --depth-encoder "$RUN/depth_encoder.safetensors" --threads "$THREADS" "${init[@]}"
+    --depth-encoder "$RUN/depth_encoder.safetensors" --threads "$THREADS" --init "$RUN/stage1/stage1/model.safetensors"
   [ -f "$RUN/eval_$v.json" ] || $G eval --ckpt "$RUN/$v/model.safetensors" --suite mt8 --episodes "$EVAL_EPISODES" \
-    --out "$RUN/eval_$v.json"
+    --replan-every 10 --out "$RUN/eval_$v.json"
+  if [ "$v" = pi0 ] || [ "$v" = all ]; then
+    [ -f "$RUN/perturb_$v.json" ] || $G eval --ckpt "$RUN/$v/model.safetensors" --suite mt8 --episodes 2 \
+      --replan-every 10 --perturb "$PERTURB" --out "$RUN/perturb_$v.json"
+  fi
 done
+.venv/bin/python scripts/results_table.py "$RUN"/eval_*.json "$RUN"/perturb_*.json
 
 DEST=guidedvla/assets/demo
 mkdir -p "$DEST"
