@@ -87,7 +87,7 @@ PRESETS: dict[str, TrainConfig] = {
         log_every=1,
     ),
     # the demo recipe (docs/results.md): stage 1 once, then stage 2 per variant from it
-    "demo": TrainConfig(),
+    "demo": TrainConfig(stage1_steps=3000, stage2_steps=500),
 }
 
 
