@@ -1,6 +1,6 @@
 """Capture overhead: GuidedVLA `sample_actions` with object + skill + depth captures on vs off (target <= 1.10).
 
-    .venv/bin/python benchmarks/bench_capture.py [--repeats 7]
+.venv/bin/python benchmarks/bench_capture.py [--repeats 7]
 """
 
 from __future__ import annotations
@@ -15,22 +15,14 @@ sys.path.insert(0, str(Path(__file__).parent))
 from _timing import interleaved_medians  # noqa: E402
 
 from guidedvla.capture import Capture  # noqa: E402
+from guidedvla.commands.inspect import random_observation  # noqa: E402
 from guidedvla.config import GuidanceConfig, preset  # noqa: E402
 from guidedvla.model import Pi0Model  # noqa: E402
 from guidedvla.observation import Observation  # noqa: E402
 
 
 def observation(cfg, batch: int) -> Observation:
-    s = cfg.vision.image_size
-    masks = torch.ones(batch, cfg.num_cameras, dtype=torch.bool)
-    masks[:, -1] = False  # 2 cameras + a padded third, as the suite
-    return Observation(
-        images=torch.rand(batch, cfg.num_cameras, 3, s, s) * 2 - 1,
-        image_masks=masks,
-        tokens=torch.randint(4, cfg.vocab_size, (batch, cfg.max_token_len)),
-        token_masks=torch.ones(batch, cfg.max_token_len, dtype=torch.bool),
-        state=torch.randn(batch, cfg.action_dim),
-    )
+    return random_observation(cfg, seed=0, batch=batch)
 
 
 def main() -> None:
@@ -60,8 +52,10 @@ def main() -> None:
         }
         med = interleaved_medians(fns, repeats=args.repeats)
         base = med["off"]
-        print(f"{name}: LM {cfg.lm.width}x{cfg.lm.depth}, expert {cfg.expert.width}, guided layers "
-              f"{list(model.guided_layers)}; sample_actions median over {args.repeats} runs")
+        print(
+            f"{name}: LM {cfg.lm.width}x{cfg.lm.depth}, expert {cfg.expert.width}, guided layers "
+            f"{list(model.guided_layers)}; sample_actions median over {args.repeats} runs"
+        )
         for k, t in med.items():
             print(f"  {k:>16}: {t * 1e3:8.1f} ms   ratio vs off {t / base:5.3f}")
 

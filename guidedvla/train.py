@@ -133,16 +133,7 @@ def open_data(data: str | Path, model_cfg, skill_classes: int, seed: int):
     from guidedvla.data.lerobot_v3 import read_tasks
     from guidedvla.tokenizer import WordTokenizer
 
-    frames = FrameDataset(
-        data,
-        image_size=model_cfg.vision.image_size,
-        patch_size=model_cfg.vision.patch_size,
-        horizon=model_cfg.action_horizon,
-        num_skills=skill_classes,
-        cache_episodes=10**6,
-    )
-    if len(frames.cameras) > model_cfg.num_cameras:
-        frames.cameras = frames.cameras[: model_cfg.num_cameras]
+    frames = FrameDataset.for_model(data, model_cfg, num_skills=skill_classes, cache_episodes=10**6)
     train_eps, val_eps = split_episodes(frames.source.num_episodes, 0.07, seed)
     items = {e: np.array(frames.episode_items(e)) for e in frames.episodes}
     train_items = np.concatenate([items[e] for e in train_eps])

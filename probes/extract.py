@@ -186,14 +186,7 @@ def open_frames(root: str | Path, model: Pi0Model, cameras: Sequence[str] | None
     if num_skills is None:
         num_skills = len(skill_names(root) or ()) or model.guidance.skill_num_classes
     try:
-        return FrameDataset(
-            root,
-            cameras=cameras,
-            image_size=cfg.vision.image_size,
-            patch_size=cfg.vision.patch_size,
-            horizon=cfg.action_horizon,
-            num_skills=num_skills,
-        )
+        return FrameDataset.for_model(root, cfg, cameras=cameras, num_skills=num_skills)
     except KeyError as err:
         raise UserError(
             f"dataset {root} lacks the feature {err}; collect it with masks and skill labels"

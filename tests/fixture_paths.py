@@ -19,3 +19,12 @@ def find_fixtures() -> Path | None:
 
 
 FIXTURES = find_fixtures()
+
+
+def lerobot_v3_fixture() -> Path:
+    """`fixtures/lerobot_v3` (the dataset lerobot 0.6.1 wrote), or skip the calling test module without it."""
+    import pytest
+
+    if FIXTURES is None:
+        pytest.skip("shared/fixtures not found; set GUIDEDVLA_FIXTURES", allow_module_level=True)
+    return FIXTURES / "lerobot_v3"

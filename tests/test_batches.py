@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,13 +13,9 @@ from guidedvla.data.batches import Collate, EpisodeBlockSampler, FrameDataset, s
 from guidedvla.errors import UserError
 from guidedvla.observation import GuidanceTargets, Observation
 from guidedvla.tokenizer import WordTokenizer
+from tests.fixture_paths import lerobot_v3_fixture
 
-REPO = Path(__file__).resolve().parents[1]
-from tests.fixture_paths import FIXTURES as _SHARED  # noqa: E402
-
-if _SHARED is None:
-    pytest.skip("shared/fixtures not found; set GUIDEDVLA_FIXTURES", allow_module_level=True)
-FIXTURES = _SHARED / "lerobot_v3"
+FIXTURES = lerobot_v3_fixture()
 SAMPLE = FIXTURES / "sample_a"
 EXPECTED = json.loads((FIXTURES / "sample_a.expected.json").read_text())
 CAMERAS = ("observation.images.front", "observation.images.wrist", "observation.images.extra")

@@ -18,13 +18,9 @@ import pytest
 from guidedvla.data import lerobot_v3
 from guidedvla.data.lerobot_v3 import LeRobotV3Dataset, LeRobotV3Writer
 from guidedvla.errors import UserError
+from tests.fixture_paths import lerobot_v3_fixture
 
-REPO = Path(__file__).resolve().parents[1]
-from tests.fixture_paths import FIXTURES as _SHARED  # noqa: E402
-
-if _SHARED is None:
-    pytest.skip("shared/fixtures not found; set GUIDEDVLA_FIXTURES", allow_module_level=True)
-FIXTURES = _SHARED / "lerobot_v3"
+FIXTURES = lerobot_v3_fixture()
 SAMPLE = FIXTURES / "sample_a"
 EXPECTED = json.loads((FIXTURES / "sample_a.expected.json").read_text())
 FRONT, WRIST = "observation.images.front", "observation.images.wrist"

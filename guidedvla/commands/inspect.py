@@ -8,7 +8,7 @@ import json
 import torch
 
 from guidedvla.capture import Capture, Record
-from guidedvla.config import GuidanceConfig, preset
+from guidedvla.config import GuidanceConfig, Pi0Config, preset
 from guidedvla.errors import UserError
 from guidedvla.observation import Observation
 
@@ -33,21 +33,16 @@ def dataset_observation(model, extras: dict, root: str, episode: int, frame: int
     from guidedvla.tokenizer import WordTokenizer
 
     cfg = model.config
-    frames = FrameDataset(
-        root,
-        image_size=cfg.vision.image_size,
-        patch_size=cfg.vision.patch_size,
-        horizon=cfg.action_horizon,
-        object_targets=False,
-    )
+    frames = FrameDataset.for_model(root, cfg, object_targets=False)
     items = frames.episode_items(episode) if 0 <= episode < frames.source.num_episodes else None
     if items is None or not 0 <= frame < len(items):
         raise UserError(
-            f"--episode {episode} --frame {frame} is not in {root}; it has "
-            f"{frames.source.num_episodes} episodes"
+            f"--episode {episode} --frame {frame} is not in {root}; it has {frames.source.num_episodes} episodes"
         )
     if "processor" in extras:
-        tokenizer = WordTokenizer.from_json(json.dumps(json.loads(extras["processor"])["tokenizer"]))
+        from guidedvla.rollout import SuiteProcessor
+
+        tokenizer = SuiteProcessor.from_json(extras["processor"]).tokenizer
     else:
         tokenizer = WordTokenizer.from_texts(list(frames.source.tasks))
     item = frames[items[frame]]
@@ -55,19 +50,20 @@ def dataset_observation(model, extras: dict, root: str, episode: int, frame: int
     return batch.observation, f"episode {episode} frame {frame}: {item['prompt']!r}"
 
 
-def random_observation(model, seed: int) -> Observation:
-    cfg = model.config
+def random_observation(cfg: Pi0Config, seed: int = 0, batch: int = 1) -> Observation:
+    """Random images, tokens and state shaped for `cfg`; with 3 camera slots the third is padded out, as the
+    suite (2 cameras) feeds pi0."""
     gen = torch.Generator().manual_seed(seed)
     s = cfg.vision.image_size
-    masks = torch.ones(1, cfg.num_cameras, dtype=torch.bool)
+    masks = torch.ones(batch, cfg.num_cameras, dtype=torch.bool)
     if cfg.num_cameras == 3:
-        masks[0, 2] = False  # the suite has 2 cameras; the third slot is padded out as pi0 does
+        masks[:, 2] = False
     return Observation(
-        images=torch.rand(1, cfg.num_cameras, 3, s, s, generator=gen) * 2 - 1,
+        images=torch.rand(batch, cfg.num_cameras, 3, s, s, generator=gen) * 2 - 1,
         image_masks=masks,
-        tokens=torch.randint(4, cfg.vocab_size, (1, cfg.max_token_len), generator=gen),
-        token_masks=torch.ones(1, cfg.max_token_len, dtype=torch.bool),
-        state=torch.randn(1, cfg.action_dim, generator=gen),
+        tokens=torch.randint(4, cfg.vocab_size, (batch, cfg.max_token_len), generator=gen),
+        token_masks=torch.ones(batch, cfg.max_token_len, dtype=torch.bool),
+        state=torch.randn(batch, cfg.action_dim, generator=gen),
     )
 
 
@@ -152,7 +148,7 @@ def run(args: argparse.Namespace) -> int:
     if args.data:
         obs, what = dataset_observation(model, extras, args.data, args.episode, args.frame)
     else:
-        obs, what = random_observation(model, args.seed), "a random observation"
+        obs, what = random_observation(model.config, args.seed), "a random observation"
     capture = Capture(heads="all", path="auto")
     actions, trace = model.sample_actions(obs, capture=capture)
     record = trace.first

@@ -123,6 +123,19 @@ class FrameDataset(torch.utils.data.Dataset):
         self._cache: collections.OrderedDict[int, EpisodeArrays] = collections.OrderedDict()
         self.cache_episodes = cache_episodes
 
+    @classmethod
+    def for_model(cls, root: str | Path, config, **kwargs) -> FrameDataset:
+        """The dataset as a model with this `Pi0Config` sees it: its camera slots, image and patch size, and
+        action horizon; other FrameDataset arguments pass through."""
+        kwargs.setdefault("cameras", DEFAULT_CAMERAS[: config.num_cameras])
+        return cls(
+            root,
+            image_size=config.vision.image_size,
+            patch_size=config.vision.patch_size,
+            horizon=config.action_horizon,
+            **kwargs,
+        )
+
     def __len__(self) -> int:
         return int(self._starts[-1])
 

@@ -45,6 +45,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from PIL import Image
 
+from guidedvla.demo import resolve
 from guidedvla.errors import UserError
 
 CODEBASE_VERSION = "v3.0"
@@ -164,8 +165,6 @@ class LeRobotV3Dataset:
     """
 
     def __init__(self, root: str | Path, cache_episodes: int = 16):
-        from guidedvla.demo import resolve
-
         root = resolve(root)  # `demo:data`: the shipped demo episodes
         self.root = Path(root)
         self.info = read_info(self.root)
