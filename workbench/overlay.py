@@ -16,66 +16,18 @@ import numpy as np
 
 from guidedvla.data.annotate import resize_geometry
 
-# Perceptually ordered 9-stop ramps (matplotlib's viridis / magma / inferno / turbo stops), interpolated.
-_STOPS = {
-    "viridis": [
-        (68, 1, 84),
-        (71, 44, 122),
-        (59, 81, 139),
-        (44, 113, 142),
-        (33, 144, 141),
-        (39, 173, 129),
-        (92, 200, 99),
-        (170, 220, 50),
-        (253, 231, 37),
-    ],
-    "magma": [
-        (0, 0, 4),
-        (28, 16, 68),
-        (79, 18, 123),
-        (129, 37, 129),
-        (181, 54, 122),
-        (229, 80, 100),
-        (251, 135, 97),
-        (254, 194, 135),
-        (252, 253, 191),
-    ],
-    "inferno": [
-        (0, 0, 4),
-        (31, 12, 72),
-        (85, 15, 109),
-        (136, 34, 106),
-        (186, 54, 85),
-        (227, 89, 51),
-        (249, 140, 10),
-        (249, 201, 50),
-        (252, 255, 164),
-    ],
-    "turbo": [
-        (48, 18, 59),
-        (70, 107, 227),
-        (40, 187, 236),
-        (49, 242, 153),
-        (162, 252, 60),
-        (237, 208, 58),
-        (251, 128, 34),
-        (208, 47, 4),
-        (122, 4, 3),
-    ],
-}
-COLORMAPS = tuple(_STOPS)
+COLORMAPS = ("viridis", "magma", "inferno", "turbo")
 ABSOLUTE_SATURATION = 4.0  # "absolute" overlays saturate at 4x the uniform share
 
 
 @functools.cache
 def colormap_lut(name: str) -> np.ndarray:
-    """uint8 [256, 3] lookup table."""
-    if name not in _STOPS:
+    """uint8 [256, 3] lookup table of matplotlib's colormap `name`."""
+    if name not in COLORMAPS:
         raise ValueError(f"unknown colormap {name!r}; choose one of {COLORMAPS}")
-    stops = np.asarray(_STOPS[name], np.float64)
-    x = np.linspace(0, 1, len(stops))
-    t = np.linspace(0, 1, 256)
-    return np.stack([np.interp(t, x, stops[:, c]) for c in range(3)], 1).round().astype(np.uint8)
+    from matplotlib import colormaps
+
+    return (colormaps[name](np.linspace(0, 1, 256))[:, :3] * 255).round().astype(np.uint8)
 
 
 @functools.lru_cache(maxsize=64)
