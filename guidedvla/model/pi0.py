@@ -117,7 +117,6 @@ class PrefixCache:
     kv: list[tuple[torch.Tensor, torch.Tensor]]
     pad: torch.Tensor  # [B, P]
     depth_kv: list[tuple[torch.Tensor, torch.Tensor]] | None
-    prefix_embs: torch.Tensor | None = None
 
 
 @dataclasses.dataclass
@@ -246,7 +245,7 @@ class Pi0Model(nn.Module):
             positions,
             eager=self.attn_impl == "eager",
         )
-        return PrefixCache(kv=kv, pad=pad, depth_kv=self.depth_kv(obs, intervene), prefix_embs=embs)
+        return PrefixCache(kv=kv, pad=pad, depth_kv=self.depth_kv(obs, intervene))
 
     def depth_features(self, obs: Observation) -> torch.Tensor:
         """Frozen depth encoder on the primary camera (camera 0): [B, C, h, w]."""
@@ -353,7 +352,7 @@ class Pi0Model(nn.Module):
 
     # --- stages ----------------------------------------------------------------------------------------------
 
-    def _tap(self, capture, intervene, training_losses: bool, record: bool = True) -> Tap:
+    def _tap(self, capture, intervene, training_losses: bool) -> Tap:
         g, N = self.guidance, self.config.expert.num_heads
         want_skill = hasattr(self, "skill_head") and (
             training_losses or (capture is not None and capture.skill)
@@ -368,7 +367,6 @@ class Pi0Model(nn.Module):
             intervene=intervene,
             loss_object_heads=g.heads("object", N) if (training_losses and g.uses_object) else (),
             loss_skill_heads=g.heads("skill", N) if want_skill else (),
-            record_this_step=record,
         )
 
     def _skill_logits(self, tap: Tap) -> torch.Tensor | None:

@@ -160,11 +160,10 @@ class Tap:
         intervene: Sequence[Intervention] = (),
         loss_object_heads: tuple[int, ...] = (),
         loss_skill_heads: tuple[int, ...] = (),
-        record_this_step: bool = True,
     ):
         self.layout, self.guidance, self.guided_layers = layout, guidance, guided_layers
         self.num_heads = num_heads
-        self.capture = capture if record_this_step else None
+        self.capture = capture
         self.record = Record(layout) if self.capture is not None else None
         self.interventions = list(intervene)
         self.sites: dict[str, Site] = {}
@@ -176,13 +175,18 @@ class Tap:
             if isinstance(i, ControlOff)
             for layer in (guided_layers if i.layers is None else i.layers)
         }
-        self.mix_depth = next((i for i in self.interventions if isinstance(i, MixDepth)), None)
         self._loss_object_heads, self._loss_skill_heads = loss_object_heads, loss_skill_heads
         for i in self.interventions:
             if not isinstance(i, ScaleHeads | ClampObjectMass | MixDepth | ControlOff):
                 raise TypeError(f"unknown intervention {i!r}")
 
     def site(self, layer: int, path: str) -> Site | None:
+        if (
+            self.capture is None
+            and not self.interventions
+            and not (self._loss_object_heads or self._loss_skill_heads)
+        ):
+            return None  # an uninstrumented forward: every place runs the plain fused path
         guided = layer in self.guided_layers
         name = f"expert.{layer}.{path}"
         s = Site(name=name, layout=self.layout, record=self.record)
