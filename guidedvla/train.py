@@ -53,6 +53,7 @@ class TrainConfig:
     weight_decay: float = 0.01
     grad_clip: float = 1.0
     bf16: bool = False  # mixed precision (autocast); the paper found pure bf16 training broke pi0
+    augment_shift: int = 0  # stage 1 only: random shifts of up to this many pixels per view (random_shift)
     freeze_prefix_stage2: bool = True
     val_every: int = 250
     val_batches: int = 4
@@ -86,8 +87,8 @@ PRESETS: dict[str, TrainConfig] = {
         ckpt_every=2,
         log_every=1,
     ),
-    # the demo recipe (docs/results.md): stage 1 once, then stage 2 per variant from it
-    "demo": TrainConfig(stage1_steps=3000, stage2_steps=500),
+    # the demo recipe (docs/results.md): stage 1 once (with 4-pixel shift augmentation), then stage 2 per variant
+    "demo": TrainConfig(stage1_steps=10000, stage2_steps=500, augment_shift=4, val_every=500, ckpt_every=500),
 }
 
 
@@ -115,17 +116,36 @@ def load_train_config(spec: str, **overrides) -> TrainConfig:
 # --- data ----------------------------------------------------------------------------------------------------
 
 
-class Batches:
-    """Seeded batches over a FrameDataset split: the batch of step s is a pure function of (seed, stage, s)."""
+def random_shift(images: torch.Tensor, pad: int, rng: np.random.Generator) -> torch.Tensor:
+    """Shift augmentation for pixel policies (as in DrQ and Diffusion Policy's random crop): every view of every
+    sample is edge-padded by `pad` pixels and cropped back to its size at a random offset. images: [B,V,C,S,S]."""
+    B, V, C, H, W = images.shape
+    padded = torch.nn.functional.pad(images.reshape(B * V, C, H, W), (pad,) * 4, mode="replicate")
+    offsets = rng.integers(0, 2 * pad + 1, size=(B * V, 2))
+    crops = [padded[i, :, y : y + H, x : x + W] for i, (y, x) in enumerate(offsets.tolist())]
+    return torch.stack(crops).reshape(B, V, C, H, W)
 
-    def __init__(self, dataset, items: np.ndarray, collate, batch_size: int, seed: int):
+
+class Batches:
+    """Seeded batches over a FrameDataset split: the batch of step s is a pure function of (seed, stage, s).
+
+    With `shift` > 0 the images are randomly shifted (random_shift). Only for plain flow matching: the object
+    targets are patch maps of the unshifted frame, so guided stages train on unshifted images."""
+
+    def __init__(self, dataset, items: np.ndarray, collate, batch_size: int, seed: int, shift: int = 0):
         self.dataset, self.items, self.collate = dataset, items, collate
-        self.batch_size, self.seed = batch_size, seed
+        self.batch_size, self.seed, self.shift = batch_size, seed, shift
 
     def __call__(self, stage: int, step: int):
         rng = np.random.default_rng((self.seed, stage, step))
         idx = rng.choice(self.items, size=self.batch_size, replace=len(self.items) < self.batch_size)
-        return self.collate([self.dataset[int(i)] for i in idx])
+        batch = self.collate([self.dataset[int(i)] for i in idx])
+        if self.shift:
+            images = random_shift(batch.observation.images, self.shift, rng)
+            batch = dataclasses.replace(
+                batch, observation=dataclasses.replace(batch.observation, images=images)
+            )
+        return batch
 
 
 def open_data(data: str | Path, model_cfg, skill_classes: int, seed: int):
@@ -347,6 +367,7 @@ def train(
     frames.preload()
     action_dims = int(frames.source.features["action"]["shape"][0])
     train_b = Batches(frames, train_items, collate, cfg.batch_size, cfg.seed)
+    train_b1 = Batches(frames, train_items, collate, cfg.batch_size, cfg.seed, shift=cfg.augment_shift)
     val_b = Batches(frames, val_items, collate, cfg.batch_size, cfg.seed) if len(val_items) else None
     log = JsonlLog(out / "log.jsonl")
     extras = {
@@ -380,7 +401,17 @@ def train(
         torch.manual_seed(cfg.seed)
         base = Pi0Model(model_cfg)
         base = run_stage(
-            base, 1, cfg.stage1_steps, cfg.lr, cfg, train_b, val_b, action_dims, out / "stage1", log, progress
+            base,
+            1,
+            cfg.stage1_steps,
+            cfg.lr,
+            cfg,
+            train_b1,
+            val_b,
+            action_dims,
+            out / "stage1",
+            log,
+            progress,
         )
         save_checkpoint(stage1, base, extras)
     final = out / "model.safetensors"

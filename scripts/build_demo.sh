@@ -2,18 +2,18 @@
 # Rebuild every demo asset from scratch: collect the suite, train the depth encoder, train stage 1 once, then
 # stage 2 for each variant from it, evaluate, and copy the shipped assets into guidedvla/assets/demo/.
 #   bash scripts/build_demo.sh [RUN_DIR]      (resumable: rerun after an interruption)
-# Knobs (environment), defaults = the shipped demo (docs/results.md): EPISODES (per task, 12), STAGE1 (3000 steps),
-# STAGE2 (500 steps), DEPTH_STEPS (600), EVAL_EPISODES (5 per task in-domain; 2 per task and knob for pi0 and
+# Knobs (environment), defaults = the shipped demo (docs/results.md): EPISODES (per task, 64), STAGE1 (10000 steps),
+# STAGE2 (500 steps), DEPTH_STEPS (600), EVAL_EPISODES (10 per task in-domain; 2 per task and knob for pi0 and
 # GuidedVLA under level-1 perturbations), VARIANTS ("pi0 object skill depth all mixture"), THREADS (torch threads;
 # 1 is faster on a busy 2-core machine).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 RUN=${1:-runs/demo}
-EPISODES=${EPISODES:-12}
-STAGE1=${STAGE1:-3000}
+EPISODES=${EPISODES:-64}
+STAGE1=${STAGE1:-10000}
 STAGE2=${STAGE2:-500}
 DEPTH_STEPS=${DEPTH_STEPS:-600}
-EVAL_EPISODES=${EVAL_EPISODES:-5}
+EVAL_EPISODES=${EVAL_EPISODES:-10}
 VARIANTS=${VARIANTS:-"pi0 object skill depth all mixture"}
 THREADS=${THREADS:-1}
 PERTURB=camera:1,robot_init:1,language:1,lighting:1,texture:1,noise:1,layout:1,distractors:1

@@ -3,13 +3,14 @@
 import json
 import shutil
 
+import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file
 
 from guidedvla.checkpoint import load_checkpoint
 from guidedvla.config import GuidanceConfig
-from guidedvla.train import Batches, finetune, load_train_config, lr_at, train
+from guidedvla.train import Batches, finetune, load_train_config, lr_at, random_shift, train
 
 
 @pytest.fixture(scope="module")
@@ -71,3 +72,26 @@ def test_learning_rate_warms_up_then_decays_to_a_tenth():
     assert lr_at(0, 100, 1.0, 10) == pytest.approx(0.1)
     assert lr_at(9, 100, 1.0, 10) == pytest.approx(1.0)
     assert lr_at(100, 100, 1.0, 10) == pytest.approx(0.1)
+
+
+def test_random_shift_moves_each_view_by_its_own_offset_and_pads_with_edge_pixels():
+    images = torch.arange(2 * 3 * 1 * 6 * 6, dtype=torch.float32).reshape(2, 3, 1, 6, 6)
+    shifted = random_shift(images, 2, np.random.default_rng(0))
+    offsets = np.random.default_rng(0).integers(0, 5, size=(6, 2))
+    padded = torch.nn.functional.pad(images.reshape(6, 1, 6, 6), (2, 2, 2, 2), mode="replicate")
+    for i, (y, x) in enumerate(offsets):
+        assert torch.equal(shifted.reshape(6, 1, 6, 6)[i], padded[i, :, y : y + 6, x : x + 6])
+    assert len({tuple(o) for o in offsets}) > 1  # views move independently
+    assert torch.equal(random_shift(images, 0, np.random.default_rng(0)), images)
+
+
+def test_shifted_batches_are_deterministic_and_only_change_the_images(data):
+    from guidedvla.config import preset
+    from guidedvla.train import open_data
+
+    frames, items, _, _, collate, _ = open_data(data, preset("tiny"), 13, 0)
+    plain, shifted = Batches(frames, items, collate, 4, 0), Batches(frames, items, collate, 4, 0, shift=4)
+    a, b, c = plain(1, 5), shifted(1, 5), shifted(1, 5)
+    assert torch.equal(b.observation.images, c.observation.images)
+    assert not torch.equal(a.observation.images, b.observation.images)
+    assert torch.equal(a.actions, b.actions) and torch.equal(a.observation.state, b.observation.state)

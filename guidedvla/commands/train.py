@@ -21,6 +21,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--stage2-steps", type=int)
     p.add_argument("--batch-size", type=int)
     p.add_argument(
+        "--augment-shift", type=int, help="stage 1: random image shifts of up to this many pixels (0: off)"
+    )
+    p.add_argument(
         "--depth-encoder", help="frozen depth encoder (.safetensors) for variants with depth heads"
     )
     p.add_argument("--bf16", action="store_true", default=None, help="bf16 autocast (mixed precision)")
@@ -46,6 +49,7 @@ def run_train(args: argparse.Namespace) -> int:
         stage1_steps=args.stage1_steps,
         stage2_steps=args.stage2_steps,
         batch_size=args.batch_size,
+        augment_shift=args.augment_shift,
         depth_encoder=args.depth_encoder,
         bf16=args.bf16,
         threads=args.threads,

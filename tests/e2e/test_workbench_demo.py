@@ -20,7 +20,10 @@ def test_demo_opens_and_scrubs(tmp_path):
         pytest.fail(f"the demo assets are missing from {ASSETS}; rebuild them with scripts/build_demo.sh")
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     args = ["--demo", "--session", str(tmp_path / "session")]
-    with browser.serve(args, log=ARTIFACTS / "app.log") as url, browser.chromium(tmp_path / "chromium") as page:
+    with (
+        browser.serve(args, log=ARTIFACTS / "app.log") as url,
+        browser.chromium(tmp_path / "chromium") as page,
+    ):
         page.goto(url)
         browser.wait_text(page, "pick-place")  # the first demo episode, with its instruction
         browser.wait_text(page, "frame 0 / ", timeout=60)
