@@ -3,8 +3,8 @@
 # stage 2 for each variant from it, evaluate, and copy the shipped assets into guidedvla/assets/demo/.
 #   bash scripts/build_demo.sh [RUN_DIR]      (resumable: rerun after an interruption)
 # Knobs (environment), defaults = the shipped demo (docs/results.md): EPISODES (per task, 64), STAGE1 (10000 steps),
-# STAGE2 (500 steps), DEPTH_STEPS (600), EVAL_EPISODES (10 per task in-domain; 2 per task and knob for pi0 and
-# GuidedVLA under level-1 perturbations), VARIANTS ("pi0 object skill depth all mixture"), THREADS (torch threads;
+# STAGE2 (500 steps), DEPTH_STEPS (600), EVAL_EPISODES (10 per task in-domain; 2 per task and knob for
+# every variant under level-1 perturbations), VARIANTS ("pi0 object skill depth all mixture"), THREADS (torch threads;
 # 1 is faster on a busy 2-core machine).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -32,12 +32,14 @@ for v in $VARIANTS; do
     --depth-encoder "$RUN/depth_encoder.safetensors" --threads "$THREADS" --init "$RUN/stage1/stage1/model.safetensors"
   [ -f "$RUN/eval_$v.json" ] || $G eval --ckpt "$RUN/$v/model.safetensors" --suite mt8 --episodes "$EVAL_EPISODES" \
     --replan-every 10 --out "$RUN/eval_$v.json"
-  if [ "$v" = pi0 ] || [ "$v" = all ]; then
-    [ -f "$RUN/perturb_$v.json" ] || $G eval --ckpt "$RUN/$v/model.safetensors" --suite mt8 --episodes 2 \
-      --replan-every 10 --perturb "$PERTURB" --out "$RUN/perturb_$v.json"
-  fi
+  [ -f "$RUN/perturb_$v.json" ] || $G eval --ckpt "$RUN/$v/model.safetensors" --suite mt8 --episodes 2 \
+    --replan-every 10 --perturb "$PERTURB" --out "$RUN/perturb_$v.json"
 done
 .venv/bin/python scripts/results_table.py "$RUN"/eval_*.json "$RUN"/perturb_*.json
+# grounding and probes on held-out scenes (seeds 50000+, never trained on)
+$G collect --suite mt8 --episodes 2 --seed 50000 --out "$RUN/heldout" --workers 2
+[ -f "$RUN/report_heldout/results.json" ] || .venv/bin/guidedvla-probe report --ckpt "$RUN/all/model.safetensors" \
+  --compare "$RUN/pi0/model.safetensors" --data "$RUN/heldout" --out "$RUN/report_heldout" --quiet
 
 DEST=guidedvla/assets/demo
 mkdir -p "$DEST"
