@@ -45,9 +45,9 @@ def copy_episodes(src: str | Path, dest: str | Path, per_task: int = 1) -> list[
         }
         writer.add_episode(frames, source.task(e), meta)
     writer.close()
-    for extra in ("suite.json",):  # the suite's skill vocabulary and other side files of meta/
-        if (Path(src) / "meta" / extra).exists():
-            shutil.copy(Path(src) / "meta" / extra, dest / "meta" / extra)
+    suite = Path(src) / "meta" / "suite.json"  # the suite's skill vocabulary
+    if suite.exists():
+        shutil.copy(suite, dest / "meta" / "suite.json")
     return chosen
 
 

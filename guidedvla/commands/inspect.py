@@ -162,8 +162,8 @@ def run(args: argparse.Namespace) -> int:
     print(format_table(head_table(model, record)))
     if "skill" in record.places:
         probs = torch.softmax(record.get("skill", "logits")[0], -1)
-        names = json.loads(extras.get("skills", "[]")) or [str(k) for k in range(len(probs))]
-        if len(names) != len(probs):
+        names = json.loads(extras.get("skills", "[]"))
+        if len(names) != len(probs):  # no (or another) vocabulary stored: class indices
             names = [str(k) for k in range(len(probs))]
         print(
             "skill head distribution:",

@@ -176,17 +176,17 @@ class Tap:
             for layer in (guided_layers if i.layers is None else i.layers)
         }
         self._loss_object_heads, self._loss_skill_heads = loss_object_heads, loss_skill_heads
+        # an uninstrumented forward: no Site anywhere, every place runs the plain fused path
+        self._plain = (
+            capture is None and not self.interventions and not (loss_object_heads or loss_skill_heads)
+        )
         for i in self.interventions:
             if not isinstance(i, ScaleHeads | ClampObjectMass | MixDepth | ControlOff):
                 raise TypeError(f"unknown intervention {i!r}")
 
     def site(self, layer: int, path: str) -> Site | None:
-        if (
-            self.capture is None
-            and not self.interventions
-            and not (self._loss_object_heads or self._loss_skill_heads)
-        ):
-            return None  # an uninstrumented forward: every place runs the plain fused path
+        if self._plain:
+            return None
         guided = layer in self.guided_layers
         name = f"expert.{layer}.{path}"
         s = Site(name=name, layout=self.layout, record=self.record)
