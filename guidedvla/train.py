@@ -62,6 +62,9 @@ class TrainConfig:
     seed: int = 0
     skill_num_classes: int | None = None  # default: the suite's skill vocabulary
     depth_encoder: str | None = None  # frozen depth encoder (.safetensors from `guidedvla train-depth`)
+    # stage 1 starts from this checkpoint's weights (fresh optimizer, warmup and cosine), e.g. to continue a
+    # stage 1 on a grown dataset; None: from the preset's random init
+    stage1_init: str | None = None
     threads: int = 0
 
     def __post_init__(self):
@@ -345,6 +348,20 @@ def load_depth_encoder(path: str | Path) -> TinyDepthNet:
     return encoder.eval()
 
 
+def _plain_checkpoint(path: str | Path, flag: str) -> Pi0Model:
+    """The plain pi0 model a run starts from (`--init` for stage 2, `--stage1-init` for stage 1)."""
+    path = Path(path)
+    if not path.exists():
+        raise UserError(f"{flag} {path} does not exist; pass a model written by `guidedvla train`.")
+    model, _ = load_checkpoint(path)
+    if model.guidance.enabled:
+        raise UserError(
+            f"{flag} {path} is a guided ({model.guidance.variant}) model; start from a plain pi0 checkpoint, "
+            "such as a run's stage1/model.safetensors."
+        )
+    return model
+
+
 def train(
     cfg: TrainConfig,
     data: str | Path,
@@ -359,7 +376,13 @@ def train(
         torch.set_num_threads(cfg.threads)
     from guidedvla.sim.tasks import SKILLS
 
-    model_cfg = preset(cfg.model) if init is None else load_checkpoint(init)[0].config
+    if init is not None:
+        base = _plain_checkpoint(init, "--init")
+    elif cfg.stage1_init is not None:
+        base = _plain_checkpoint(cfg.stage1_init, "--stage1-init")
+    else:
+        base = None
+    model_cfg = preset(cfg.model) if base is None else base.config
     skill_classes = cfg.skill_num_classes or len(SKILLS)
     frames, train_items, val_items, tokenizer, collate, (train_eps, val_eps) = open_data(
         data, model_cfg, skill_classes, cfg.seed
@@ -393,13 +416,12 @@ def train(
     )
 
     stage1 = out / "stage1" / "model.safetensors"
-    if init is not None:
-        base, _ = load_checkpoint(init)
-    elif stage1.exists():
+    if init is None and stage1.exists():
         base, _ = load_checkpoint(stage1)
-    else:
+    elif init is None:
         torch.manual_seed(cfg.seed)
-        base = Pi0Model(model_cfg)
+        if base is None:
+            base = Pi0Model(model_cfg)
         base = run_stage(
             base,
             1,

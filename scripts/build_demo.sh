@@ -1,16 +1,21 @@
 #!/usr/bin/env bash
-# Rebuild every demo asset from scratch: collect the suite, train the depth encoder, train stage 1 once, then
+# Rebuild every demo asset from scratch: collect the suite, train the depth encoder, train stage 1 once (in two
+# parts: on EPISODES per task, then continued on MORE_EPISODES per task after the collection has grown), then
 # stage 2 for each variant from it, evaluate, and copy the shipped assets into guidedvla/assets/demo/.
 #   bash scripts/build_demo.sh [RUN_DIR]      (resumable: rerun after an interruption)
 # Knobs (environment), defaults = the shipped demo (docs/results.md): EPISODES (per task, 64), STAGE1 (10000 steps),
-# STAGE2 (500 steps), DEPTH_STEPS (600), EVAL_EPISODES (10 per task in-domain; 2 per task and knob for
-# every variant under level-1 perturbations), VARIANTS ("pi0 object skill depth all mixture"), THREADS (torch threads;
-# 1 is faster on a busy 2-core machine).
+# MORE_EPISODES (per task, 128; equal to EPISODES skips stage 1b), STAGE1B (8000 steps), STAGE2 (500 steps),
+# DEPTH_STEPS (600), EVAL_EPISODES (10 per task in-domain; 2 per task and knob for every variant under level-1
+# perturbations), REPLAN (actions executed per chunk, 5), VARIANTS ("pi0 object skill depth all mixture"), THREADS
+# (torch threads; 1 is faster on a busy 2-core machine).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 RUN=${1:-runs/demo}
 EPISODES=${EPISODES:-64}
 STAGE1=${STAGE1:-10000}
+MORE_EPISODES=${MORE_EPISODES:-128}
+STAGE1B=${STAGE1B:-8000}
+REPLAN=${REPLAN:-5}
 STAGE2=${STAGE2:-500}
 DEPTH_STEPS=${DEPTH_STEPS:-600}
 EVAL_EPISODES=${EVAL_EPISODES:-10}
@@ -24,16 +29,25 @@ mkdir -p "$RUN"
 $G collect --suite mt8 --episodes "$EPISODES" --out "$RUN/data" --workers 2
 [ -f "$RUN/depth_encoder.safetensors" ] || $G train-depth --data "$RUN/data" --out "$RUN/depth_encoder.safetensors" \
   --steps "$DEPTH_STEPS"
-# stage 1 once (plain flow matching), shared by every variant
+# stage 1 once (plain flow matching), shared by every variant: 1a on the first EPISODES per task ...
+BASE=$RUN/stage1/stage1/model.safetensors
 $G train --config demo --data "$RUN/data" --out "$RUN/stage1" --variant pi0 --stage1-steps "$STAGE1" \
   --stage2-steps 0 --threads "$THREADS"
+# ... then 1b: the collection grown to MORE_EPISODES per task (a resumed collect adds only the new seeds), and
+# stage 1 continued from 1a's weights with a fresh warmup and cosine
+if [ "$MORE_EPISODES" -gt "$EPISODES" ]; then
+  $G collect --suite mt8 --episodes "$MORE_EPISODES" --out "$RUN/data" --workers 2
+  $G train --config demo --data "$RUN/data" --out "$RUN/stage1b" --variant pi0 --stage1-init "$BASE" \
+    --stage1-steps "$STAGE1B" --stage2-steps 0 --threads "$THREADS"
+  BASE=$RUN/stage1b/stage1/model.safetensors
+fi
 for v in $VARIANTS; do
   $G train --config demo --data "$RUN/data" --out "$RUN/$v" --variant "$v" --stage2-steps "$STAGE2" \
-    --depth-encoder "$RUN/depth_encoder.safetensors" --threads "$THREADS" --init "$RUN/stage1/stage1/model.safetensors"
+    --depth-encoder "$RUN/depth_encoder.safetensors" --threads "$THREADS" --init "$BASE"
   [ -f "$RUN/eval_$v.json" ] || $G eval --ckpt "$RUN/$v/model.safetensors" --suite mt8 --episodes "$EVAL_EPISODES" \
-    --replan-every 10 --out "$RUN/eval_$v.json"
+    --replan-every "$REPLAN" --out "$RUN/eval_$v.json"
   [ -f "$RUN/perturb_$v.json" ] || $G eval --ckpt "$RUN/$v/model.safetensors" --suite mt8 --episodes 2 \
-    --replan-every 10 --perturb "$PERTURB" --out "$RUN/perturb_$v.json"
+    --replan-every "$REPLAN" --perturb "$PERTURB" --out "$RUN/perturb_$v.json"
 done
 .venv/bin/python scripts/results_table.py "$RUN"/eval_*.json "$RUN"/perturb_*.json
 # grounding and probes on held-out scenes (seeds 50000+, never trained on)

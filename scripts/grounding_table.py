@@ -1,6 +1,6 @@
 """A Markdown table of the grounding / probe numbers of a `guidedvla-probe report` results.json (A vs B).
 
-    .venv/bin/python scripts/grounding_table.py runs/report_heldout/results.json
+.venv/bin/python scripts/grounding_table.py runs/report_heldout/results.json
 """
 
 from __future__ import annotations
@@ -16,9 +16,14 @@ def main(path: str) -> None:
         ("object-region attention mass (object heads)", lambda m: m["grounding"]["object"]["mass"]),
         ("argmax-hit accuracy (object heads)", lambda m: m["grounding"]["object"]["hit"]),
         ("chance mass (uniform over present patches)", lambda m: m["grounding"]["mask_fraction"]),
-        ("linear skill probe, soft accuracy (paper f-bar)", lambda m: _probe(m)["linear_kl"]["soft_accuracy"]),
-        ("  chance / label-shuffled control", lambda m: (_probe(m)["linear_kl"]["chance"],
-                                                          _probe(m)["linear_kl"]["shuffled"])),
+        (
+            "linear skill probe, soft accuracy (paper f-bar)",
+            lambda m: _probe(m)["linear_kl"]["soft_accuracy"],
+        ),
+        (
+            "  chance / label-shuffled control",
+            lambda m: (_probe(m)["linear_kl"]["chance"], _probe(m)["linear_kl"]["shuffled"]),
+        ),
         ("logistic regression on f-bar, accuracy", lambda m: _probe(m)["logreg"]["accuracy"]),
         (
             "head-group kNN accuracy (chance)",

@@ -3,7 +3,8 @@
     .venv/bin/python scripts/results_table.py runs/demo/eval_*.json > table.md
 
 Rows are variants (from each file's checkpoint path), columns the conditions; each cell is the success rate with
-its Wilson 95% interval and the episode count.
+its Wilson 95% interval and the episode count. The last column pools every perturbed condition (successes and
+episodes summed, one Wilson interval over the pool).
 """
 
 from __future__ import annotations
@@ -11,6 +12,8 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
+
+from guidedvla.rollout import wilson_interval
 
 
 def load(path: Path) -> tuple[str, dict]:
@@ -31,19 +34,25 @@ def merged(files: list[Path]) -> list[tuple[str, dict]]:
     return list(runs.items())
 
 
+def cell(successes: int, n: int) -> str:
+    lo, hi = wilson_interval(successes, n)
+    return f"{100 * successes / n:.1f} [{100 * lo:.0f}, {100 * hi:.0f}] (n={n})"
+
+
 def table(files: list[Path], task: str = "all") -> str:
     runs = merged(files)
     conditions = list(dict.fromkeys(c for _, cells in runs for (t, c) in cells if t == task))
-    lines = ["| variant | " + " | ".join(conditions) + " |", "|---" * (len(conditions) + 1) + "|"]
+    perturbed = [c for c in conditions if c != "none"]
+    header = conditions + (["perturbed, pooled"] if perturbed else [])
+    lines = ["| variant | " + " | ".join(header) + " |", "|---" * (len(header) + 1) + "|"]
     for name, cells in runs:
-        row = []
-        for c in conditions:
-            r = cells.get((task, c))
-            row.append(
-                f"{100 * r['rate']:.1f} [{100 * r['ci95'][0]:.0f}, {100 * r['ci95'][1]:.0f}] (n={r['episodes']})"
-                if r
-                else "-"
-            )
+        row = [
+            cell(r["successes"], r["episodes"]) if (r := cells.get((task, c))) else "-" for c in conditions
+        ]
+        if perturbed:
+            pool = [cells[(task, c)] for c in perturbed if (task, c) in cells]
+            n = sum(r["episodes"] for r in pool)
+            row.append(cell(sum(r["successes"] for r in pool), n) if n else "-")
         lines.append(f"| {name} | " + " | ".join(row) + " |")
     return "\n".join(lines)
 
@@ -53,7 +62,9 @@ def per_task(files: list[Path], condition: str = "none") -> str:
     tasks = list(dict.fromkeys(t for _, cells in runs for (t, c) in cells if c == condition))
     lines = ["| variant | " + " | ".join(tasks) + " |", "|---" * (len(tasks) + 1) + "|"]
     for name, cells in runs:
-        row = [f"{100 * cells[(t, condition)]['rate']:.0f}" if (t, condition) in cells else "-" for t in tasks]
+        row = [
+            f"{100 * cells[(t, condition)]['rate']:.0f}" if (t, condition) in cells else "-" for t in tasks
+        ]
         lines.append(f"| {name} | " + " | ".join(row) + " |")
     return "\n".join(lines)
 

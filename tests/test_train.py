@@ -10,6 +10,7 @@ from safetensors.torch import load_file
 
 from guidedvla.checkpoint import load_checkpoint
 from guidedvla.config import GuidanceConfig
+from guidedvla.errors import UserError
 from guidedvla.train import Batches, finetune, load_train_config, lr_at, random_shift, train
 
 
@@ -55,6 +56,19 @@ def test_interrupted_run_resumes_to_the_same_weights(tmp_path, data, monkeypatch
     resumed = train(_cfg(variant="object"), data, tmp_path / "b", progress=False)
     a, b = load_file(straight), load_file(resumed)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_stage1_can_start_from_a_plain_checkpoint_and_refuses_a_guided_one(tmp_path, data):
+    first = train(_cfg(variant="skill"), data, tmp_path / "a", progress=False)
+    init = tmp_path / "a" / "stage1" / "model.safetensors"
+    # at learning rate 0 the warm-started stage 1 must hand back the checkpoint's weights unchanged
+    train(_cfg(stage1_init=str(init), lr=0.0, stage2_steps=0), data, tmp_path / "b", progress=False)
+    a, b = load_file(init), load_file(tmp_path / "b" / "stage1" / "model.safetensors")
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    with pytest.raises(UserError, match="is a guided \\(skill\\) model; start from a plain pi0 checkpoint"):
+        train(_cfg(stage1_init=str(first)), data, tmp_path / "c", progress=False)
+    with pytest.raises(UserError, match="--stage1-init .*missing.safetensors does not exist"):
+        train(_cfg(stage1_init=str(tmp_path / "missing.safetensors")), data, tmp_path / "d", progress=False)
 
 
 def test_finetune_with_the_clamped_mass_loss(tmp_path, data):

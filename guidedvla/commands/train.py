@@ -16,6 +16,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", required=True, help="LeRobot v3 dataset folder (from `guidedvla collect`)")
     p.add_argument("--out", required=True, help="run folder (resumed if it exists)")
     p.add_argument("--init", help="start stage 2 from this checkpoint instead of training stage 1")
+    p.add_argument(
+        "--stage1-init",
+        help="start stage 1 from this plain checkpoint's weights (e.g. to continue on a grown dataset)",
+    )
     p.add_argument("--variant", help="stage-2 guidance variant: pi0, object, skill, depth, all, mixture")
     p.add_argument("--stage1-steps", type=int)
     p.add_argument("--stage2-steps", type=int)
@@ -51,6 +55,7 @@ def run_train(args: argparse.Namespace) -> int:
         batch_size=args.batch_size,
         augment_shift=args.augment_shift,
         depth_encoder=args.depth_encoder,
+        stage1_init=args.stage1_init,
         bf16=args.bf16,
         threads=args.threads,
         seed=args.seed,
