@@ -156,7 +156,10 @@ def open_data(data: str | Path, model_cfg, skill_classes: int, seed: int):
     from guidedvla.data.lerobot_v3 import read_tasks
     from guidedvla.tokenizer import WordTokenizer
 
-    frames = FrameDataset.for_model(data, model_cfg, num_skills=skill_classes, cache_episodes=10**6)
+    # the policy never reads the depth column (the depth heads read the frozen encoder's features of the RGB)
+    frames = FrameDataset.for_model(
+        data, model_cfg, num_skills=skill_classes, cache_episodes=10**6, depth=False
+    )
     train_eps, val_eps = split_episodes(frames.source.num_episodes, 0.07, seed)
     items = {e: np.array(frames.episode_items(e)) for e in frames.episodes}
     train_items = np.concatenate([items[e] for e in train_eps])

@@ -135,6 +135,17 @@ def test_episode_subset_and_bad_requests(tmp_path):
         FrameDataset(tmp_path)
 
 
+def test_depth_can_be_left_out_of_memory(frames):
+    assert frames[0]["depth_valid"] and frames[0]["depth"].ndim == 2 and frames[0]["depth"].numel() > 0
+    lean = FrameDataset(SAMPLE, cameras=CAMERAS, horizon=10, num_skills=13, depth=False)
+    item = lean[0]
+    assert not item["depth_valid"] and lean.episode_arrays(0).depth is None
+    assert torch.equal(item["images"], frames[0]["images"])
+    assert torch.equal(item["actions"], frames[0]["actions"])
+    batch = Collate(WordTokenizer.from_texts(lean.source.tasks), 16)([lean[0], lean[1]])
+    assert batch.depth is None
+
+
 def test_dataloader_workers_decode_after_the_parent_has_decoded(frames):
     # a thread pool left by decoding in the parent once deadlocked forked workers
     frames[0]

@@ -75,7 +75,7 @@ class FrameDataset(torch.utils.data.Dataset):
     filled with -1 as pi0 does), prompt (the episode's task), state [32], actions [horizon, 32] and
     action_is_pad [horizon] (past the episode end the last action repeats and is marked pad), object_maps /
     object_soft [V,P] and object_valid [V], skill_soft [K] (when num_skills is given), depth [H,W] metres of
-    the primary camera and depth_valid, episode_index, frame_index.
+    the primary camera and depth_valid (False for every item with `depth=False`), episode_index, frame_index.
     """
 
     def __init__(
@@ -92,8 +92,11 @@ class FrameDataset(torch.utils.data.Dataset):
         cache_episodes: int = 16,
         std_floor: float = annotate.DEFAULT_STD_FLOOR,
         object_targets: bool = True,
+        depth: bool = True,
     ):
         self.source = LeRobotV3Dataset(root, cache_episodes=1)
+        # False: skip the depth column (policy training never reads it; it is 40% of a preloaded dataset)
+        self.load_depth = depth
         self.cameras = list(cameras)
         self.image_size, self.patch_size, self.horizon = image_size, patch_size, horizon
         self.num_skills, self.tau, self.pad = num_skills, tau, pad
@@ -182,7 +185,7 @@ class FrameDataset(torch.utils.data.Dataset):
         masks = [mask_key(c) if mask_key(c) in source.features else None for c in self.cameras]
         keys += [m for m in masks if m is not None]
         keys += ["observation.skill_id"] if self.num_skills is not None else []
-        keys += [PRIMARY_DEPTH] if PRIMARY_DEPTH in source.features else []
+        keys += [PRIMARY_DEPTH] if self.load_depth and PRIMARY_DEPTH in source.features else []
         columns = source.read_episode(episode, keys)
         coverage, labelled = annotate.views_coverage(
             [None if m is None else columns[m] for m in masks], T, S, self.patch_size, self.pad
