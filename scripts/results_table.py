@@ -16,22 +16,46 @@ from pathlib import Path
 from guidedvla.rollout import wilson_interval
 
 
-def load(path: Path) -> tuple[str, dict]:
+def load(path: Path) -> tuple[str, tuple, dict]:
+    """(variant, protocol, {(task, condition, seed): success}). The variant is the file name without its eval_ /
+    perturb_ prefix and anything after a dot (eval_pi0.json and eval_pi0.more.json are both pi0); the protocol
+    is what must match for episodes to be pooled (checkpoint, actions per chunk, step limit)."""
     data = json.loads(path.read_text())
-    name = path.stem.removeprefix("eval_").removeprefix("perturb_")
-    return name, {(r["task"], r["condition"]): r for r in data["summary"]}
+    name = path.name.split(".")[0].removeprefix("eval_").removeprefix("perturb_")
+    c = data["config"]
+    protocol = (c["ckpt"], c["replan_every"], c["max_steps"])
+    return (
+        name,
+        protocol,
+        {(e["task"], e["condition"], e["seed"]): bool(e["success"]) for e in data["episodes"]},
+    )
 
 
 def merged(files: list[Path]) -> list[tuple[str, dict]]:
-    """One entry per variant; where two files hold the same cell, the one with more episodes wins."""
-    runs: dict[str, dict] = {}
+    """Per variant, {(task, condition): (successes, episodes)} over the union of its files' episodes (task "all"
+    pools the tasks). An episode in two files (same task, condition and seed) counts once."""
+    episodes: dict[str, dict] = {}
+    protocols: dict[str, tuple] = {}
     for p in files:
-        name, cells = load(p)
-        into = runs.setdefault(name, {})
-        for key, r in cells.items():
-            if key not in into or r["episodes"] > into[key]["episodes"]:
-                into[key] = r
-    return list(runs.items())
+        name, protocol, records = load(p)
+        if protocols.setdefault(name, protocol) != protocol:
+            sys.exit(
+                f"{p}: variant {name} was evaluated as (checkpoint, replan_every, max_steps) = "
+                f"{protocols[name]} in another file and {protocol} here; pass files of one protocol."
+            )
+        into = episodes.setdefault(name, {})
+        for key, success in records.items():
+            into.setdefault(key, success)
+    runs = []
+    for name, records in episodes.items():
+        cells: dict[tuple[str, str], list[int]] = {}
+        for (task, condition, _), success in records.items():
+            for t in (task, "all"):
+                c = cells.setdefault((t, condition), [0, 0])
+                c[0] += success
+                c[1] += 1
+        runs.append((name, {k: tuple(v) for k, v in cells.items()}))
+    return runs
 
 
 def cell(successes: int, n: int) -> str:
@@ -46,24 +70,26 @@ def table(files: list[Path], task: str = "all") -> str:
     header = conditions + (["perturbed, pooled"] if perturbed else [])
     lines = ["| variant | " + " | ".join(header) + " |", "|---" * (len(header) + 1) + "|"]
     for name, cells in runs:
-        row = [
-            cell(r["successes"], r["episodes"]) if (r := cells.get((task, c))) else "-" for c in conditions
-        ]
+        row = [cell(*cells[(task, c)]) if (task, c) in cells else "-" for c in conditions]
         if perturbed:
             pool = [cells[(task, c)] for c in perturbed if (task, c) in cells]
-            n = sum(r["episodes"] for r in pool)
-            row.append(cell(sum(r["successes"] for r in pool), n) if n else "-")
+            n = sum(k for _, k in pool)
+            row.append(cell(sum(s for s, _ in pool), n) if n else "-")
         lines.append(f"| {name} | " + " | ".join(row) + " |")
     return "\n".join(lines)
 
 
 def per_task(files: list[Path], condition: str = "none") -> str:
     runs = merged(files)
-    tasks = list(dict.fromkeys(t for _, cells in runs for (t, c) in cells if c == condition))
+    tasks = list(dict.fromkeys(t for _, cells in runs for (t, c) in cells if c == condition and t != "all"))
+    tasks.append("all")
     lines = ["| variant | " + " | ".join(tasks) + " |", "|---" * (len(tasks) + 1) + "|"]
     for name, cells in runs:
         row = [
-            f"{100 * cells[(t, condition)]['rate']:.0f}" if (t, condition) in cells else "-" for t in tasks
+            f"{100 * cells[(t, condition)][0] / cells[(t, condition)][1]:.0f}"
+            if (t, condition) in cells
+            else "-"
+            for t in tasks
         ]
         lines.append(f"| {name} | " + " | ".join(row) + " |")
     return "\n".join(lines)
