@@ -49,6 +49,11 @@ for v in $VARIANTS; do
   [ -f "$RUN/perturb_$v.json" ] || $G eval --ckpt "$RUN/$v/model.safetensors" --suite mt8 --episodes 2 \
     --replan-every "$REPLAN" --perturb "$PERTURB" --out "$RUN/perturb_$v.json"
 done
+# 10 more in-domain seeds per task for the two shipped models (results_table.py pools them with the first 10)
+for v in pi0 all; do
+  [ -f "$RUN/eval_$v.more.json" ] || $G eval --ckpt "$RUN/$v/model.safetensors" --suite mt8 \
+    --episodes "$EVAL_EPISODES" --seed $((100000 + EVAL_EPISODES)) --replan-every "$REPLAN" --out "$RUN/eval_$v.more.json"
+done
 .venv/bin/python scripts/results_table.py "$RUN"/eval_*.json "$RUN"/perturb_*.json
 # grounding and probes on held-out scenes (seeds 50000+, never trained on)
 $G collect --suite mt8 --episodes 2 --seed 50000 --out "$RUN/heldout" --workers 2
