@@ -379,8 +379,12 @@ def train(
         torch.set_num_threads(cfg.threads)
     from guidedvla.sim.tasks import SKILLS
 
+    stage1 = out / "stage1" / "model.safetensors"
+    train_stage1 = init is None and not stage1.exists()
     if init is not None:
         base = _plain_checkpoint(init, "--init")
+    elif stage1.exists():  # stage 1 already done (a resumed run)
+        base, _ = load_checkpoint(stage1)
     elif cfg.stage1_init is not None:
         base = _plain_checkpoint(cfg.stage1_init, "--stage1-init")
     else:
@@ -418,12 +422,9 @@ def train(
         }
     )
 
-    stage1 = out / "stage1" / "model.safetensors"
-    if init is None and stage1.exists():
-        base, _ = load_checkpoint(stage1)
-    elif init is None:
-        torch.manual_seed(cfg.seed)
+    if train_stage1:
         if base is None:
+            torch.manual_seed(cfg.seed)
             base = Pi0Model(model_cfg)
         base = run_stage(
             base,

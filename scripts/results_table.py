@@ -13,7 +13,7 @@ import json
 import sys
 from pathlib import Path
 
-from guidedvla.rollout import wilson_interval
+from guidedvla.rollout import EvalResult, wilson_interval
 
 
 def load(path: Path) -> tuple[str, tuple, dict]:
@@ -48,13 +48,14 @@ def merged(files: list[Path]) -> list[tuple[str, dict]]:
             into.setdefault(key, success)
     runs = []
     for name, records in episodes.items():
-        cells: dict[tuple[str, str], list[int]] = {}
-        for (task, condition, _), success in records.items():
-            for t in (task, "all"):
-                c = cells.setdefault((t, condition), [0, 0])
-                c[0] += success
-                c[1] += 1
-        runs.append((name, {k: tuple(v) for k, v in cells.items()}))
+        pooled = EvalResult(
+            episodes=[{"task": t, "condition": c, "success": ok} for (t, c, _), ok in records.items()],
+            config={},
+            timing={},
+        )
+        runs.append(
+            (name, {(r["task"], r["condition"]): (r["successes"], r["episodes"]) for r in pooled.summary()})
+        )
     return runs
 
 
