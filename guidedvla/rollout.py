@@ -39,6 +39,12 @@ from guidedvla.sim.perturb import NONE, Perturbation
 from guidedvla.sim.tasks import TASKS, TaskSpec
 
 DEFAULT_EVAL_SEED = 100_000
+# Actions executed per 50-step chunk before replanning. On the demo pi0 (80 scenes) 5 gave 62.5% success, 2 and
+# 1 gave 70.0% (docs/results.md); 2 costs 40% of 1's policy calls.
+DEFAULT_REPLAN_EVERY = 2
+# Env processes. The parent batches every running episode into one policy call, so more workers mean larger,
+# cheaper-per-episode batches (tiny pi0 on 2 cores: 63 ms at batch 1, 212 ms at batch 8; benchmarks/bench_eval.py).
+DEFAULT_EVAL_WORKERS = 8
 PROCESSOR_KEY = "processor"  # checkpoint extra holding `SuiteProcessor.to_json()`
 
 
@@ -325,8 +331,8 @@ def evaluate(
     episodes: int = 10,
     *,
     seed: int = DEFAULT_EVAL_SEED,
-    replan_every: int = 5,
-    workers: int = 2,
+    replan_every: int = DEFAULT_REPLAN_EVERY,
+    workers: int = DEFAULT_EVAL_WORKERS,
     max_steps: int | None = None,
     progress: bool = True,
 ) -> EvalResult:

@@ -6,7 +6,7 @@
 # Knobs (environment), defaults = the shipped demo (docs/results.md): EPISODES (per task, 64), STAGE1 (10000 steps),
 # MORE_EPISODES (per task, 128; equal to EPISODES skips stage 1b), STAGE1B (8000 steps), STAGE2 (500 steps),
 # DEPTH_STEPS (600), EVAL_EPISODES (10 per task in-domain, twice: seeds 100000+ and 100010+; 2 per task and knob
-# for every variant under level-1 perturbations), REPLAN (actions executed per chunk, 5), VARIANTS ("pi0 object
+# for every variant under level-1 perturbations), REPLAN (actions executed per chunk, 2), VARIANTS ("pi0 object
 # skill depth all mixture"), THREADS (torch threads; 1 is faster on a busy 2-core machine).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -15,7 +15,7 @@ EPISODES=${EPISODES:-64}
 STAGE1=${STAGE1:-10000}
 MORE_EPISODES=${MORE_EPISODES:-128}
 STAGE1B=${STAGE1B:-8000}
-REPLAN=${REPLAN:-5}
+REPLAN=${REPLAN:-2}
 STAGE2=${STAGE2:-500}
 DEPTH_STEPS=${DEPTH_STEPS:-600}
 EVAL_EPISODES=${EVAL_EPISODES:-10}

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from guidedvla.demo import resolve
-from guidedvla.rollout import DEFAULT_EVAL_SEED, load_policy
+from guidedvla.rollout import DEFAULT_EVAL_SEED, DEFAULT_REPLAN_EVERY, load_policy
 from guidedvla.sim.env import SuiteEnv
 from guidedvla.sim.perturb import NONE
 from guidedvla.sim.tasks import TASKS
@@ -48,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("ckpt", help="checkpoint (.safetensors) or demo:pi0 / demo:guidedvla")
     p.add_argument("--task", default="pick-place", choices=[t for t, s in TASKS.items() if s.lookalikes])
     p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--replan-every", type=int, default=5)
+    p.add_argument("--replan-every", type=int, default=DEFAULT_REPLAN_EVERY)
     p.add_argument("--seed", type=int, default=DEFAULT_EVAL_SEED)
     args = p.parse_args(argv)
     torch.set_num_threads(1)

@@ -70,7 +70,9 @@ def test_expert_replay_through_the_eval_loop_reaches_the_expert_success(processo
     the scripted expert from its own copy of each scene gives exactly the expert's outcomes and lengths."""
     conditions = [NONE, Perturbation.parse("robot_init:1")]
     policy = ExpertReplayPolicy(processor, replan_every=5)
-    result = evaluate(policy, processor, TASK_PAIR, conditions, 1, seed=100, replan_every=5, progress=False)
+    result = evaluate(
+        policy, processor, TASK_PAIR, conditions, 1, seed=100, replan_every=5, workers=2, progress=False
+    )
     policy.close()
     assert len(result.episodes) == 4 and result.config["workers"] == 2
     for ep in result.episodes:
@@ -117,3 +119,12 @@ def test_eval_without_a_checkpoint_is_one_sentence(tmp_path, capsys):
     assert main(args) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: --ckpt") and len(err.splitlines()) == 1
+
+
+@pytest.mark.parametrize("flag", ["--workers", "--replan-every", "--episodes"])
+def test_eval_with_a_count_below_one_is_one_sentence(flag, tmp_path, capsys):
+    args = ["eval", "--ckpt", str(tmp_path / "m.safetensors"), "--suite", "mt8", "--out", str(tmp_path / "r")]
+    assert main([*args, flag, "0"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert flag in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "r").exists()

@@ -16,8 +16,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--episodes", type=int, default=10, help="episodes per task and condition (default 10)")
     p.add_argument("--out", required=True, help="results JSON (written atomically)")
-    p.add_argument("--replan-every", type=int, default=5, help="execute this many actions of each chunk")
-    p.add_argument("--workers", type=int, default=2, help="env processes (default 2)")
+    p.add_argument(
+        "--replan-every",
+        type=int,
+        help="execute this many actions of each chunk before replanning (default 2)",
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        help="env processes, batched into one policy call (default 8; each holds about 0.6 GB)",
+    )
     p.add_argument("--seed", type=int, help="episode i uses seed SEED+i (default 100000)")
     p.add_argument("--max-steps", type=int, help="episode horizon (default: the task's)")
     p.set_defaults(func=run)
@@ -29,8 +37,10 @@ def run(args: argparse.Namespace) -> int:
     from guidedvla.sim.perturb import NONE, parse_conditions
     from guidedvla.sim.tasks import resolve_tasks
 
-    if args.episodes < 1 or args.replan_every < 1:
-        raise UserError("--episodes and --replan-every must be at least 1")
+    replan_every = rollout.DEFAULT_REPLAN_EVERY if args.replan_every is None else args.replan_every
+    workers = rollout.DEFAULT_EVAL_WORKERS if args.workers is None else args.workers
+    if args.episodes < 1 or replan_every < 1 or workers < 1:
+        raise UserError("--episodes, --replan-every and --workers must be at least 1")
     tasks = resolve_tasks(args.suite, args.tasks)
     conditions = [NONE] + parse_conditions(args.perturb, all_levels_for_bare=True)
     policy, processor = rollout.load_policy(args.ckpt)
@@ -41,8 +51,8 @@ def run(args: argparse.Namespace) -> int:
         list(dict.fromkeys(conditions)),
         args.episodes,
         seed=rollout.DEFAULT_EVAL_SEED if args.seed is None else args.seed,
-        replan_every=args.replan_every,
-        workers=args.workers,
+        replan_every=replan_every,
+        workers=workers,
         max_steps=args.max_steps,
     )
     result.config["ckpt"] = str(args.ckpt)
