@@ -1,0 +1,44 @@
+"""scripts/paired_compare.py on files written by `EvalResult.write`: episodes paired by scene, McNemar exact."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+from guidedvla.rollout import EvalResult
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "paired_compare.py"
+
+
+def _write(path, outcomes, seed0=0, task="push", replan_every=5):
+    episodes = [
+        {"task": task, "condition": "none", "seed": seed0 + i, "success": ok, "steps": 10}
+        for i, ok in enumerate(outcomes)
+    ]
+    config = {"ckpt": "m.safetensors", "replan_every": replan_every, "max_steps": None}
+    EvalResult(episodes=episodes, config=config, timing={}).write(path)
+
+
+def _run(*args):
+    return subprocess.run([sys.executable, str(SCRIPT), *map(str, args)], capture_output=True, text=True)
+
+
+def test_pairs_by_scene_and_counts_discordant_pairs(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.mkdir(), b.mkdir()
+    # side A: 6 scenes, 1 solved; side B solves all 6, split over two files, plus a scene A never ran
+    _write(a / "eval_pi0.json", [False] * 5 + [True])
+    _write(b / "eval_pi0.json", [True] * 3, replan_every=2)
+    _write(b / "eval_pi0.more.json", [True] * 3 + [False], seed0=3, replan_every=2)
+    out = _run(a / "eval_pi0.json", "--vs", b / "eval_pi0.json", b / "eval_pi0.more.json")
+    assert out.returncode == 0, out.stderr
+    row = out.stdout.strip().splitlines()[2]
+    # 6 shared scenes; 0 discordant for A, 5 for B: exact two-sided p = 2 / 2^5; Wald interval clipped at 100
+    assert row == "| pi0 | 6 | 16.7 | 100.0 | +83.3 [+54, +100] | 0 / 5 | 0.062 |"
+
+
+def test_sides_without_a_shared_scene_are_refused(tmp_path):
+    _write(tmp_path / "eval_pi0.json", [True])
+    _write(tmp_path / "eval_all.json", [True])
+    out = _run(tmp_path / "eval_pi0.json", "--vs", tmp_path / "eval_all.json")
+    assert out.returncode == 1 and out.stdout == ""
+    assert "share no (variant, task, condition, seed)" in out.stderr
