@@ -5,9 +5,9 @@
 #   bash scripts/build_demo.sh [RUN_DIR]      (resumable: rerun after an interruption)
 # Knobs (environment), defaults = the shipped demo (docs/results.md): EPISODES (per task, 64), STAGE1 (10000 steps),
 # MORE_EPISODES (per task, 128; equal to EPISODES skips stage 1b), STAGE1B (8000 steps), STAGE2 (500 steps),
-# DEPTH_STEPS (600), EVAL_EPISODES (10 per task in-domain, twice: seeds 100000+ and 100010+; 2 per task and knob
-# for every variant under level-1 perturbations), REPLAN (actions executed per chunk, 2), VARIANTS ("pi0 object
-# skill depth all mixture"), THREADS (torch threads; 1 is faster on a busy 2-core machine).
+# DEPTH_STEPS (600), EVAL_EPISODES (10 per task in-domain, three times: seeds 100000+, 100010+ and 100020+;
+# 2 per task and knob for every variant under level-1 perturbations), REPLAN (actions executed per chunk, 2),
+# VARIANTS ("pi0 object skill depth all mixture"), THREADS (torch threads; 1 is faster on a busy 2-core machine).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 RUN=${1:-runs/demo}
@@ -49,10 +49,14 @@ for v in $VARIANTS; do
   [ -f "$RUN/perturb_$v.json" ] || $G eval --ckpt "$RUN/$v/model.safetensors" --suite mt8 --episodes 2 \
     --replan-every "$REPLAN" --perturb "$PERTURB" --out "$RUN/perturb_$v.json"
 done
-# EVAL_EPISODES more in-domain seeds per task for every variant (results_table.py pools them with the first)
+# 2 x EVAL_EPISODES more in-domain seeds per task for every variant (results_table.py pools them with the first)
 for v in $VARIANTS; do
   [ -f "$RUN/eval_$v.more.json" ] || $G eval --ckpt "$RUN/$v/model.safetensors" --suite mt8 \
-    --episodes "$EVAL_EPISODES" --seed $((100000 + EVAL_EPISODES)) --replan-every "$REPLAN" --out "$RUN/eval_$v.more.json"
+    --episodes "$EVAL_EPISODES" --seed $((100000 + EVAL_EPISODES)) --replan-every "$REPLAN" \
+    --out "$RUN/eval_$v.more.json"
+  [ -f "$RUN/eval_$v.more2.json" ] || $G eval --ckpt "$RUN/$v/model.safetensors" --suite mt8 \
+    --episodes "$EVAL_EPISODES" --seed $((100000 + 2 * EVAL_EPISODES)) --replan-every "$REPLAN" \
+    --out "$RUN/eval_$v.more2.json"
 done
 .venv/bin/python scripts/results_table.py "$RUN"/eval_*.json "$RUN"/perturb_*.json
 # grounding and probes on held-out scenes (seeds 50000+, never trained on)
