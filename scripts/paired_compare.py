@@ -80,7 +80,7 @@ def table(a_files: list[Path], b_files: list[Path]) -> str:
         lo, hi = r["ci95"]
         lines.append(
             f"| {name} | {r['n']} | {100 * r['a']:.1f} | {100 * r['b']:.1f} | "
-            f"{100 * r['diff']:+.1f} [{100 * lo:+.0f}, {100 * hi:+.0f}] | {r['a_only']} / {r['b_only']} | "
+            f"{100 * r['diff']:+.1f} [{round(100 * lo):+d}, {round(100 * hi):+d}] | {r['a_only']} / {r['b_only']} | "
             f"{r['p']:.3f} |"
         )
     return "\n".join(lines)
