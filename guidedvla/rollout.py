@@ -364,7 +364,8 @@ def evaluate(
     bar = tqdm(total=len(specs), disable=not progress, unit="ep")
     try:
         while queue or any(slots):
-            idle = [w for w, s in enumerate(slots) if s is None and queue]
+            # free slots, as many as there are episodes left (several can free up in one round)
+            idle = [w for w, s in enumerate(slots) if s is None][: len(queue)]
             for w in idle:
                 spec = queue.pop()
                 pool.send(w, "reset", spec.task, spec.condition, spec.seed, max_steps)

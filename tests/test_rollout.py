@@ -13,6 +13,7 @@ from guidedvla.cli import main
 from guidedvla.rollout import (
     EvalResult,
     ExpertReplayPolicy,
+    RandomChunkPolicy,
     SuiteProcessor,
     evaluate,
     wilson_interval,
@@ -89,6 +90,17 @@ def test_expert_replay_through_the_eval_loop_reaches_the_expert_success(processo
     row = next(r for r in saved["summary"] if r["task"] == "all" and r["condition"] == "none")
     assert row["ci95"] == pytest.approx(list(wilson_interval(2, 2)))
     assert "pick-place" in EvalResult(saved["episodes"], saved["config"], saved["timing"]).table()
+
+
+def test_more_workers_than_episodes_left_when_several_finish_in_one_round(processor):
+    """3 workers, 4 episodes that all run out of time in their first round: three slots free up at once with
+    one episode left in the queue. Every episode is run exactly once."""
+    policy = RandomChunkPolicy().eval()
+    result = evaluate(
+        policy, processor, ["button-press-topdown"], [NONE], 4, workers=3, max_steps=2, progress=False
+    )
+    assert [(e["seed"], e["steps"]) for e in result.episodes] == [(100_000 + i, 2) for i in range(4)]
+    assert result.config["workers"] == 3
 
 
 def test_eval_command_runs_a_saved_checkpoint_and_writes_results(processor, tmp_path, capsys):
