@@ -29,7 +29,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=1, help="torch threads in the parent (default 1)")
-    parser.add_argument("--steps", type=int, default=40, help="episode horizon")
+    parser.add_argument("--steps", type=int, default=120, help="episode horizon (the suite's are 200 to 300)")
     parser.add_argument(
         "--workers", default="1,2,8", help="comma-separated worker counts; the first is the base"
     )
