@@ -39,8 +39,9 @@ from guidedvla.sim.perturb import NONE, Perturbation
 from guidedvla.sim.tasks import TASKS, TaskSpec
 
 DEFAULT_EVAL_SEED = 100_000
-# Actions executed per 50-step chunk before replanning. On the demo pi0 (80 scenes) 5 gave 62.5% success, 2 and
-# 1 gave 70.0% (docs/results.md); 2 costs 40% of 1's policy calls.
+# Actions executed per 50-step chunk before replanning. On demo:pi0's first 80 scenes 5 gave 62.5%, 2 and 1 gave
+# 70.0%; paired over 960 scenes of every variant, 2 vs 5 gains 2.6 points in domain (docs/results.md, "Actions
+# per chunk"). 2 makes half of 1's policy calls.
 DEFAULT_REPLAN_EVERY = 2
 # Env processes. The parent batches every running episode into one policy call, so more workers mean larger,
 # cheaper-per-episode batches (tiny pi0 on 2 cores: 63 ms at batch 1, 212 ms at batch 8; benchmarks/bench_eval.py).
