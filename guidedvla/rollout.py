@@ -44,7 +44,7 @@ DEFAULT_EVAL_SEED = 100_000
 # per chunk"). 2 makes half of 1's policy calls.
 DEFAULT_REPLAN_EVERY = 2
 # Env processes. The parent batches every running episode into one policy call, so more workers mean larger,
-# cheaper-per-episode batches (tiny pi0 on 2 cores: 63 ms at batch 1, 212 ms at batch 8; benchmarks/bench_eval.py).
+# cheaper-per-episode batches (benchmarks/bench_eval.py, tiny pi0 on 2 cores: 1.77x the env steps/s of 1 worker).
 DEFAULT_EVAL_WORKERS = 8
 PROCESSOR_KEY = "processor"  # checkpoint extra holding `SuiteProcessor.to_json()`
 

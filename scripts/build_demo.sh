@@ -41,22 +41,20 @@ if [ "$MORE_EPISODES" -gt "$EPISODES" ]; then
     --stage1-steps "$STAGE1B" --stage2-steps 0 --threads "$THREADS"
   BASE=$RUN/stage1b/stage1/model.safetensors
 fi
+ev() {  # variant, result name, then eval arguments; skipped when the result exists
+  [ -f "$RUN/$2.json" ] || $G eval --ckpt "$RUN/$1/model.safetensors" --suite mt8 --replan-every "$REPLAN" \
+    --out "$RUN/$2.json" "${@:3}"
+}
 for v in $VARIANTS; do
   $G train --config demo --data "$RUN/data" --out "$RUN/$v" --variant "$v" --stage2-steps "$STAGE2" \
     --depth-encoder "$RUN/depth_encoder.safetensors" --threads "$THREADS" --init "$BASE"
-  [ -f "$RUN/eval_$v.json" ] || $G eval --ckpt "$RUN/$v/model.safetensors" --suite mt8 --episodes "$EVAL_EPISODES" \
-    --replan-every "$REPLAN" --out "$RUN/eval_$v.json"
-  [ -f "$RUN/perturb_$v.json" ] || $G eval --ckpt "$RUN/$v/model.safetensors" --suite mt8 --episodes 2 \
-    --replan-every "$REPLAN" --perturb "$PERTURB" --out "$RUN/perturb_$v.json"
+  ev "$v" "eval_$v" --episodes "$EVAL_EPISODES"
+  ev "$v" "perturb_$v" --episodes 2 --perturb "$PERTURB"
 done
 # 2 x EVAL_EPISODES more in-domain seeds per task for every variant (results_table.py pools them with the first)
 for v in $VARIANTS; do
-  [ -f "$RUN/eval_$v.more.json" ] || $G eval --ckpt "$RUN/$v/model.safetensors" --suite mt8 \
-    --episodes "$EVAL_EPISODES" --seed $((100000 + EVAL_EPISODES)) --replan-every "$REPLAN" \
-    --out "$RUN/eval_$v.more.json"
-  [ -f "$RUN/eval_$v.more2.json" ] || $G eval --ckpt "$RUN/$v/model.safetensors" --suite mt8 \
-    --episodes "$EVAL_EPISODES" --seed $((100000 + 2 * EVAL_EPISODES)) --replan-every "$REPLAN" \
-    --out "$RUN/eval_$v.more2.json"
+  ev "$v" "eval_$v.more" --episodes "$EVAL_EPISODES" --seed $((100000 + EVAL_EPISODES))
+  ev "$v" "eval_$v.more2" --episodes "$EVAL_EPISODES" --seed $((100000 + 2 * EVAL_EPISODES))
 done
 .venv/bin/python scripts/results_table.py "$RUN"/eval_*.json "$RUN"/perturb_*.json
 # grounding and probes on held-out scenes (seeds 50000+, never trained on)
