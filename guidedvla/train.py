@@ -65,11 +65,24 @@ class TrainConfig:
     # stage 1 starts from this checkpoint's weights (fresh optimizer, warmup and cosine), e.g. to continue a
     # stage 1 on a grown dataset; None: from the preset's random init
     stage1_init: str | None = None
+    # stage 1 only: the weights it saves are an exponential moving average of the trained ones, with this decay
+    # (Polyak averaging; openpi trains pi0 with EMA); 0 saves the last step's weights
+    stage1_ema: float = 0.0
+    # batches, noise and flow time of every step draw from this seed (None: `seed`); `seed` alone fixes the
+    # train/validation split. A stage 1 continued on the same data needs a new one, or it replays its parent's
+    # batches.
+    sample_seed: int | None = None
     threads: int = 0
 
     def __post_init__(self):
         if self.variant not in VARIANTS:
             raise UserError(f"unknown variant {self.variant!r}; choose one of {', '.join(VARIANTS)}")
+        if not 0.0 <= self.stage1_ema < 1.0:
+            raise UserError(f"stage1_ema={self.stage1_ema} must be in [0, 1); 0 turns the moving average off")
+
+    @property
+    def step_seed(self) -> int:
+        return self.seed if self.sample_seed is None else self.sample_seed
 
     def guidance_config(self, skill_classes: int) -> GuidanceConfig:
         try:
@@ -208,9 +221,39 @@ def _optimizer(model: Pi0Model, lr: float, weight_decay: float) -> torch.optim.A
     )
 
 
-def save_state(path: Path, model: Pi0Model, opt: torch.optim.Optimizer, step: int, extra: dict) -> None:
-    """Model weights + AdamW state (flattened to tensors) + step, one safetensors file, atomically."""
+class Ema:
+    """Exponential moving average of a model's trainable weights. The decay ramps up as min(decay,
+    (1 + s) / (10 + s)) over the stage's steps s, so the first steps' weights do not linger in the average."""
+
+    def __init__(self, model: Pi0Model, decay: float):
+        self.decay = decay
+        self.shadow = {n: p.detach().clone() for n, p in model.named_parameters() if p.requires_grad}
+
+    @torch.no_grad()
+    def update(self, model: Pi0Model, step: int) -> None:
+        keep = min(self.decay, (1 + step) / (10 + step))
+        for name, p in model.named_parameters():
+            if name in self.shadow:
+                self.shadow[name].lerp_(p.detach(), 1.0 - keep)
+
+    @torch.no_grad()
+    def swap(self, model: Pi0Model) -> None:
+        """Exchange the model's weights with the average (twice restores them)."""
+        for name, p in model.named_parameters():
+            if name in self.shadow:
+                held = p.detach().clone()
+                p.copy_(self.shadow[name])
+                self.shadow[name] = held
+
+
+def save_state(
+    path: Path, model: Pi0Model, opt: torch.optim.Optimizer, step: int, extra: dict, ema: Ema | None = None
+) -> None:
+    """Model weights + AdamW state (flattened to tensors) + EMA weights + step, one safetensors file,
+    atomically."""
     tensors = {f"model.{k}": v.detach().clone().contiguous() for k, v in model.state_dict().items()}
+    if ema is not None:
+        tensors.update({f"ema.{k}": v.detach().clone().contiguous() for k, v in ema.shadow.items()})
     for idx, st in opt.state_dict()["state"].items():
         for name, value in st.items():
             tensors[f"opt.{idx}.{name}"] = torch.as_tensor(value).detach().clone().contiguous()
@@ -218,11 +261,19 @@ def save_state(path: Path, model: Pi0Model, opt: torch.optim.Optimizer, step: in
     atomic_save_file(tensors, path, meta)
 
 
-def load_state(path: Path, model: Pi0Model, opt: torch.optim.Optimizer) -> int:
+def load_state(path: Path, model: Pi0Model, opt: torch.optim.Optimizer, ema: Ema | None = None) -> int:
     tensors = load_file(str(path))
     with safe_open(str(path), "pt") as f:
         meta = f.metadata()
     model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")}, strict=False)
+    saved = {k[4:]: v for k, v in tensors.items() if k.startswith("ema.")}
+    if set(saved) != (set(ema.shadow) if ema is not None else set()):
+        raise UserError(
+            f"{path} was written with a different stage1_ema than this run's; resume with the config it was "
+            "started with, or delete the file to start the stage over"
+        )
+    if ema is not None:
+        ema.shadow = saved
     state: dict[int, dict] = {}
     for k, v in tensors.items():
         if k.startswith("opt."):
@@ -287,8 +338,9 @@ def run_stage(
     """Train `model` for `steps` steps, resuming from `out/state.safetensors` when present."""
     guided = model.guidance.enabled
     opt = _optimizer(model, peak_lr, cfg.weight_decay)
+    ema = Ema(model, cfg.stage1_ema) if stage == 1 and cfg.stage1_ema > 0 else None
     state_path = out / "state.safetensors"
-    start = load_state(state_path, model, opt) if state_path.exists() else 0
+    start = load_state(state_path, model, opt, ema) if state_path.exists() else 0
     model.train()
     bar = tqdm(
         range(start, steps),
@@ -303,7 +355,7 @@ def run_stage(
         t0 = time.perf_counter()
         batch = train(stage, step)
         t1 = time.perf_counter()
-        torch.manual_seed(hash((cfg.seed, stage, step)) % 2**31)  # noise and time of this step
+        torch.manual_seed(hash((cfg.step_seed, stage, step)) % 2**31)  # noise and time of this step
         for group in opt.param_groups:
             group["lr"] = lr_at(step, steps, peak_lr, cfg.warmup_steps)
         terms = _loss(model, batch, action_dims, guided, cfg.bf16)
@@ -313,6 +365,8 @@ def run_stage(
             [p for g in opt.param_groups for p in g["params"]], cfg.grad_clip
         )
         opt.step()
+        if ema is not None:
+            ema.update(model, step)
         t_data += t1 - t0
         t_step += time.perf_counter() - t1
         done = step + 1
@@ -327,12 +381,18 @@ def run_stage(
                 "s_compute": t_step,
             }
             t_data = t_step = 0.0
-            if done % cfg.val_every == 0 or done == steps:
+            if done % cfg.val_every == 0 or done == steps:  # of the weights the stage saves
+                if ema is not None:
+                    ema.swap(model)
                 record.update(validate(model, val, cfg.val_batches, action_dims, guided, stage))
+                if ema is not None:
+                    ema.swap(model)
             log.write(record)
             bar.set_postfix(loss=f"{record['fm']:.4f}")
         if done % cfg.ckpt_every == 0 and done < steps:
-            save_state(state_path, model, opt, done, {"config": json.dumps(dataclasses.asdict(cfg))})
+            save_state(state_path, model, opt, done, {"config": json.dumps(dataclasses.asdict(cfg))}, ema)
+    if ema is not None:
+        ema.swap(model)  # the stage's result is the average
     return model.eval()
 
 
@@ -396,8 +456,8 @@ def train(
     )
     frames.preload()
     action_dims = int(frames.source.features["action"]["shape"][0])
-    train_b = Batches(frames, train_items, collate, cfg.batch_size, cfg.seed)
-    train_b1 = Batches(frames, train_items, collate, cfg.batch_size, cfg.seed, shift=cfg.augment_shift)
+    train_b = Batches(frames, train_items, collate, cfg.batch_size, cfg.step_seed)
+    train_b1 = Batches(frames, train_items, collate, cfg.batch_size, cfg.step_seed, shift=cfg.augment_shift)
     val_b = Batches(frames, val_items, collate, cfg.batch_size, cfg.seed) if len(val_items) else None
     log = JsonlLog(out / "log.jsonl")
     extras = {

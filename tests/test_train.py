@@ -11,7 +11,7 @@ from safetensors.torch import load_file
 from guidedvla.checkpoint import load_checkpoint
 from guidedvla.config import GuidanceConfig
 from guidedvla.errors import UserError
-from guidedvla.train import Batches, finetune, load_train_config, lr_at, random_shift, train
+from guidedvla.train import Batches, Ema, finetune, load_train_config, lr_at, random_shift, train
 
 
 @pytest.fixture(scope="module")
@@ -69,6 +69,59 @@ def test_stage1_can_start_from_a_plain_checkpoint_and_refuses_a_guided_one(tmp_p
         train(_cfg(stage1_init=str(first)), data, tmp_path / "c", progress=False)
     with pytest.raises(UserError, match="--stage1-init .*missing.safetensors does not exist"):
         train(_cfg(stage1_init=str(tmp_path / "missing.safetensors")), data, tmp_path / "d", progress=False)
+
+
+def test_ema_averages_with_a_ramped_decay_and_swaps_weights_in_and_out():
+    net = torch.nn.Linear(1, 1, bias=False)
+    with torch.no_grad():
+        net.weight.fill_(0.0)
+    ema = Ema(net, decay=0.5)
+    expected = 0.0
+    for step, value in enumerate([1.0, 2.0, 4.0]):
+        with torch.no_grad():
+            net.weight.fill_(value)
+        ema.update(net, step)
+        keep = min(0.5, (1 + step) / (10 + step))  # 0.1, 0.18.., then capped at 0.5
+        expected = keep * expected + (1 - keep) * value
+    assert ema.shadow["weight"].item() == pytest.approx(expected)
+    ema.swap(net)
+    assert net.weight.item() == pytest.approx(expected) and ema.shadow["weight"].item() == 4.0
+    ema.swap(net)
+    assert net.weight.item() == 4.0
+
+
+def test_stage1_ema_saves_the_average_and_resumes_it(tmp_path, data, monkeypatch):
+    cfg = _cfg(stage1_ema=0.9, stage2_steps=0, stage1_steps=6, ckpt_every=2)
+    straight = train(cfg, data, tmp_path / "a", progress=False)
+    plain = train(_cfg(stage2_steps=0, stage1_steps=6), data, tmp_path / "p", progress=False)
+    a, p = load_file(straight), load_file(plain)
+    assert any(not torch.equal(a[k], p[k]) for k in a)  # the average is not the last step's weights
+    original = Batches.__call__
+
+    def crash(self, stage, step):
+        if stage == 1 and step == 3:
+            raise KeyboardInterrupt
+        return original(self, stage, step)
+
+    monkeypatch.setattr(Batches, "__call__", crash)
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, data, tmp_path / "b", progress=False)
+    monkeypatch.setattr(Batches, "__call__", original)
+    with pytest.raises(UserError, match="was written with a different stage1_ema than this run's"):
+        train(_cfg(stage1_ema=0.0, stage2_steps=0, stage1_steps=6, ckpt_every=2), data, tmp_path / "b")
+    with pytest.raises(UserError, match="stage1_ema=1.0 must be in \\[0, 1\\)"):
+        _cfg(stage1_ema=1.0)
+    resumed = load_file(train(cfg, data, tmp_path / "b", progress=False))
+    assert a.keys() == resumed.keys() and all(torch.equal(a[k], resumed[k]) for k in a)
+
+
+def test_sample_seed_changes_the_batches_but_not_the_validation_split(tmp_path, data):
+    runs = [
+        train(_cfg(stage2_steps=0, sample_seed=s), data, tmp_path / str(s), progress=False) for s in (None, 7)
+    ]
+    (a, ea), (b, eb) = (load_checkpoint(r) for r in runs)
+    assert json.loads(ea["train"])["val_episodes"] == json.loads(eb["train"])["val_episodes"]
+    assert any(not torch.equal(v, b.state_dict()[k]) for k, v in a.state_dict().items())
 
 
 def test_finetune_with_the_clamped_mass_loss(tmp_path, data):

@@ -24,6 +24,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--stage1-steps", type=int)
     p.add_argument("--stage2-steps", type=int)
     p.add_argument("--batch-size", type=int)
+    p.add_argument("--lr", type=float, help="stage 1 peak learning rate")
+    p.add_argument(
+        "--stage1-ema",
+        type=float,
+        help="stage 1 saves an exponential moving average of its weights with this decay (e.g. 0.999; 0: off)",
+    )
     p.add_argument(
         "--augment-shift", type=int, help="stage 1: random image shifts of up to this many pixels (0: off)"
     )
@@ -33,6 +39,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--bf16", action="store_true", default=None, help="bf16 autocast (mixed precision)")
     p.add_argument("--threads", type=int, help="torch threads (1 is faster on a busy 2-core machine)")
     p.add_argument("--seed", type=int)
+    p.add_argument(
+        "--sample-seed",
+        type=int,
+        help="seed of the batches and noise only (default: --seed, which also fixes the validation split)",
+    )
     p.set_defaults(func=run_train)
 
     d = sub.add_parser("train-depth", help="train the small depth encoder the depth heads read (then frozen)")
@@ -53,6 +64,9 @@ def run_train(args: argparse.Namespace) -> int:
         stage1_steps=args.stage1_steps,
         stage2_steps=args.stage2_steps,
         batch_size=args.batch_size,
+        lr=args.lr,
+        stage1_ema=args.stage1_ema,
+        sample_seed=args.sample_seed,
         augment_shift=args.augment_shift,
         depth_encoder=args.depth_encoder,
         stage1_init=args.stage1_init,
