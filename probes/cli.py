@@ -166,8 +166,13 @@ def cmd_sweep(args) -> int:
             print(f"level {row['level']:g}: failed: {row['error']}")
         else:
             q = row["quality"]
+            control = (
+                f" (heads {q['control_heads']} without depth: {q['control_r2']:.3f})"
+                if q.get("control_r2") is not None
+                else ""
+            )
             print(
-                f"level {row['level']:g}: {q['metric']} {q['value']:.3f}, success {row['success']:.3f} "
+                f"level {row['level']:g}: {q['metric']} {q['value']:.3f}{control}, success {row['success']:.3f} "
                 f"[{row['ci'][0]:.3f}, {row['ci'][1]:.3f}] over {row['episodes']} episodes"
             )
     if args.json:

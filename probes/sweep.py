@@ -8,7 +8,8 @@ factor's strength, measure the factor quality the model actually reaches, and it
 - depth: mix the depth features with matched noise, f~ = delta f + (1 - delta) eps (`MixDepth(delta)`), at
   inference only, or also while fine-tuning (fresh noise per batch, `NoisyDepthEncoder`); the fine-tuned model
   is measured and rolled out with the same mixing. Quality = R^2 of a ridge probe reading the true depth of
-  each depth-token cell from the depth heads' outputs (held-out episodes), beside the nominal delta.
+  each depth-token cell from the depth heads' outputs (held-out episodes), beside the nominal delta, and as a
+  control the same probe on as many heads that never read the depth tokens (`control_r2`).
 
 Each (factor, level, mode) is a `sessions` cell (claim -> finish | fail) whose params hold everything the result
 depends on, so a finished cell is never rerun and an interrupted one (its process died) is rerun from its last
@@ -125,16 +126,21 @@ def cell_interventions(config: SweepConfig, level: float) -> list:
     return [MixDepth(level, seed=config.seed)] if config.factor == "depth" else []
 
 
-def depth_probe(records, guidance: GuidanceConfig, seed: int = 0) -> float:
-    """Held-out-episode R^2 of a ridge regression from the depth heads' outputs (guided layers, concatenated)
-    to the true mean depth of each depth-token cell."""
+def depth_probe(
+    records, guidance: GuidanceConfig, seed: int = 0, heads: Sequence[int] | None = None
+) -> float:
+    """Held-out-episode R^2 of a ridge regression from head outputs (the guided layers' depth heads unless
+    `heads` names others, concatenated) to the true mean depth of each depth-token cell. R^2 is against each
+    cell's training-set mean, so a cell's typical depth alone scores 0."""
     from sklearn.linear_model import Ridge
 
     if any(r.depth_target is None for r in records):
         raise UserError("the dataset has no depth (observation.depth), so depth quality cannot be measured")
     layers = probe_layers(guidance, len(records[0].layers))
     rows = [records[0].layers.index(layer) for layer in layers]
-    heads = list(guidance.heads("depth", records[0].head_out.shape[2]))
+    if heads is None:
+        heads = guidance.heads("depth", records[0].head_out.shape[2])
+    heads = list(heads)
     x = np.concatenate([r.head_out[:, rows][:, :, heads].reshape(r.num_frames, -1) for r in records])
     y = np.concatenate([r.depth_target for r in records])
     groups = np.concatenate([np.full(r.num_frames, r.episode) for r in records])
@@ -143,6 +149,14 @@ def depth_probe(records, guidance: GuidanceConfig, seed: int = 0) -> float:
     residual = ((fit.predict(x[test]) - y[test]) ** 2).sum()
     total = ((y[test] - y[train].mean(0)) ** 2).sum()
     return float(1.0 - residual / max(total, 1e-12))
+
+
+def control_heads(guidance: GuidanceConfig, num_heads: int) -> tuple[int, ...] | None:
+    """As many heads that never read the depth tokens as there are depth heads (the lowest free ones), for the
+    depth probe's control: what the same probe reads from the image, language and state stream alone. None when
+    too few exist (the mixture control's depth heads are all heads)."""
+    depth, free = guidance.heads("depth", num_heads), guidance.heads("free", num_heads)
+    return tuple(free[: len(depth)]) if len(free) >= len(depth) else None
 
 
 def measure(config: SweepConfig, model: Pi0Model, data: str | Path, session: Session, level: float) -> dict:
@@ -167,10 +181,13 @@ def measure(config: SweepConfig, model: Pi0Model, data: str | Path, session: Ses
             "linear_probe": probe["soft_accuracy"],
             "linear_probe_shuffled": probe["shuffled"],
         }
+    control = control_heads(model.guidance, model.config.expert.num_heads)
     return {
         "value": depth_probe(records, model.guidance, config.seed),
         "metric": "depth probe R^2",
         "delta": level,
+        "control_heads": list(control) if control else None,
+        "control_r2": depth_probe(records, model.guidance, config.seed, control) if control else None,
     }
 
 

@@ -14,7 +14,7 @@ import torch
 
 from guidedvla.checkpoint import save_checkpoint
 from guidedvla.errors import UserError
-from probes.sweep import SweepConfig, run_sweep, wilson
+from probes.sweep import SweepConfig, control_heads, run_sweep, wilson
 from sessions import Session
 from tests.helpers import guided, perturb_weights, random_observation
 from tests.test_probes import write_dataset
@@ -115,6 +115,17 @@ def test_depth_cells_run_in_a_process_pool_like_inline(setup):
     assert strip(pooled) == strip(inline)
     assert [r["level"] for r in pooled] == [0.0, 1.0]
     assert all(r["quality"]["metric"] == "depth probe R^2" for r in pooled)
+    # the control reads as many heads that never see the depth tokens: GuidedVLA's free heads {2, 3}
+    assert all(r["quality"]["control_heads"] == [2, 3] for r in pooled)
+    assert all(r["quality"]["control_r2"] <= 1.0 for r in pooled)
+
+
+def test_depth_control_heads_never_read_depth():
+    from guidedvla.config import GuidanceConfig
+
+    assert control_heads(GuidanceConfig(variant="all"), 8) == (2, 3)
+    assert control_heads(GuidanceConfig(variant="depth"), 8) == (2, 3)  # the head sets stay reserved
+    assert control_heads(GuidanceConfig(variant="mixture"), 8) is None  # every head reads depth
 
 
 def test_depth_finetune_cells_train_on_mixed_features_and_keep_the_clean_encoder(setup):
