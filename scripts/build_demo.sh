@@ -1,10 +1,12 @@
 #!/usr/bin/env bash
-# Rebuild every demo asset from scratch: collect the suite, train the depth encoder, train stage 1 once (in two
-# parts: on EPISODES per task, then continued on MORE_EPISODES per task after the collection has grown), then
-# stage 2 for each variant from it, evaluate, and copy the shipped assets into guidedvla/assets/demo/.
+# Rebuild every demo asset from scratch: collect the suite, train the depth encoder, train stage 1 once (in three
+# parts: on EPISODES per task; continued on MORE_EPISODES per task after the collection has grown; then a short
+# low-learning-rate finish that saves the moving average of its weights), then stage 2 for each variant from it,
+# evaluate, and copy the shipped assets into guidedvla/assets/demo/.
 #   bash scripts/build_demo.sh [RUN_DIR]      (resumable: rerun after an interruption)
 # Knobs (environment), defaults = the shipped demo (docs/results.md): EPISODES (per task, 64), STAGE1 (10000 steps),
-# MORE_EPISODES (per task, 128; equal to EPISODES skips stage 1b), STAGE1B (8000 steps), STAGE2 (500 steps),
+# MORE_EPISODES (per task, 128; equal to EPISODES skips stage 1b), STAGE1B (8000 steps), STAGE1C (4000 steps at
+# peak learning rate 2e-4 with EMA 0.999 and a new sample seed; 0 skips it), STAGE2 (500 steps),
 # DEPTH_STEPS (600), EVAL_EPISODES (10 per task in-domain, three times: seeds 100000+, 100010+ and 100020+;
 # 2 per task and knob for every variant under level-1 perturbations), REPLAN (actions executed per chunk, 2),
 # VARIANTS ("pi0 object skill depth all mixture"), THREADS (torch threads; 1 is faster on a busy 2-core machine).
@@ -15,6 +17,7 @@ EPISODES=${EPISODES:-64}
 STAGE1=${STAGE1:-10000}
 MORE_EPISODES=${MORE_EPISODES:-128}
 STAGE1B=${STAGE1B:-8000}
+STAGE1C=${STAGE1C:-4000}
 REPLAN=${REPLAN:-2}
 STAGE2=${STAGE2:-500}
 DEPTH_STEPS=${DEPTH_STEPS:-600}
@@ -40,6 +43,13 @@ if [ "$MORE_EPISODES" -gt "$EPISODES" ]; then
   $G train --config demo --data "$RUN/data" --out "$RUN/stage1b" --variant pi0 --stage1-init "$BASE" \
     --stage1-steps "$STAGE1B" --stage2-steps 0 --threads "$THREADS"
   BASE=$RUN/stage1b/stage1/model.safetensors
+fi
+# ... then 1c: the same data at a lower peak learning rate, saving the moving average of the weights (a new
+# sample seed, or it would replay 1b's batches)
+if [ "$STAGE1C" -gt 0 ]; then
+  $G train --config demo --data "$RUN/data" --out "$RUN/stage1c" --variant pi0 --stage1-init "$BASE" \
+    --stage1-steps "$STAGE1C" --lr 2e-4 --stage1-ema 0.999 --sample-seed 1 --stage2-steps 0 --threads "$THREADS"
+  BASE=$RUN/stage1c/stage1/model.safetensors
 fi
 ev() {  # variant, result name, then eval arguments; skipped when the result exists
   [ -f "$RUN/$2.json" ] || $G eval --ckpt "$RUN/$1/model.safetensors" --suite mt8 --replan-every "$REPLAN" \
