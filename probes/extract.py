@@ -56,6 +56,9 @@ class ExtractSpec:
     seed: noise of frame (episode e, frame t) is drawn from a generator seeded by (seed, e, t), so a record
       does not depend on batching or on which frames were extracted before.
     depth_delta: run with `MixDepth(depth_delta)` (the depth factor-quality ablation), None for clean depth.
+    depth_stats: (mean, std) per channel of the clean depth features (`depth_feature_stats` over a dataset),
+      the statistics of depth_delta's noise. None measures them on each batch, which lets delta = 0 carry the
+      batch's own feature statistics, i.e. some of its depth.
     clamp_alpha: run with `ClampObjectMass(clamp_alpha)` on the object heads, using each frame's object mask.
     """
 
@@ -64,6 +67,7 @@ class ExtractSpec:
     seed: int = 0
     batch_size: int = 16
     depth_delta: float | None = None
+    depth_stats: tuple[tuple[float, ...], tuple[float, ...]] | None = None
     clamp_alpha: float | None = None
 
     def __post_init__(self):
@@ -281,7 +285,8 @@ def run_batch(
     layers = list(range(model.config.expert.depth))
     intervene = []
     if spec.depth_delta is not None:
-        intervene.append(MixDepth(float(spec.depth_delta), seed=spec.seed))
+        mean, std = (torch.tensor(v) for v in spec.depth_stats) if spec.depth_stats else (None, None)
+        intervene.append(MixDepth(float(spec.depth_delta), seed=spec.seed, mean=mean, std=std))
     if spec.clamp_alpha is not None:
         if object_maps is None:
             raise ValueError("clamp_alpha needs the batch's object maps")
@@ -340,6 +345,30 @@ def _depth_target(depth: torch.Tensor, grid: int) -> torch.Tensor:
     """[B, H, W] metres -> [B, grid*grid] mean depth per depth-token cell (raster order, like the tokens)."""
     pooled = torch.nn.functional.adaptive_avg_pool2d(depth[:, None].float(), (grid, grid))
     return pooled.reshape(depth.shape[0], grid * grid)
+
+
+@torch.no_grad()
+def depth_feature_stats(
+    model: Pi0Model, frames: FrameDataset, episodes: Sequence[int] | None = None, max_frames: int = 512
+) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Per-channel mean and std (over frames and positions) of the frozen depth encoder's features on up to
+    `max_frames` frames spread evenly over `episodes` (default: all): the statistics of matched noise that
+    carries no trace of any one frame."""
+    if not model.guidance.uses_depth:
+        raise UserError("the model has no depth heads, so its depth features have no statistics")
+    items = np.concatenate(
+        [np.arange(r.start, r.stop) for r in map(frames.episode_items, episodes or frames.episodes)]
+    )
+    items = items[np.linspace(0, len(items) - 1, min(max_frames, len(items))).astype(int)]
+    collate = Collate(tokenizer_for(model, frames), model.config.max_token_len)
+    feats = torch.cat(
+        [
+            model.depth_features(collate([frames[int(i)] for i in items[b : b + 64]]).observation)
+            for b in range(0, len(items), 64)
+        ]
+    )
+    mean, std = feats.mean(dim=(0, 2, 3)), feats.std(dim=(0, 2, 3))
+    return tuple(float(v) for v in mean), tuple(float(v) for v in std)
 
 
 def _compute_episode(

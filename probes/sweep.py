@@ -36,7 +36,7 @@ from guidedvla.config import GuidanceConfig
 from guidedvla.errors import UserError
 from guidedvla.model import Pi0Model
 from guidedvla.model.depth import mix_with_noise
-from probes.extract import ExtractSpec, extract, load_model, model_extras, open_frames
+from probes.extract import ExtractSpec, depth_feature_stats, extract, load_model, model_extras, open_frames
 from probes.grounding import grounding, probe_layers
 from probes.skill import linear_kl_probe, skill_features, skill_head, split_by_episode
 from sessions import Session
@@ -122,8 +122,13 @@ def cell_guidance(base: GuidanceConfig, factor: str, level: float) -> GuidanceCo
     return base
 
 
-def cell_interventions(config: SweepConfig, level: float) -> list:
-    return [MixDepth(level, seed=config.seed)] if config.factor == "depth" else []
+def cell_interventions(config: SweepConfig, level: float, depth_stats=None) -> list:
+    """What a cell's rollouts apply: for depth, MixDepth at the level with noise of the dataset's feature
+    statistics (`depth_stats`, from probes.extract.depth_feature_stats)."""
+    if config.factor != "depth":
+        return []
+    mean, std = (torch.tensor(v) for v in depth_stats) if depth_stats else (None, None)
+    return [MixDepth(level, seed=config.seed, mean=mean, std=std)]
 
 
 def depth_probe(
@@ -159,11 +164,16 @@ def control_heads(guidance: GuidanceConfig, num_heads: int) -> tuple[int, ...] |
     return tuple(free[: len(depth)]) if len(free) >= len(depth) else None
 
 
-def measure(config: SweepConfig, model: Pi0Model, data: str | Path, session: Session, level: float) -> dict:
+def measure(
+    config: SweepConfig, model: Pi0Model, data: str | Path, session: Session, level: float, depth_stats=None
+) -> dict:
     """The factor quality `model` reaches on the dataset (see the module docstring)."""
     frames = open_frames(data, model)
     episodes = frames.episodes[: config.probe_episodes] if config.probe_episodes else frames.episodes
-    spec = ExtractSpec(seed=config.seed, depth_delta=level if config.factor == "depth" else None)
+    depth = config.factor == "depth"
+    spec = ExtractSpec(
+        seed=config.seed, depth_delta=level if depth else None, depth_stats=depth_stats if depth else None
+    )
     records = extract(model, frames, session, spec, episodes=episodes, progress=False)
     if config.factor == "object":
         obj = grounding(records, model.guidance)["object"]
@@ -269,17 +279,19 @@ class NoisyDepthEncoder(torch.nn.Module):
     """The frozen depth encoder with its features mixed with matched noise, `mix_with_noise(f, delta)`, fresh
     noise on every call (seeded by seed + call count): what a depth cell fine-tunes on."""
 
-    def __init__(self, inner: torch.nn.Module, delta: float, seed: int):
+    def __init__(self, inner: torch.nn.Module, delta: float, seed: int, depth_stats=None):
         super().__init__()
         self.inner, self.delta, self.seed, self.calls = inner, float(delta), int(seed), 0
         self.feature_dim = inner.feature_dim
+        self.mean, self.std = (torch.tensor(v) for v in depth_stats) if depth_stats else (None, None)
 
     def features(self, images: torch.Tensor) -> torch.Tensor:
         self.calls += 1
-        return mix_with_noise(self.inner.features(images), self.delta, self.seed + self.calls)
+        feats = self.inner.features(images)
+        return mix_with_noise(feats, self.delta, self.seed + self.calls, self.mean, self.std)
 
 
-def _finetune(fn: FinetuneFn, model, data, config: SweepConfig, level: float) -> Pi0Model:
+def _finetune(fn: FinetuneFn, model, data, config: SweepConfig, level: float, depth_stats=None) -> Pi0Model:
     kwargs: dict[str, Any] = {
         "guidance": cell_guidance(model.guidance, config.factor, level),
         "steps": config.finetune_steps,
@@ -289,7 +301,7 @@ def _finetune(fn: FinetuneFn, model, data, config: SweepConfig, level: float) ->
     if config.factor != "depth":
         return fn(model, data, **kwargs)
     clean = model.depth_encoder
-    model.depth_encoder = NoisyDepthEncoder(clean, level, config.seed)
+    model.depth_encoder = NoisyDepthEncoder(clean, level, config.seed, depth_stats)
     try:
         tuned = fn(model, data, **kwargs)
     finally:
@@ -315,18 +327,22 @@ def run_cell(
     try:
         model = load_model(session, checkpoint)
         extras = model_extras(model)
+        stats = None  # the depth noise's statistics: the clean features' over the measured episodes
+        if config.factor == "depth":
+            frames = open_frames(data, model)
+            stats = depth_feature_stats(model, frames, frames.episodes[: config.probe_episodes or None])
         if config.mode == "finetune":
             tuned = session.root / "models" / f"{config.name}-{cell.key}.safetensors"
             if not tuned.exists():  # else an interrupted cell resumes after its fine-tuning
-                fitted = _finetune(finetune_fn or default_finetune, model, data, config, level)
+                fitted = _finetune(finetune_fn or default_finetune, model, data, config, level, stats)
                 save_checkpoint(tuned, fitted.eval(), extras)
             model = load_model(session, tuned)
-        quality = measure(config, model, data, session, level)
+        quality = measure(config, model, data, session, level, stats)
         evaluate = evaluate_fn or rollout_success
         outcome = evaluate(
             model,
             extras=extras,
-            intervene=cell_interventions(config, level),
+            intervene=cell_interventions(config, level, stats),
             data=data,
             tasks=config.tasks,
             condition=config.condition,
@@ -355,11 +371,15 @@ def run_cell(
 def cell_params(session: Session, checkpoint: str, data: str, config: SweepConfig, level: float) -> dict:
     """Everything a cell's result depends on (content ids, not paths)."""
     params = {k: v for k, v in dataclasses.asdict(config).items() if k != "levels"}
-    return params | {
-        "level": float(level),
-        "checkpoint": session.bind_checkpoint(checkpoint),
-        "dataset": session.bind_dataset(data),
-    }
+    return (
+        params
+        | {
+            "level": float(level),
+            "checkpoint": session.bind_checkpoint(checkpoint),
+            "dataset": session.bind_dataset(data),
+        }
+        | ({"depth_noise": "dataset feature statistics"} if config.factor == "depth" else {})
+    )
 
 
 def _worker_init() -> None:

@@ -128,6 +128,28 @@ def test_depth_control_heads_never_read_depth():
     assert control_heads(GuidanceConfig(variant="mixture"), 8) is None  # every head reads depth
 
 
+def test_depth_noise_with_dataset_statistics_carries_no_trace_of_the_frame(setup):
+    from guidedvla.capture import MixDepth
+    from probes.extract import depth_feature_stats, open_frames
+    from probes.sweep import cell_interventions
+
+    root, ckpt, data = setup
+    model = guided("all")
+    perturb_weights(model)
+    mean, std = depth_feature_stats(model, open_frames(data, model))
+    assert len(mean) == len(std) == model.depth_encoder.feature_dim and min(std) > 0
+    a, b = random_observation(model.config, seed=1), random_observation(model.config, seed=2)
+    (mix,) = cell_interventions(SweepConfig("depth", levels=(0.0,), mode="inference"), 0.0, (mean, std))
+
+    def kv(obs, mix):
+        return torch.cat([t.flatten() for t in torch.utils._pytree.tree_leaves(model.depth_kv(obs, [mix]))])
+
+    assert torch.equal(kv(a, mix), kv(b, mix))
+    # measured on the batch instead, the noise's statistics are the frame's own: delta 0 leaks them
+    leaky = MixDepth(0.0)
+    assert not torch.equal(kv(a, leaky), kv(b, leaky))
+
+
 def test_depth_finetune_cells_train_on_mixed_features_and_keep_the_clean_encoder(setup):
     root, ckpt, data = setup
     config = SweepConfig("depth", levels=(0.25,), episodes=2, finetune_steps=1)

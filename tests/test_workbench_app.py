@@ -6,6 +6,7 @@ import time
 
 import numpy as np
 import pytest
+import torch
 import viser
 
 from guidedvla.capture import ScaleHeads
@@ -194,6 +195,11 @@ def test_each_what_if_edit_recomputes_a_different_chunk(workbench):
         assert np.abs(analysis.sample(handle, episode, [3], edits) - original).max() > 1e-4
         control.value = {True: False, 0.0: 1.0}[value]
     assert panel.interventions(episode, 3) == []
+    panel.delta.value = 0.0  # the depth noise has the episode's feature statistics, not the one frame's
+    (mix,) = panel.interventions(episode, 3)
+    mean, std = analysis.depth_stats(handle, episode)
+    assert torch.allclose(mix.mean, mean) and torch.allclose(mix.std, std) and mix.std.min() > 0
+    panel.delta.value = 1.0
 
 
 def test_a_sweep_launched_from_the_page_fills_its_cells_and_curve_once(workbench):

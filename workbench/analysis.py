@@ -155,6 +155,19 @@ def capture_spec(handle: ModelHandle) -> Capture:
     return Capture(layers=handle.layers, heads="all", head_outputs=True, steps="all")
 
 
+@torch.no_grad()
+def depth_stats(
+    handle: ModelHandle, episode: Episode, max_frames: int = 64
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-channel mean and std (over frames and positions) of the depth encoder's features on up to
+    `max_frames` frames spread over the episode: the noise statistics of a depth mix that carries no trace of
+    the one frame it is applied to (statistics of that frame alone would carry its depth)."""
+    n = episode.length
+    frames = np.unique(np.linspace(0, n - 1, min(max_frames, n)).astype(int)).tolist()
+    feats = handle.model.depth_features(observation(handle, episode, frames))
+    return feats.mean(dim=(0, 2, 3)), feats.std(dim=(0, 2, 3))
+
+
 def sample(
     handle: ModelHandle, episode: Episode, frames: Sequence[int], intervene: Sequence[Intervention] = ()
 ) -> np.ndarray:

@@ -18,6 +18,7 @@ class WhatIfPanel:
     def __init__(self, wb):
         gui = wb.server.gui
         self.wb = wb
+        self._depth_stats: dict = {}  # (model, episode) -> the depth noise's statistics
         handle = wb.models[0]
         g = handle.model.guidance
         groups = ["none"] + [x for x in handle.groups if x != "all"]
@@ -31,7 +32,7 @@ class WhatIfPanel:
             step=0.05,
             initial_value=1.0,
             disabled=not g.uses_depth,
-            hint="f~ = δ f + (1-δ) ε; 1 leaves the depth features untouched",
+            hint="f~ = δ f + (1-δ) ε, ε with the episode's feature statistics; 1 leaves the features untouched",
         )
         self.control_off = gui.add_checkbox("Control branch off", False, disabled=not g.enabled)
         self.run = gui.add_button("Recompute action chunk")
@@ -54,7 +55,11 @@ class WhatIfPanel:
             full[0, : len(masks)] = maps
             edits.append(ClampObjectMass(alpha=float(self.alpha.value), object_maps=torch.from_numpy(full)))
         if float(self.delta.value) < 1.0 and handle.model.guidance.uses_depth:
-            edits.append(MixDepth(delta=float(self.delta.value)))
+            key = (id(handle), episode.info.index)
+            if key not in self._depth_stats:
+                self._depth_stats = {key: analysis.depth_stats(handle, episode)}
+            mean, std = self._depth_stats[key]
+            edits.append(MixDepth(delta=float(self.delta.value), mean=mean, std=std))
         if self.control_off.value:
             edits.append(ControlOff())
         return edits
