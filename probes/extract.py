@@ -40,6 +40,7 @@ from guidedvla.data.lerobot_v3 import read_tasks
 from guidedvla.demo import resolve
 from guidedvla.errors import UserError
 from guidedvla.model import Pi0Model
+from guidedvla.model.depth import channel_stats
 from guidedvla.tokenizer import WordTokenizer
 from sessions import Session, check_no_nan
 
@@ -285,8 +286,7 @@ def run_batch(
     layers = list(range(model.config.expert.depth))
     intervene = []
     if spec.depth_delta is not None:
-        mean, std = (torch.tensor(v) for v in spec.depth_stats) if spec.depth_stats else (None, None)
-        intervene.append(MixDepth(float(spec.depth_delta), seed=spec.seed, mean=mean, std=std))
+        intervene.append(depth_mix(spec.depth_delta, spec.seed, spec.depth_stats))
     if spec.clamp_alpha is not None:
         if object_maps is None:
             raise ValueError("clamp_alpha needs the batch's object maps")
@@ -367,8 +367,14 @@ def depth_feature_stats(
             for b in range(0, len(items), 64)
         ]
     )
-    mean, std = feats.mean(dim=(0, 2, 3)), feats.std(dim=(0, 2, 3))
+    mean, std = channel_stats(feats)
     return tuple(float(v) for v in mean), tuple(float(v) for v in std)
+
+
+def depth_mix(delta: float, seed: int, stats: tuple[tuple[float, ...], tuple[float, ...]] | None) -> MixDepth:
+    """MixDepth at `delta` whose noise has `stats` (from depth_feature_stats; None: each batch's own)."""
+    mean, std = (torch.tensor(v) for v in stats) if stats else (None, None)
+    return MixDepth(float(delta), seed=seed, mean=mean, std=std)
 
 
 def _compute_episode(

@@ -30,13 +30,20 @@ from typing import Any
 import numpy as np
 import torch
 
-from guidedvla.capture import MixDepth
 from guidedvla.checkpoint import save_checkpoint
 from guidedvla.config import GuidanceConfig
 from guidedvla.errors import UserError
 from guidedvla.model import Pi0Model
 from guidedvla.model.depth import mix_with_noise
-from probes.extract import ExtractSpec, depth_feature_stats, extract, load_model, model_extras, open_frames
+from probes.extract import (
+    ExtractSpec,
+    depth_feature_stats,
+    depth_mix,
+    extract,
+    load_model,
+    model_extras,
+    open_frames,
+)
 from probes.grounding import grounding, probe_layers
 from probes.skill import linear_kl_probe, skill_features, skill_head, split_by_episode
 from sessions import Session
@@ -125,10 +132,7 @@ def cell_guidance(base: GuidanceConfig, factor: str, level: float) -> GuidanceCo
 def cell_interventions(config: SweepConfig, level: float, depth_stats=None) -> list:
     """What a cell's rollouts apply: for depth, MixDepth at the level with noise of the dataset's feature
     statistics (`depth_stats`, from probes.extract.depth_feature_stats)."""
-    if config.factor != "depth":
-        return []
-    mean, std = (torch.tensor(v) for v in depth_stats) if depth_stats else (None, None)
-    return [MixDepth(level, seed=config.seed, mean=mean, std=std)]
+    return [depth_mix(level, config.seed, depth_stats)] if config.factor == "depth" else []
 
 
 def depth_probe(
@@ -164,12 +168,17 @@ def control_heads(guidance: GuidanceConfig, num_heads: int) -> tuple[int, ...] |
     return tuple(free[: len(depth)]) if len(free) >= len(depth) else None
 
 
+def probe_episodes(config: SweepConfig, frames) -> list[int]:
+    """The episodes a cell measures its factor quality on (and takes the depth noise's statistics from)."""
+    return frames.episodes[: config.probe_episodes] if config.probe_episodes else frames.episodes
+
+
 def measure(
-    config: SweepConfig, model: Pi0Model, data: str | Path, session: Session, level: float, depth_stats=None
+    config: SweepConfig, model: Pi0Model, frames, session: Session, level: float, depth_stats=None
 ) -> dict:
-    """The factor quality `model` reaches on the dataset (see the module docstring)."""
-    frames = open_frames(data, model)
-    episodes = frames.episodes[: config.probe_episodes] if config.probe_episodes else frames.episodes
+    """The factor quality `model` reaches on the dataset `frames` (from open_frames; see the module
+    docstring)."""
+    episodes = probe_episodes(config, frames)
     depth = config.factor == "depth"
     spec = ExtractSpec(
         seed=config.seed, depth_delta=level if depth else None, depth_stats=depth_stats if depth else None
@@ -283,12 +292,12 @@ class NoisyDepthEncoder(torch.nn.Module):
         super().__init__()
         self.inner, self.delta, self.seed, self.calls = inner, float(delta), int(seed), 0
         self.feature_dim = inner.feature_dim
-        self.mean, self.std = (torch.tensor(v) for v in depth_stats) if depth_stats else (None, None)
+        self.mix = depth_mix(delta, seed, depth_stats)
 
     def features(self, images: torch.Tensor) -> torch.Tensor:
         self.calls += 1
         feats = self.inner.features(images)
-        return mix_with_noise(feats, self.delta, self.seed + self.calls, self.mean, self.std)
+        return mix_with_noise(feats, self.delta, self.seed + self.calls, self.mix.mean, self.mix.std)
 
 
 def _finetune(fn: FinetuneFn, model, data, config: SweepConfig, level: float, depth_stats=None) -> Pi0Model:
@@ -327,17 +336,17 @@ def run_cell(
     try:
         model = load_model(session, checkpoint)
         extras = model_extras(model)
+        frames = open_frames(data, model)  # the tuned model below shares the config, so the same frames
         stats = None  # the depth noise's statistics: the clean features' over the measured episodes
         if config.factor == "depth":
-            frames = open_frames(data, model)
-            stats = depth_feature_stats(model, frames, frames.episodes[: config.probe_episodes or None])
+            stats = depth_feature_stats(model, frames, probe_episodes(config, frames))
         if config.mode == "finetune":
             tuned = session.root / "models" / f"{config.name}-{cell.key}.safetensors"
             if not tuned.exists():  # else an interrupted cell resumes after its fine-tuning
                 fitted = _finetune(finetune_fn or default_finetune, model, data, config, level, stats)
                 save_checkpoint(tuned, fitted.eval(), extras)
             model = load_model(session, tuned)
-        quality = measure(config, model, data, session, level, stats)
+        quality = measure(config, model, frames, session, level, stats)
         evaluate = evaluate_fn or rollout_success
         outcome = evaluate(
             model,

@@ -23,6 +23,21 @@ def _cfg(**kw):
     return load_train_config("smoke", skill_num_classes=13, threads=1, **kw)
 
 
+def _interrupted_train(monkeypatch, cfg, data, out, stage: int, step: int) -> None:
+    """`train` killed (KeyboardInterrupt) when it asks for the batch of (stage, step); batches work again after."""
+    original = Batches.__call__
+
+    def crash(self, s, t):
+        if (s, t) == (stage, step):
+            raise KeyboardInterrupt
+        return original(self, s, t)
+
+    monkeypatch.setattr(Batches, "__call__", crash)
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, data, out, progress=False)
+    monkeypatch.setattr(Batches, "__call__", original)
+
+
 def test_two_stage_run_writes_a_guided_checkpoint_with_its_processor(tmp_path, data):
     path = train(_cfg(variant="all"), data, tmp_path / "run", progress=False)
     model, extras = load_checkpoint(path)
@@ -41,18 +56,8 @@ def test_two_stage_run_writes_a_guided_checkpoint_with_its_processor(tmp_path, d
 
 def test_interrupted_run_resumes_to_the_same_weights(tmp_path, data, monkeypatch):
     straight = train(_cfg(variant="object"), data, tmp_path / "a", progress=False)
-    original = Batches.__call__
-
-    def crash(self, stage, step):
-        if stage == 2 and step == 3:
-            raise KeyboardInterrupt
-        return original(self, stage, step)
-
-    monkeypatch.setattr(Batches, "__call__", crash)
-    with pytest.raises(KeyboardInterrupt):
-        train(_cfg(variant="object"), data, tmp_path / "b", progress=False)
+    _interrupted_train(monkeypatch, _cfg(variant="object"), data, tmp_path / "b", stage=2, step=3)
     assert (tmp_path / "b" / "stage2" / "state.safetensors").exists()
-    monkeypatch.setattr(Batches, "__call__", original)
     resumed = train(_cfg(variant="object"), data, tmp_path / "b", progress=False)
     a, b = load_file(straight), load_file(resumed)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
@@ -96,17 +101,7 @@ def test_stage1_ema_saves_the_average_and_resumes_it(tmp_path, data, monkeypatch
     plain = train(_cfg(stage2_steps=0, stage1_steps=6), data, tmp_path / "p", progress=False)
     a, p = load_file(straight), load_file(plain)
     assert any(not torch.equal(a[k], p[k]) for k in a)  # the average is not the last step's weights
-    original = Batches.__call__
-
-    def crash(self, stage, step):
-        if stage == 1 and step == 3:
-            raise KeyboardInterrupt
-        return original(self, stage, step)
-
-    monkeypatch.setattr(Batches, "__call__", crash)
-    with pytest.raises(KeyboardInterrupt):
-        train(cfg, data, tmp_path / "b", progress=False)
-    monkeypatch.setattr(Batches, "__call__", original)
+    _interrupted_train(monkeypatch, cfg, data, tmp_path / "b", stage=1, step=3)
     with pytest.raises(UserError, match="was written with a different stage1_ema than this run's"):
         train(_cfg(stage1_ema=0.0, stage2_steps=0, stage1_steps=6, ckpt_every=2), data, tmp_path / "b")
     with pytest.raises(UserError, match="stage1_ema=1.0 must be in \\[0, 1\\)"):

@@ -29,6 +29,7 @@ from guidedvla.data.annotate import Normalizer
 from guidedvla.data.batches import resize_frames
 from guidedvla.errors import UserError
 from guidedvla.model import Pi0Model
+from guidedvla.model.depth import channel_stats
 from guidedvla.observation import Observation
 from guidedvla.tokenizer import WordTokenizer
 from workbench.source import DatasetSource, Episode
@@ -164,8 +165,7 @@ def depth_stats(
     the one frame it is applied to (statistics of that frame alone would carry its depth)."""
     n = episode.length
     frames = np.unique(np.linspace(0, n - 1, min(max_frames, n)).astype(int)).tolist()
-    feats = handle.model.depth_features(observation(handle, episode, frames))
-    return feats.mean(dim=(0, 2, 3)), feats.std(dim=(0, 2, 3))
+    return channel_stats(handle.model.depth_features(observation(handle, episode, frames)))
 
 
 def sample(

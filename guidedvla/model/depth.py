@@ -115,6 +115,12 @@ class DepthBranch(nn.Module):
         return [self.kv(merge(feats), g) for g, merge in enumerate(self.mergers)]
 
 
+def channel_stats(feats: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-channel mean and std of features [B, C, h, w] over batch and positions (detached)."""
+    feats = feats.detach()
+    return feats.mean(dim=(0, 2, 3)), feats.std(dim=(0, 2, 3))
+
+
 def mix_with_noise(
     feats: torch.Tensor,
     delta: float,
@@ -129,8 +135,7 @@ def mix_with_noise(
     if delta == 1.0:
         return feats
     if mean is None or std is None:
-        mean = feats.detach().mean(dim=(0, 2, 3))
-        std = feats.detach().std(dim=(0, 2, 3))
+        mean, std = channel_stats(feats)
     gen = torch.Generator().manual_seed(seed)
     eps = torch.randn(feats.shape, generator=gen, dtype=feats.dtype)
     eps = eps * std.to(feats.dtype)[None, :, None, None] + mean.to(feats.dtype)[None, :, None, None]

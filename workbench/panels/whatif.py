@@ -18,7 +18,7 @@ class WhatIfPanel:
     def __init__(self, wb):
         gui = wb.server.gui
         self.wb = wb
-        self._depth_stats: dict = {}  # (model, episode) -> the depth noise's statistics
+        self._depth_stats: tuple | None = None  # ((model, episode), statistics) of the last depth mix
         handle = wb.models[0]
         g = handle.model.guidance
         groups = ["none"] + [x for x in handle.groups if x != "all"]
@@ -56,9 +56,9 @@ class WhatIfPanel:
             edits.append(ClampObjectMass(alpha=float(self.alpha.value), object_maps=torch.from_numpy(full)))
         if float(self.delta.value) < 1.0 and handle.model.guidance.uses_depth:
             key = (id(handle), episode.info.index)
-            if key not in self._depth_stats:
-                self._depth_stats = {key: analysis.depth_stats(handle, episode)}
-            mean, std = self._depth_stats[key]
+            if self._depth_stats is None or self._depth_stats[0] != key:
+                self._depth_stats = (key, analysis.depth_stats(handle, episode))
+            mean, std = self._depth_stats[1]
             edits.append(MixDepth(delta=float(self.delta.value), mean=mean, std=std))
         if self.control_off.value:
             edits.append(ControlOff())
