@@ -12,7 +12,7 @@ session.write_result("grounding", {"object_mass": 0.71})   # results/grounding.j
 ```
 """
 
-from sessions.atomic import (
+from guidedvla.atomic import (
     CorruptFileError,
     atomic_path,
     atomic_write_bytes,

@@ -14,7 +14,7 @@ SESSION/
 KEY is a hash of (namespace, key parts, code version); key parts name the checkpoint and dataset by content
 id, so an entry from other checkpoint bytes, another dataset or another code version is a different file
 and is never served.
-Every file is written atomically (see `sessions.atomic`).
+Every file is written atomically (see `guidedvla.atomic`).
 """
 
 from __future__ import annotations
@@ -35,8 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from guidedvla.errors import UserError
-from sessions.atomic import (
+from guidedvla.atomic import (
     CorruptFileError,
     atomic_path,
     atomic_write_json,
@@ -47,6 +46,7 @@ from sessions.atomic import (
     save_tensors,
     temp_owner_pid,
 )
+from guidedvla.errors import UserError
 from sessions.keys import (
     CACHE_SCHEMA_VERSION,
     canonical,
@@ -681,7 +681,7 @@ class Session:
         return path
 
     def results_path(self, name: str) -> Path:
-        """Path of `results/NAME` (folder made); write it through `sessions.atomic_path`."""
+        """Path of `results/NAME` (folder made); write it through `guidedvla.atomic.atomic_path`."""
         return self._artifact_path(RESULTS_DIR, name, None)
 
     def write_result(self, name: str, obj: Any) -> Path:

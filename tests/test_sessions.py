@@ -18,6 +18,7 @@ import pytest
 import torch
 
 import sessions.keys
+from guidedvla.atomic import is_temp_file
 from guidedvla.cli import main as guidedvla_main
 from guidedvla.errors import UserError
 from sessions import (
@@ -29,7 +30,6 @@ from sessions import (
     load_tensors,
     save_tensors,
 )
-from sessions.atomic import is_temp_file
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -100,7 +100,7 @@ def test_temp_file_of_a_killed_writer_is_never_an_entry_and_gc_removes_it(setup)
     entry.save({"probs": torch.ones(3)})
     # a real crash: the writer process dies between writing its temp file and the rename
     script = f"""
-        from sessions.atomic import atomic_path
+        from guidedvla.atomic import atomic_path
         import os
         with atomic_path({str(entry.path)!r}) as tmp:
             tmp.write_bytes(b"garbage, half written")
