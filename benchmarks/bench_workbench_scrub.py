@@ -21,7 +21,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from workbench import browser  # noqa: E402
+from tests.e2e import browser  # noqa: E402
 
 
 def inputs(args, scratch: Path) -> list[str]:

@@ -12,8 +12,9 @@ import viser
 from guidedvla.capture import ScaleHeads
 from guidedvla.errors import UserError
 from sessions import Session
+from tests.e2e import browser
 from tests.e2e.builders import checkpoints, synthetic_dataset
-from workbench import analysis, app, browser, export
+from workbench import analysis, app, export
 from workbench.source import DatasetSource
 from workbench.state import Workbench, resolve_inside
 from workbench.worker import Worker

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from guidedvla.demo import ASSETS
-from workbench import browser
+from tests.e2e import browser
 
 ARTIFACTS = Path(__file__).resolve().parents[2] / "test-artifacts" / "e2e-demo"
 

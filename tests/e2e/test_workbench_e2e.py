@@ -9,8 +9,9 @@ from pathlib import Path
 
 import pytest
 
+from tests.e2e import browser
 from tests.e2e.builders import checkpoints, synthetic_dataset
-from workbench import browser, export
+from workbench import export
 
 ARTIFACTS = Path(__file__).resolve().parents[2] / "test-artifacts" / "e2e"
 LENGTH = 12
