@@ -61,11 +61,29 @@ def fsync_dir(directory: Path) -> None:
         os.close(fd)
 
 
+def move_into_place(tmp: str | os.PathLike, dest: str | os.PathLike, *, sync_dir: bool = True) -> Path:
+    """fsync a finished temp file (from `temp_path_for(dest)`) and rename it over `dest`; returns `dest`.
+
+    For writers that fill a temp file over a long time or commit several together (a LeRobot episode, a rerun
+    recording); everyone else uses `atomic_path`, which also removes the temp file on failure.
+    """
+    dest = Path(dest)
+    fd = os.open(tmp, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    os.replace(tmp, dest)
+    if sync_dir:
+        fsync_dir(dest.parent)
+    return dest
+
+
 @contextlib.contextmanager
 def atomic_path(dest: str | os.PathLike, *, sync_dir: bool = True) -> Iterator[Path]:
     """Yield a temp path to write `dest` through; on normal exit it is fsynced and renamed over `dest`.
 
-    For writers that want a filename (matplotlib's savefig, pyarrow, safetensors):
+    For writers that want a filename (matplotlib's savefig, pyarrow, safetensors, PIL):
     `with atomic_path(p) as tmp: fig.savefig(tmp)`. On an exception the temp file is removed and `dest` is
     untouched.
     """
@@ -74,17 +92,10 @@ def atomic_path(dest: str | os.PathLike, *, sync_dir: bool = True) -> Iterator[P
     tmp = temp_path_for(dest)
     try:
         yield tmp
-        fd = os.open(tmp, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.replace(tmp, dest)
+        move_into_place(tmp, dest, sync_dir=sync_dir)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    if sync_dir:
-        fsync_dir(dest.parent)
 
 
 def atomic_write_bytes(dest: str | os.PathLike, data: bytes, *, sync_dir: bool = True) -> Path:
@@ -164,7 +175,9 @@ def save_tensors(
 ) -> Path:
     """Save a dict of torch tensors / numpy arrays as one safetensors file, atomically.
 
-    `metadata` is string -> string (safetensors' rule). numpy-only records never import torch.
+    `metadata` is string -> string (safetensors' rule). numpy-only records never import torch. The file's
+    metadata is `metadata` exactly when every value is a torch tensor (checkpoints), so readers that list
+    it see only their own keys.
     """
     dest = Path(dest)
     meta = dict(metadata or {})
@@ -172,11 +185,12 @@ def save_tensors(
         from safetensors.numpy import save_file
 
         arrays = {k: np.ascontiguousarray(v) for k, v in tensors.items()}
-        meta[NUMPY_KEYS] = json.dumps(sorted(arrays))
+        numpy_keys = list(arrays)
     else:
         from safetensors.torch import save_file
 
         arrays, numpy_keys = _contiguous_cpu(tensors)
+    if numpy_keys:
         meta[NUMPY_KEYS] = json.dumps(sorted(numpy_keys))
     with atomic_path(dest, sync_dir=sync_dir) as tmp:
         save_file(arrays, str(tmp), metadata=meta)

@@ -14,16 +14,15 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import re
-import tempfile
 from pathlib import Path
 
 import torch
 from safetensors import SafetensorError, safe_open
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
 
 from guidedvla import config as _config
+from guidedvla.atomic import save_tensors
 from guidedvla.config import GemmaConfig, Pi0Config, SiglipConfig
 from guidedvla.errors import UserError
 from guidedvla.model import Pi0Model
@@ -36,25 +35,6 @@ EXPERT = "paligemma_with_expert.gemma_expert."
 VISION = PALI + "model.vision_tower.vision_model."
 
 
-def atomic_save_file(tensors: dict[str, torch.Tensor], path: str | Path, metadata: dict[str, str]) -> None:
-    """safetensors file written to a temp name in the same folder, fsynced, then renamed into place."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a checkpoint is an ordinary shareable file
-    try:
-        save_file(tensors, tmp, metadata=metadata)
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def save_checkpoint(path: str | Path, model: Pi0Model, extras: dict[str, str] | None = None) -> None:
     """Write `model` (weights + config) and string `extras` to one safetensors file, atomically."""
     state = {k: v.detach().contiguous() for k, v in model.state_dict().items() if k != LM_HEAD}  # tied copy
@@ -63,7 +43,7 @@ def save_checkpoint(path: str | Path, model: Pi0Model, extras: dict[str, str] | 
         if not isinstance(v, str):
             raise TypeError(f"checkpoint extra {k!r} must be a string (JSON-encode it)")
         meta[k] = v
-    atomic_save_file(state, path, meta)
+    save_tensors(path, state, meta)
 
 
 def _read(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:

@@ -20,7 +20,6 @@ import dataclasses
 import json
 import math
 import multiprocessing
-import os
 import time
 import traceback
 from collections.abc import Sequence
@@ -31,6 +30,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from guidedvla.atomic import atomic_write_json
 from guidedvla.data.annotate import MODEL_DIM, Normalizer
 from guidedvla.errors import UserError
 from guidedvla.observation import Observation
@@ -310,15 +310,8 @@ class EvalResult:
         }
 
     def write(self, path: str | Path) -> None:
-        """Write the JSON atomically (temp file, fsync, rename)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp")
-        with open(tmp, "w") as f:
-            json.dump(self.to_json(), f, indent=2)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
+        """Write the JSON atomically: a reader or a crash sees the old file or the new one, never half."""
+        atomic_write_json(path, self.to_json())
 
 
 # --- the loop ---

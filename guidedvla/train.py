@@ -29,7 +29,8 @@ from safetensors import safe_open
 from safetensors.torch import load_file
 from tqdm import tqdm
 
-from guidedvla.checkpoint import atomic_save_file, load_checkpoint, save_checkpoint
+from guidedvla.atomic import save_tensors
+from guidedvla.checkpoint import load_checkpoint, save_checkpoint
 from guidedvla.config import GuidanceConfig, preset
 from guidedvla.errors import UserError
 from guidedvla.losses import LossTerms, training_loss
@@ -258,7 +259,7 @@ def save_state(
         for name, value in st.items():
             tensors[f"opt.{idx}.{name}"] = torch.as_tensor(value).detach().clone().contiguous()
     meta = {"step": str(step), "param_groups": json.dumps(opt.state_dict()["param_groups"]), **extra}
-    atomic_save_file(tensors, path, meta)
+    save_tensors(path, tensors, meta)
 
 
 def load_state(path: Path, model: Pi0Model, opt: torch.optim.Optimizer, ema: Ema | None = None) -> int:
@@ -289,6 +290,8 @@ class JsonlLog:
         self.path = path
 
     def write(self, record: dict) -> None:
+        # An append, not an atomic rewrite: the log is a record of progress (nothing reads it to resume), a
+        # crash can cut at most its last line, and rewriting it whole at every step would grow with the run.
         with open(self.path, "a") as f:
             f.write(json.dumps(record) + "\n")
             f.flush()
@@ -633,9 +636,9 @@ def train_depth_encoder(
     net.eval()
     metrics = depth_errors(net, frames, val_items)
     out = Path(out)
-    atomic_save_file(
-        {k: v.contiguous() for k, v in net.state_dict().items()},
+    save_tensors(
         out,
+        {k: v.contiguous() for k, v in net.state_dict().items()},
         {
             "feature_dim": str(net.feature_dim),
             "max_depth": str(net.max_depth),

@@ -27,7 +27,7 @@ from probes.extract import EpisodeRecord, ExtractSpec, extract, load_model, open
 from probes.grounding import GROUPS, grounding, head_groups, probe_layers
 from probes.skill import fit_linear_probe, skill_features, skill_head, skill_probes
 from probes.sweep import sweep_rows
-from sessions import Session, atomic_write_json, atomic_write_text
+from sessions import Session, atomic_path, atomic_write_json, atomic_write_text
 
 RESULTS_SCHEMA = "guidedvla-probe-report/1"
 GROUP_COLOURS = {"object": "#e6b400", "skill": "#2ca02c", "depth": "#1f77b4", "free": "#9a9a9a"}
@@ -45,7 +45,8 @@ def _plt():
 
 def _save(fig, out: Path, name: str) -> str:
     path = out / f"{name}.png"
-    fig.savefig(path, dpi=90, bbox_inches="tight")
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=90, bbox_inches="tight")
     _plt().close(fig)
     return path.name
 

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw
 
+from guidedvla.atomic import atomic_path, move_into_place, temp_path_for
 from guidedvla.data import annotate
 from workbench import lift, measures, overlay
 
@@ -57,7 +58,7 @@ def export_rrd(wb, e: int, path: Path, progress=None) -> Path:
     )
     stream = rr.RecordingStream("guidedvla-workbench", recording_id=f"{handle.name}-episode-{e}")
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
+    tmp = temp_path_for(path)  # a name `guidedvla sessions gc` removes if this process dies mid-export
     stream.save(str(tmp), default_blueprint=blueprint)
     stream.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     if camera is not None:
@@ -129,8 +130,7 @@ def export_rrd(wb, e: int, path: Path, progress=None) -> Path:
             progress(t + 1, episode.length)
     stream.flush()
     stream.disconnect()
-    os.replace(tmp, path)
-    return path
+    return move_into_place(tmp, path)
 
 
 def rerun_binary() -> Path:
@@ -178,8 +178,6 @@ def keyframe_grid(wb, e: int, path: Path, columns: int = 6, group: str | None = 
         draw.text((4, head_h + r * tile + tile // 2), label, fill="black")
         for c, image in enumerate(tiles):
             canvas.paste(Image.fromarray(image), (label_w + c * tile, head_h + r * tile))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    canvas.save(tmp, format="PNG")
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        canvas.save(tmp, format="PNG")
     return path

@@ -11,14 +11,13 @@ from __future__ import annotations
 
 import atexit
 import dataclasses
-import json
 import multiprocessing
-import os
 from collections.abc import Sequence
 from pathlib import Path
 
 from tqdm import tqdm
 
+from guidedvla.atomic import atomic_write_json
 from guidedvla.sim.env import CAMERAS, FPS, IMAGE_SIZE, STATE_DIM, SuiteEnv
 from guidedvla.sim.expert import Episode, run_expert
 from guidedvla.sim.perturb import KNOBS, NONE, Perturbation
@@ -56,13 +55,9 @@ def dataset_features(size: int = IMAGE_SIZE) -> dict[str, dict]:
 
 def write_suite_meta(root: Path) -> None:
     """`meta/suite.json`: the skill vocabulary (ids index it), cameras and knobs, for readers of the dataset."""
-    path = root / "meta" / "suite.json"
-    text = json.dumps({"skills": list(SKILLS), "cameras": list(CAMERAS), "knobs": list(KNOBS)}, indent=2)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    with open(tmp, "rb+") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    atomic_write_json(
+        root / "meta" / "suite.json", {"skills": list(SKILLS), "cameras": list(CAMERAS), "knobs": list(KNOBS)}
+    )
 
 
 @dataclasses.dataclass(frozen=True)

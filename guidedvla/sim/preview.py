@@ -6,13 +6,13 @@ each row the instruction the episode gets. `index.json` lists the grids and thei
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 from PIL import Image, ImageDraw
 
+from guidedvla.atomic import atomic_path, atomic_write_json
 from guidedvla.sim.env import CAMERAS, SuiteEnv
 from guidedvla.sim.perturb import KNOBS, MAX_LEVEL, NONE, Perturbation
 
@@ -54,7 +54,8 @@ def preview(
                 if env is not plain_env:
                     env.close()
             path = out / f"{knob}.png"
-            Image.fromarray(np.concatenate(rows, axis=0)).save(path)
+            with atomic_path(path) as tmp:
+                Image.fromarray(np.concatenate(rows, axis=0)).save(tmp)
             paths.append(path)
             index[knob] = {
                 "file": path.name,
@@ -63,5 +64,5 @@ def preview(
                 "rows": list(range(MAX_LEVEL + 1)),
             }
         plain_env.set_perturbation(NONE)
-    (out / "index.json").write_text(json.dumps(index, indent=2))
+    atomic_write_json(out / "index.json", index)
     return paths
