@@ -16,7 +16,7 @@ import numpy as np
 
 from guidedvla.config import GuidanceConfig
 from guidedvla.errors import UserError
-from probes.extract import EpisodeRecord
+from probes.extract import StepRecord
 from probes.grounding import head_groups, probe_layers
 
 # benchmarks/bench_probes.py, 10k points x 16 dims, one thread each, medians of 3 on the shared 2-core machine:
@@ -25,7 +25,7 @@ DEFAULT_TSNE = "opentsne"
 
 
 def head_points(
-    records: Sequence[EpisodeRecord], guidance: GuidanceConfig, max_points: int = 4000, seed: int = 0
+    records: Sequence[StepRecord], guidance: GuidanceConfig, max_points: int = 4000, seed: int = 0
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(features [M, H], group labels [M] (str), head index [M]) over the guided layers, subsampled to at most
     `max_points` points (the same for every model given the same records and seed)."""
@@ -91,7 +91,7 @@ def separation(features: np.ndarray, labels: np.ndarray, k: int = 10, seed: int 
 
 
 def decoupling(
-    records: Sequence[EpisodeRecord],
+    records: Sequence[StepRecord],
     guidance: GuidanceConfig,
     *,
     method: str = DEFAULT_TSNE,

@@ -1,22 +1,27 @@
-"""Extraction: one batched pass of a model over a dataset's frames with a capture, reduced to what the probes need
-and cached per (checkpoint, dataset, episode, spec) in a `sessions.Session`.
+"""Extraction: the one forward pass of a model over a dataset's frames, recorded once per (checkpoint, dataset,
+episode, spec) in a `sessions.Session`. The probe report, the sweeps and every workbench panel (overlays, compare,
+3D paths, skill, t-SNE) read the same `EpisodeRecord`, so a number means the same thing wherever it is shown and a
+session the report filled opens in the workbench without a new forward pass.
 
-Nothing here re-implements the model: every number comes from a `Capture` record of `Pi0Model.denoise_step` /
-`sample_actions`. The full attention tensors [layer, batch, head, query, key] are reduced on the fly, so memory
-grows with frames x layers x heads x patches, never with queries x keys:
+Nothing here re-implements the model: every number comes from a `Capture` record of `Pi0Model.sample_actions`
+(or, with `steps="first"`, of its first `denoise_step`). The full attention tensors [layer, batch, head, query,
+key] are reduced on the fly, so memory grows with frames x steps x layers x heads x patches, never with queries x
+keys:
 
 ```python
 session = Session.open("runs/a", create=True)
-model = load_model(session, "ckpt/guidedvla.safetensors")
-frames = open_frames("data/suite", model)
-record = extract_episode(model, frames, 3, session, ExtractSpec())   # cached: a second call reads it back
-record.attn[10, :, 0]            # frame 10, every layer, head 0: [L, V, P] attention over the image patches
+model = load_model(session, "demo:guidedvla")          # one model object per checkpoint per process
+frames = open_frames("demo:data", model)                # the dataset through the checkpoint's processor
+record = extract_episode(model, frames, 3, session)     # cached: a second call reads it back
+record.attn[10, 0, :, 0]          # frame 10, step 0 (t=1), every layer, head 0: [L, V, P] over image patches
+step = record.at("first")         # the StepRecord every probe reads: attn [T, L, N, V, P]
 ```
 
-Axes of an `EpisodeRecord` (said once, here): T frames of the episode, L expert layers (all of them, in order),
-N heads, V cameras, P patches per camera (raster order), A action queries, H head dim, Td depth tokens, K skills.
-At a guided layer the record is the factor branch (`expert.{l}.branch`, where GuidedVLA's heads live), elsewhere
-the pretrained attention (`expert.{l}.attn`): `EpisodeRecord.places` names them.
+Axes (said once, here): T frames of the episode, K captured denoising steps (k=0 is t=1, pure noise), L expert
+layers (all of them, in order), N heads, V camera slots, P patches per camera (raster order), A action queries,
+D raw action dims, H head dim, Td depth tokens, C skill classes. At a guided layer the record is the factor branch
+(`expert.{l}.branch`, where GuidedVLA's heads live), elsewhere the pretrained attention (`expert.{l}.attn`):
+`EpisodeRecord.places` names them. The noise of frame t of episode e is a pure function of (seed, e, t).
 """
 
 from __future__ import annotations
@@ -24,8 +29,9 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import threading
 import weakref
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -33,27 +39,29 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from guidedvla.capture import Capture, ClampObjectMass, MixDepth, Record
+from guidedvla.capture import Capture, ClampObjectMass, Intervention, MixDepth, Record
 from guidedvla.checkpoint import load_checkpoint, save_checkpoint
-from guidedvla.data.batches import DEFAULT_CAMERAS, Collate, FrameDataset
-from guidedvla.data.lerobot_v3 import read_tasks
+from guidedvla.data.batches import Collate, FrameDataset, TrainingBatch, mask_key
 from guidedvla.demo import resolve
 from guidedvla.errors import UserError
 from guidedvla.model import Pi0Model
 from guidedvla.model.depth import channel_stats
-from guidedvla.tokenizer import WordTokenizer
+from guidedvla.processor import Processor, processor_for
 from sessions import Session, check_no_nan
 
-NAMESPACE = "probe-episode"
+NAMESPACE = "episode-record"
 SCHEMA = 1  # bump when EpisodeRecord's arrays change
+SKILL_KEY = "observation.skill_id"
 
 
 @dataclasses.dataclass(frozen=True)
 class ExtractSpec:
     """How frames are run through the model; part of the cache key.
 
-    step: which denoising step's record to keep: "first" (t=1, pure noise: the default, one velocity evaluation
-      per frame), "mean" (the mean over all `num_steps` Euler steps of `sample_actions`) or a step index k.
+    steps: "all" records every Euler step of `sample_actions` and the sampled action chunk (what the workbench
+      shows and the report reads by default); "first" runs only the first velocity evaluation v(x_1 = noise,
+      t = 1) against the cached prefix (K = 1, no actions: num_steps times cheaper, for large scans).
+    num_steps: Euler steps of `sample_actions` (None: the model's).
     seed: noise of frame (episode e, frame t) is drawn from a generator seeded by (seed, e, t), so a record
       does not depend on batching or on which frames were extracted before.
     depth_delta: run with `MixDepth(depth_delta)` (the depth factor-quality ablation), None for clean depth.
@@ -63,19 +71,21 @@ class ExtractSpec:
     clamp_alpha: run with `ClampObjectMass(clamp_alpha)` on the object heads, using each frame's object mask.
     """
 
-    step: str | int = "first"
+    steps: str = "all"
     num_steps: int | None = None
     seed: int = 0
-    batch_size: int = 16
+    batch_size: int = 8
     depth_delta: float | None = None
     depth_stats: tuple[tuple[float, ...], tuple[float, ...]] | None = None
     clamp_alpha: float | None = None
 
     def __post_init__(self):
-        if not (self.step in ("first", "mean") or (isinstance(self.step, int) and self.step >= 0)):
-            raise UserError(f"extraction step {self.step!r} must be 'first', 'mean' or a step index >= 0")
+        if self.steps not in ("all", "first"):
+            raise UserError(f"extraction steps {self.steps!r} must be 'all' or 'first'")
         if self.batch_size < 1:
             raise UserError(f"batch size {self.batch_size} must be at least 1")
+        if self.num_steps is not None and self.num_steps < 1:
+            raise UserError(f"num_steps {self.num_steps} must be at least 1")
 
     def key(self) -> dict[str, Any]:
         """The part of the cache key (batch size is left out: records do not depend on it)."""
@@ -83,30 +93,111 @@ class ExtractSpec:
 
 
 @dataclasses.dataclass
-class EpisodeRecord:
-    """What the probes know about one episode under one model (axes in the module docstring)."""
+class StepRecord:
+    """An episode's record at one denoising step (or averaged over the steps): what every probe reads."""
 
     episode: int
     task: str
+    step: str | int  # "first", "mean" or a step index
     layers: list[int]  # [L] expert layer indices
     places: list[str]  # [L] canonical place of each layer's record
     attn: np.ndarray  # [T, L, N, V, P] float16: attention over image patches, mean over action queries
     attn_heads: np.ndarray  # [L, N] bool: the head attends the joint keys at that layer (depth heads do not)
-    argmax: np.ndarray  # [T, L, N, A] int16: per action query, the image key v*P + p it attends most
+    argmax: np.ndarray  # [T, S, L, N, A] int16: per step s read and action query, the image key v*P + p it
+    #                     attends most (S = 1 for one step, K for "mean": hits are averaged over the steps)
     head_out: np.ndarray  # [T, L, N, H] float32: per-head outputs before o_proj, mean over action queries
     depth_attn: np.ndarray | None  # [T, L, N, Td] float16: over the depth tokens, mean over action queries
     depth_heads: np.ndarray | None  # [L, N] bool: the head attends the depth tokens at that layer
-    skill_logits: np.ndarray | None  # [T, K] the skill head's logits (GuidedVLA with a skill head)
+    skill_logits: np.ndarray | None  # [T, C] the skill head's logits (GuidedVLA with a skill head)
     object_maps: np.ndarray  # [T, V, P] bool: patch targets of the frame (stage-aware mask >= tau)
     object_valid: np.ndarray  # [T, V] bool: the view has a labelled, non-empty mask (loss validity rule)
     image_masks: np.ndarray  # [T, V] bool: the camera is present (a missing camera's keys are never attended)
-    skill_soft: np.ndarray | None  # [T, K] soft skill labels (histogram over the action chunk)
+    skill_soft: np.ndarray | None  # [T, C] soft skill labels (histogram over the action chunk)
     skill_id: np.ndarray | None  # [T] int64 the skill id at the frame
     depth_target: np.ndarray | None  # [T, Td] mean depth (m) of camera 0 in each depth-token cell
 
     @property
     def num_frames(self) -> int:
         return int(self.attn.shape[0])
+
+
+# the arrays of an EpisodeRecord with a step axis K (StepRecord reads one step of them, or their mean)
+_STEP_FIELDS = ("attn", "argmax", "head_out", "depth_attn", "skill_logits")
+
+
+@dataclasses.dataclass
+class EpisodeRecord:
+    """Everything the probes and the workbench know about one episode under one model (module docstring)."""
+
+    episode: int
+    task: str
+    layers: list[int]  # [L]
+    places: list[str]  # [L]
+    attn: np.ndarray  # [T, K, L, N, V, P] float16
+    attn_heads: np.ndarray  # [L, N] bool
+    argmax: np.ndarray  # [T, K, L, N, A] int16
+    head_out: np.ndarray  # [T, K, L, N, H] float32
+    depth_attn: np.ndarray | None  # [T, K, L, N, Td] float16
+    depth_heads: np.ndarray | None  # [L, N] bool
+    skill_logits: np.ndarray | None  # [T, K, C] float32
+    actions: np.ndarray | None  # [T, A, D] the sampled action chunk in the dataset's units (steps="all")
+    object_maps: np.ndarray  # [T, V, P] bool
+    object_valid: np.ndarray  # [T, V] bool
+    image_masks: np.ndarray  # [T, V] bool
+    skill_soft: np.ndarray | None  # [T, C]
+    skill_id: np.ndarray | None  # [T] int64
+    depth_target: np.ndarray | None  # [T, Td]
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.attn.shape[0])
+
+    @property
+    def num_steps(self) -> int:
+        return int(self.attn.shape[1])
+
+    def at(self, step: str | int = "first") -> StepRecord:
+        """The record at one denoising step: "first" (k = 0, t = 1), "mean" (over the K captured steps) or an
+        index k."""
+        if step == "first":
+            k: slice | int = 0
+        elif step == "mean":
+            k = slice(None)
+        elif isinstance(step, int) and 0 <= step < self.num_steps:
+            k = step
+        else:
+            raise UserError(
+                f"step {step!r} is not 'first', 'mean' or a captured step index 0..{self.num_steps - 1}"
+                + (" (this record holds the first step only)" if self.num_steps == 1 else "")
+            )
+
+        def read(name: str) -> np.ndarray | None:
+            value = getattr(self, name)
+            if value is None:
+                return None
+            if name == "argmax":  # keeps a step axis: hits are averaged over the steps read
+                return value[:, k] if isinstance(k, slice) else value[:, k : k + 1]
+            if isinstance(k, int):
+                return value[:, k]
+            return value.astype(np.float32).mean(1).astype(value.dtype)
+
+        shared = {
+            f.name: getattr(self, f.name)
+            for f in dataclasses.fields(StepRecord)
+            if f.name not in _STEP_FIELDS and f.name != "step"
+        }
+        return StepRecord(step=step, **shared, **{name: read(name) for name in _STEP_FIELDS})
+
+    def head(self, frames: int) -> EpisodeRecord:
+        """The record of the first `frames` frames (a partial record while an extraction runs)."""
+        return dataclasses.replace(
+            self,
+            **{
+                name: value[:frames]
+                for name, value in self.tensors().items()
+                if value.ndim and name not in ("attn_heads", "depth_heads")
+            },
+        )
 
     def tensors(self) -> dict[str, np.ndarray]:
         return {
@@ -128,21 +219,33 @@ class EpisodeRecord:
         )
 
 
-# --- binding models and datasets to a session ------------------------------------------------------------------
+# --- one model object per checkpoint per process ----------------------------------------------------------------
 
+_MODELS: dict[tuple[Path, int, int], tuple[Pi0Model, dict[str, str]]] = {}
+_MODELS_LOCK = threading.Lock()
 _MODEL_IDS: weakref.WeakKeyDictionary[Pi0Model, dict[Path, str]] = weakref.WeakKeyDictionary()
 _EXTRAS: weakref.WeakKeyDictionary[Pi0Model, dict[str, str]] = weakref.WeakKeyDictionary()
+_PATHS: weakref.WeakKeyDictionary[Pi0Model, Path] = weakref.WeakKeyDictionary()
 
 
 def load_model(session: Session | None, path: str | Path) -> Pi0Model:
-    """`guidedvla.checkpoint.load_checkpoint(path)` in eval mode (`demo:NAME` resolves to a shipped asset);
-    bound to `session` (if given) by content id."""
-    path = resolve(path)
-    model, extras = load_checkpoint(path)
-    model.eval()
-    _EXTRAS[model] = extras
+    """The checkpoint at `path` (`demo:NAME` resolves to a shipped asset) in eval mode, loaded once per process
+    (a second call for the same unchanged file returns the same object); bound to `session` (if given) by
+    content id. Do not change its weights in place: fine-tune a copy."""
+    path = resolve(path).expanduser().resolve()
+    if path.is_file() and path.suffix != ".safetensors":
+        raise UserError(f"checkpoint {path} is not a .safetensors file; checkpoints load through safetensors only")
+    stat = path.stat() if path.exists() else None
+    key = (path, stat.st_size if stat else -1, stat.st_mtime_ns if stat else -1)
+    with _MODELS_LOCK:
+        if key not in _MODELS:
+            model, extras = load_checkpoint(path)
+            model.eval()
+            _MODELS[key] = (model, extras)
+            _EXTRAS[model], _PATHS[model] = extras, path
+        model = _MODELS[key][0]
     if session is not None:
-        _MODEL_IDS.setdefault(model, {})[session.root] = session.bind_checkpoint(path)
+        model_id(session, model)
     return model
 
 
@@ -166,9 +269,11 @@ def model_id(session: Session, model: Pi0Model) -> str:
     model's weights in place after its first extraction: its id is remembered per model object."""
     ids = _MODEL_IDS.setdefault(model, {})
     if session.root not in ids:
-        path = session.root / "models" / f"{state_digest(model)[:20]}.safetensors"
-        if not path.exists():
-            save_checkpoint(path, model, model_extras(model))
+        path = _PATHS.get(model)
+        if path is None:
+            path = session.root / "models" / f"{state_digest(model)[:20]}.safetensors"
+            if not path.exists():
+                save_checkpoint(path, model, model_extras(model))
         ids[session.root] = session.bind_checkpoint(path)
     return ids[session.root]
 
@@ -178,41 +283,40 @@ def model_id(session: Session, model: Pi0Model) -> str:
 
 def skill_names(root: str | Path) -> list[str] | None:
     """The dataset's skill vocabulary (ids index it) from `meta/suite.json`, if it has one."""
-    suite = Path(root) / "meta" / "suite.json"
+    suite = resolve(root) / "meta" / "suite.json"
     return list(json.loads(suite.read_text())["skills"]) if suite.is_file() else None
 
 
-def open_frames(root: str | Path, model: Pi0Model, cameras: Sequence[str] | None = None) -> FrameDataset:
-    """The dataset at `root` as the model sees it (its image size, patch size, horizon and camera count), with
-    object targets and soft skill labels. Raises UserError for a dataset without object masks or skill labels."""
+def open_frames(root: str | Path, model: Pi0Model) -> FrameDataset:
+    """The dataset at `root` (`demo:data` resolves) as the model sees it, through the checkpoint's processor
+    (`guidedvla.processor.processor_for`: its camera slots, tokenizer and training stats), with object targets
+    and soft skill labels where the dataset has masks and skill ids (the probes that need them say so)."""
+    from guidedvla.data.lerobot import LeRobotV3Dataset
+
     cfg = model.config
-    cameras = list(cameras or DEFAULT_CAMERAS[: cfg.num_cameras])
-    num_skills = model.guidance.skill_num_classes if model.guidance.uses_skill else None
-    if num_skills is None:
-        num_skills = len(skill_names(root) or ()) or model.guidance.skill_num_classes
-    try:
-        return FrameDataset.for_model(root, cfg, cameras=cameras, num_skills=num_skills)
-    except KeyError as err:
-        raise UserError(
-            f"dataset {root} lacks the feature {err}; collect it with masks and skill labels"
-        ) from None
+    source = LeRobotV3Dataset(root, cache_episodes=1)
+    processor = processor_for(cfg, model_extras(model), source)
+    num_skills = None
+    if SKILL_KEY in source.features:
+        num_skills = model.guidance.skill_num_classes if model.guidance.uses_skill else None
+        num_skills = num_skills or len(skill_names(source.root) or ()) or model.guidance.skill_num_classes
+    has_masks = any(k is not None and mask_key(k) in source.features for k in processor.slot_keys)
+    frames = FrameDataset.for_model(
+        source.root, cfg, processor=processor, num_skills=num_skills, object_targets=has_masks
+    )
+    return frames
 
 
-def tokenizer_for(model: Pi0Model, frames: FrameDataset):
-    """The checkpoint's tokenizer (inside its `processor` extra, as `guidedvla train` writes it), else the word
-    tokenizer training would build over the dataset's task strings."""
-    text = model_extras(model).get("processor")
-    if text:
-        from guidedvla.rollout import SuiteProcessor  # imports the simulator: only when a checkpoint has one
+def frames_processor(frames: FrameDataset) -> Processor:
+    """The processor `open_frames` read the dataset through."""
+    if frames.processor is None:
+        raise UserError("this FrameDataset was not opened through a checkpoint's processor; use open_frames")
+    return frames.processor
 
-        return SuiteProcessor.from_json(text).tokenizer
-    tokenizer = WordTokenizer.from_texts(read_tasks(frames.source.root))
-    if tokenizer.vocab_size > model.config.vocab_size:
-        raise UserError(
-            f"the checkpoint has no tokenizer and the dataset's words ({tokenizer.vocab_size}) exceed its "
-            f"vocabulary ({model.config.vocab_size}); use a checkpoint saved with its tokenizer"
-        )
-    return tokenizer
+
+def collate(frames: FrameDataset, items: Sequence[int], max_token_len: int) -> TrainingBatch:
+    """The model inputs and targets of some FrameDataset items, tokenised with the processor's tokenizer."""
+    return Collate(frames_processor(frames).tokenizer, max_token_len)([frames[int(i)] for i in items])
 
 
 # --- the batched pass ------------------------------------------------------------------------------------------
@@ -223,6 +327,12 @@ def frame_noise(seed: int, episode: int, frame: int, horizon: int, action_dim: i
     state = np.random.SeedSequence([int(seed), int(episode), int(frame)]).generate_state(2, np.uint32)
     gen = torch.Generator().manual_seed(int(state[0]) << 31 | int(state[1]) >> 1)
     return torch.randn(horizon, action_dim, generator=gen)
+
+
+def batch_noise(model: Pi0Model, seed: int, episode: int, frames: Sequence[int]) -> torch.Tensor:
+    """[B, A, action_dim]: `frame_noise` of each frame."""
+    cfg = model.config
+    return torch.stack([frame_noise(seed, episode, int(t), cfg.action_horizon, cfg.action_dim) for t in frames])
 
 
 def _reduce(model: Pi0Model, rec: Record, layers: list[int]) -> dict[str, torch.Tensor]:
@@ -272,6 +382,20 @@ def _reduce(model: Pi0Model, rec: Record, layers: list[int]) -> dict[str, torch.
     return out
 
 
+def interventions(
+    spec: ExtractSpec, object_maps: torch.Tensor | None = None
+) -> list[Intervention]:
+    """The edits `spec` runs the model under (depth mix, clamped object mass; `object_maps` [B, V, P])."""
+    intervene: list[Intervention] = []
+    if spec.depth_delta is not None:
+        intervene.append(depth_mix(spec.depth_delta, spec.seed, spec.depth_stats))
+    if spec.clamp_alpha is not None:
+        if object_maps is None:
+            raise ValueError("clamp_alpha needs the batch's object maps")
+        intervene.append(ClampObjectMass(float(spec.clamp_alpha), object_maps.float()))
+    return intervene
+
+
 @torch.no_grad()
 def run_batch(
     model: Pi0Model,
@@ -280,64 +404,31 @@ def run_batch(
     spec: ExtractSpec,
     object_maps: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
-    """Reductions of one batch of observations: attn [B, L, N, V, P], argmax [B, L, N, A], head_out
-    [B, L, N, H], and where the model has them depth_attn [B, L, N, Td] and skill_logits [B, K]; plus the
-    per-layer head masks attn_heads / depth_heads [L, N]. `object_maps` [B, V, P] are needed for clamp_alpha."""
+    """Reductions of one batch of observations with a step axis: attn [B, K, L, N, V, P], argmax
+    [B, K, L, N, A], head_out [B, K, L, N, H], where the model has them depth_attn [B, K, L, N, Td] and
+    skill_logits [B, K, C]; the per-layer head masks attn_heads / depth_heads [L, N]; and with steps="all" the
+    sampled chunk `actions` [B, A, 32] (normalised)."""
     layers = list(range(model.config.expert.depth))
-    intervene = []
-    if spec.depth_delta is not None:
-        intervene.append(depth_mix(spec.depth_delta, spec.seed, spec.depth_stats))
-    if spec.clamp_alpha is not None:
-        if object_maps is None:
-            raise ValueError("clamp_alpha needs the batch's object maps")
-        intervene.append(ClampObjectMass(float(spec.clamp_alpha), object_maps.float()))
-    num_steps = spec.num_steps or model.config.num_steps
-    steps: str | list[int]
-    if spec.step == "first":
-        steps = "first"
-    elif spec.step == "mean":
-        steps = "all"
-    else:
-        if spec.step >= num_steps:
-            raise UserError(f"extraction step {spec.step} is past the last of {num_steps} denoising steps")
-        steps = [int(spec.step)]
-    capture = Capture(layers=layers, heads="all", path="auto", head_outputs=True, steps=steps)
-    if spec.step == "first":
+    intervene = interventions(spec, object_maps)
+    capture = Capture(layers=layers, heads="all", path="auto", head_outputs=True, steps=spec.steps)
+    out: dict[str, torch.Tensor] = {}
+    if spec.steps == "first":
         # the first Euler step alone: v(x_1 = noise, t = 1) against the cached prefix
         cache = model.encode_prefix(obs, intervene)
-        time = torch.ones(obs.batch_size)
-        _, rec = model.denoise_step(obs.state, cache, noise, time, capture, intervene)
+        _, rec = model.denoise_step(obs.state, cache, noise, torch.ones(obs.batch_size), capture, intervene)
         records = [rec]
     else:
-        _, trace = model.sample_actions(obs, noise, num_steps, capture=capture, intervene=intervene)
+        actions, trace = model.sample_actions(
+            obs, noise, spec.num_steps or model.config.num_steps, capture=capture, intervene=intervene
+        )
         records = trace.steps
+        out["actions"] = actions.float()
     reduced = [_reduce(model, r, layers) for r in records]
-    if len(reduced) == 1:
-        return reduced[0]
-    out = {}
     for key in reduced[0]:
         if key in ("attn_heads", "depth_heads"):
             out[key] = reduced[0][key]
-        elif key == "argmax":
-            out[key] = _mean_step_argmax(records, model, layers, torch.zeros_like(reduced[0][key]))
         else:
-            out[key] = torch.stack([r[key] for r in reduced]).mean(0)
-    return out
-
-
-def _mean_step_argmax(
-    records: list[Record], model: Pi0Model, layers: list[int], out: torch.Tensor
-) -> torch.Tensor:
-    """Argmax over image keys of the step-averaged attention of each action query, into `out` [B, L, N, A]."""
-    layout = model.key_layout()
-    q0 = layout.actions.start - layout.prefix_len
-    for i, layer in enumerate(layers):
-        place = records[0].place_for(layer, "head_out")
-        if "pattern" not in records[0].places[place]:
-            continue
-        hs = list(records[0].heads[f"{place}.pattern"])
-        mean = torch.stack([r.places[place]["pattern"][:, :, q0:, layout.images].float() for r in records])
-        out[:, i, hs] = mean.mean(0).argmax(-1).to(torch.int16)
+            out[key] = torch.stack([r[key] for r in reduced], 1)
     return out
 
 
@@ -359,11 +450,10 @@ def depth_feature_stats(
     items = np.concatenate(
         [np.arange(r.start, r.stop) for r in map(frames.episode_items, episodes or frames.episodes)]
     )
-    items = items[np.linspace(0, len(items) - 1, min(max_frames, len(items))).astype(int)]
-    collate = Collate(tokenizer_for(model, frames), model.config.max_token_len)
+    items = items[np.unique(np.linspace(0, len(items) - 1, min(max_frames, len(items))).astype(int))]
     feats = torch.cat(
         [
-            model.depth_features(collate([frames[int(i)] for i in items[b : b + 64]]).observation)
+            model.depth_features(collate(frames, items[b : b + 64], model.config.max_token_len).observation)
             for b in range(0, len(items), 64)
         ]
     )
@@ -377,53 +467,89 @@ def depth_mix(delta: float, seed: int, stats: tuple[tuple[float, ...], tuple[flo
     return MixDepth(float(delta), seed=seed, mean=mean, std=std)
 
 
+@torch.no_grad()
+def sample(
+    model: Pi0Model,
+    frames: FrameDataset,
+    episode: int,
+    frame_indices: Sequence[int],
+    intervene: Sequence[Intervention] = (),
+    seed: int = 0,
+) -> np.ndarray:
+    """The action chunks [B, A, D] (dataset units) of some frames of an episode, sampled with the frames' own
+    noise (the extraction's, so a "what if" differs from the record only by `intervene`)."""
+    items = frames.episode_items(episode)
+    batch = collate(frames, [items.start + int(t) for t in frame_indices], model.config.max_token_len)
+    noise = batch_noise(model, seed, episode, frame_indices)
+    actions = model.sample_actions(batch.observation, noise=noise, intervene=list(intervene))
+    return frames_processor(frames).env_action(actions)
+
+
+def _targets(batch: TrainingBatch, model: Pi0Model) -> dict[str, torch.Tensor]:
+    targets = {
+        "object_maps": batch.targets.object_maps > 0,
+        "object_valid": batch.targets.object_valid,
+        "image_masks": batch.observation.image_masks,
+    }
+    if batch.targets.skill_soft is not None:
+        targets["skill_soft"] = batch.targets.skill_soft
+    if batch.depth is not None and model.guidance.uses_depth:
+        targets["depth_target"] = _depth_target(batch.depth, model.guidance.depth_grid)
+    return targets
+
+
+# on_batch(done, total, partial) after each batch; returning False stops the extraction (nothing is saved)
+OnBatch = Callable[[int, int, EpisodeRecord], bool | None]
+
+
 def _compute_episode(
-    model: Pi0Model, frames: FrameDataset, episode: int, spec: ExtractSpec, progress: bool
-) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    model: Pi0Model,
+    frames: FrameDataset,
+    episode: int,
+    spec: ExtractSpec,
+    progress: bool,
+    on_batch: OnBatch | None,
+) -> tuple[dict[str, np.ndarray], dict[str, Any]] | None:
     items = frames.episode_items(episode)
     start, stop = items.start, items.stop
-    collate = Collate(tokenizer_for(model, frames), model.config.max_token_len)
+    processor = frames_processor(frames)
     cfg = model.config
-    parts: dict[str, list[torch.Tensor]] = {}
-    fixed: dict[str, torch.Tensor] = {}
-    batches = range(start, stop, spec.batch_size)
-    for b0 in tqdm(batches, desc=f"episode {episode}", disable=not progress, leave=False, unit="batch"):
-        batch = collate([frames[i] for i in range(b0, min(b0 + spec.batch_size, stop))])
-        noise = torch.stack(
-            [
-                frame_noise(spec.seed, episode, int(t), cfg.action_horizon, cfg.action_dim)
-                for t in batch.frame_index
-            ]
-        )
-        maps = batch.targets.object_maps * batch.targets.object_valid[..., None]
-        out = run_batch(model, batch.observation, noise, spec, maps)
-        for key, value in out.items():
-            if key in ("attn_heads", "depth_heads"):
-                fixed[key] = value
-            else:
-                parts.setdefault(key, []).append(value)
-        targets = {
-            "object_maps": batch.targets.object_maps > 0,
-            "object_valid": batch.targets.object_valid,
-            "image_masks": batch.observation.image_masks,
-        }
-        if batch.targets.skill_soft is not None:
-            targets["skill_soft"] = batch.targets.skill_soft
-        if batch.depth is not None and model.guidance.uses_depth:
-            targets["depth_target"] = _depth_target(batch.depth, model.guidance.depth_grid)
-        for key, value in targets.items():
-            parts.setdefault(key, []).append(value)
-    tensors = {k: torch.cat(v).numpy() for k, v in parts.items()}
-    tensors |= {k: v.numpy() for k, v in fixed.items()}
-    for key in ("attn", "depth_attn"):
-        if key in tensors:
-            tensors[key] = tensors[key].astype(np.float16)
-    if "observation.skill_id" in frames.source.features:
-        ids = frames.source.read_episode(episode, ["observation.skill_id"])["observation.skill_id"]
-        tensors["skill_id"] = np.asarray(ids, dtype=np.int64).reshape(-1)
     layers = list(range(cfg.expert.depth))
     places = [f"expert.{i}.branch" if i in model.guided_layers else f"expert.{i}.attn" for i in layers]
     meta = {"episode": episode, "task": frames.source.task(episode), "layers": layers, "places": places}
+    parts: dict[str, list[np.ndarray]] = {}
+    fixed: dict[str, np.ndarray] = {}
+    skill_id = None
+    if SKILL_KEY in frames.source.features:
+        ids = frames.source.read_episode(episode, [SKILL_KEY])[SKILL_KEY]
+        skill_id = np.asarray(ids, dtype=np.int64).reshape(-1)
+
+    def merged() -> dict[str, np.ndarray]:
+        tensors = {k: np.concatenate(v) for k, v in parts.items()} | fixed
+        if skill_id is not None:
+            tensors["skill_id"] = skill_id[: len(tensors["attn"])]
+        return tensors
+
+    batches = range(start, stop, spec.batch_size)
+    for b0 in tqdm(batches, desc=f"episode {episode}", disable=not progress, leave=False, unit="batch"):
+        batch = collate(frames, range(b0, min(b0 + spec.batch_size, stop)), cfg.max_token_len)
+        noise = batch_noise(model, spec.seed, episode, batch.frame_index.tolist())
+        maps = batch.targets.object_maps * batch.targets.object_valid[..., None]
+        out = run_batch(model, batch.observation, noise, spec, maps)
+        if "actions" in out:
+            out["actions"] = torch.from_numpy(processor.env_action(out["actions"]))
+        for key, value in (out | _targets(batch, model)).items():
+            if key in ("attn_heads", "depth_heads"):
+                fixed[key] = value.numpy()
+                continue
+            value = value.numpy()
+            # attention maps are probabilities: float16 keeps them (~1 MB per frame for a full pi0 otherwise)
+            parts.setdefault(key, []).append(value.astype(np.float16) if key.endswith("attn") else value)
+        if on_batch is not None:
+            done = min(b0 + spec.batch_size, stop) - start
+            if on_batch(done, stop - start, EpisodeRecord.from_tensors(merged(), meta)) is False:
+                return None
+    tensors = merged()
     check_no_nan(tensors, f"the extraction of episode {episode}")
     return tensors, meta
 
@@ -435,6 +561,26 @@ def _check_episode(frames: FrameDataset, episode: int) -> None:
         )
 
 
+def _cache(model: Pi0Model, frames: FrameDataset, episode: int, session: Session, spec: ExtractSpec):
+    key = {
+        "checkpoint": model_id(session, model),
+        "dataset": session.bind_dataset(frames.source.root),
+        "episode": int(episode),
+        "cameras": [c or "" for c in frames.cameras],
+        "capture": spec.key(),
+    }
+    return session.cache(NAMESPACE, key, schema=SCHEMA)
+
+
+def cached_episode(
+    model: Pi0Model, frames: FrameDataset, episode: int, session: Session, spec: ExtractSpec | None = None
+) -> EpisodeRecord | None:
+    """The episode's record if `session` holds it already (no forward pass), else None."""
+    _check_episode(frames, episode)
+    record = _cache(model, frames, episode, session, spec or ExtractSpec()).load()
+    return None if record is None else EpisodeRecord.from_tensors(record.tensors, record.meta)
+
+
 def extract_episode(
     model: Pi0Model,
     frames: FrameDataset,
@@ -443,25 +589,22 @@ def extract_episode(
     spec: ExtractSpec | None = None,
     *,
     progress: bool = False,
-) -> EpisodeRecord:
-    """The `EpisodeRecord` of one episode under `model`, computed once and cached in `session`.
+    on_batch: OnBatch | None = None,
+) -> EpisodeRecord | None:
+    """The `EpisodeRecord` of one episode under `model`, computed once and cached in `session`. `on_batch`
+    sees the partial record after each batch; when it returns False the extraction stops, nothing is saved and
+    None is returned.
 
     Raises UserError for an episode out of range or a computation that produced NaNs."""
     spec = spec or ExtractSpec()
     _check_episode(frames, episode)
-    key = {
-        "checkpoint": model_id(session, model),
-        "dataset": session.bind_dataset(frames.source.root),
-        "episode": int(episode),
-        "cameras": list(frames.cameras),
-        "capture": spec.key(),
-    }
-    record = session.get_or_compute(
-        NAMESPACE,
-        key,
-        lambda: _compute_episode(model, frames, episode, spec, progress),
-        schema=SCHEMA,
-    )
+    entry = _cache(model, frames, episode, session, spec)
+    record = entry.load()
+    if record is None:
+        computed = _compute_episode(model, frames, episode, spec, progress, on_batch)
+        if computed is None:
+            return None
+        record = entry.save(*computed)
     return EpisodeRecord.from_tensors(record.tensors, record.meta)
 
 
@@ -472,13 +615,15 @@ def extract(
     spec: ExtractSpec | None = None,
     *,
     episodes: Sequence[int] | None = None,
+    step: str | int = "first",
     progress: bool = True,
-) -> list[EpisodeRecord]:
-    """`extract_episode` over `episodes` (default: all of the dataset's), with a progress bar over episodes."""
+) -> list[StepRecord]:
+    """`extract_episode` over `episodes` (default: all of the dataset's), read at denoising `step` ("first",
+    "mean" or an index: `EpisodeRecord.at`), with a progress bar over episodes."""
     episodes = list(frames.episodes if episodes is None else episodes)
     for e in episodes:
         _check_episode(frames, e)
     return [
-        extract_episode(model, frames, e, session, spec)
+        extract_episode(model, frames, e, session, spec).at(step)
         for e in tqdm(episodes, desc="extract", disable=not progress, unit="episode")
     ]

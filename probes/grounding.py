@@ -18,7 +18,7 @@ import torch
 from guidedvla.config import GuidanceConfig
 from guidedvla.errors import UserError
 from guidedvla.losses import object_key_mask
-from probes.extract import EpisodeRecord
+from probes.extract import StepRecord
 
 GROUPS = ("object", "skill", "depth", "free")
 
@@ -40,19 +40,35 @@ def probe_layers(guidance: GuidanceConfig, depth: int) -> tuple[int, ...]:
     return GuidanceConfig(variant="all", guided_layers=guidance.guided_layers).layers(depth)
 
 
-def frame_masses(record: EpisodeRecord) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per frame: m [T, L, N], argmax-hit [T, L, N] and the validity [T] of the frame (the loss's rule)."""
-    T, L, N, V, P = record.attn.shape
-    maps = torch.from_numpy(record.object_maps.astype(np.float32))
-    valid_views = torch.from_numpy(record.object_valid)
-    key_mask = object_key_mask(maps, valid_views, V * P).numpy()  # [T, V*P]
-    flat = record.attn.astype(np.float32).reshape(T, L, N, V * P)
-    mass = np.einsum("tlnk,tk->tln", flat, key_mask)
-    hits = np.take_along_axis(key_mask[:, None, None, :], record.argmax.astype(np.int64), axis=-1).mean(-1)
+def object_key_masks(record: StepRecord, frames: slice = slice(None)) -> np.ndarray:
+    """[T, V*P] the loss's key weights per frame (`guidedvla.losses.object_key_mask`): 1 on the labelled patches
+    of valid views, 0 elsewhere."""
+    T, V, P = record.object_maps[frames].shape
+    maps = torch.from_numpy(record.object_maps[frames].astype(np.float32))
+    return object_key_mask(maps, torch.from_numpy(record.object_valid[frames]), V * P).numpy()
+
+
+def object_mass_by_view(record: StepRecord, frames: slice = slice(None)) -> np.ndarray:
+    """[T, L, N, V]: the part of the paper's m that lies on camera v (attention inside v's mask, not
+    renormalised), so that m = the sum over v. A view without a valid mask contributes 0."""
+    attn = record.attn[frames].astype(np.float32)
+    T, L, N, V, P = attn.shape
+    keys = object_key_masks(record, frames).reshape(T, V, P)
+    return np.einsum("tlnvp,tvp->tlnv", attn, keys)
+
+
+def frame_masses(record: StepRecord) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per frame: the paper's object mass m [T, L, N] (the one definition every panel, report and sweep shows),
+    the argmax-hit accuracy [T, L, N] (averaged over action queries, and over the steps the record read) and the
+    validity [T] of the frame (the loss's rule)."""
+    key_mask = object_key_masks(record)  # [T, V*P]
+    mass = object_mass_by_view(record).sum(-1)
+    argmax = record.argmax.astype(np.int64)  # [T, S, L, N, A]
+    hits = np.take_along_axis(key_mask[:, None, None, None, :], argmax, axis=-1).mean((1, -1))
     return mass, hits, key_mask.sum(-1) > 0
 
 
-def _require_masks(records: Sequence[EpisodeRecord]) -> None:
+def _require_masks(records: Sequence[StepRecord]) -> None:
     if not records:
         raise UserError("no episodes were extracted; pass a dataset with at least one episode")
     if not any(r.object_valid.any() for r in records):
@@ -62,7 +78,7 @@ def _require_masks(records: Sequence[EpisodeRecord]) -> None:
         )
 
 
-def grounding(records: Sequence[EpisodeRecord], guidance: GuidanceConfig) -> dict:
+def grounding(records: Sequence[StepRecord], guidance: GuidanceConfig) -> dict:
     """Mass inside the mask and argmax-hit accuracy over the valid frames of `records`.
 
     Returns {"frames", "mask_fraction", "per_head": rows ranked by mass (layer, head, group, place, mass, hit),
@@ -74,10 +90,8 @@ def grounding(records: Sequence[EpisodeRecord], guidance: GuidanceConfig) -> dic
         m, h, valid = frame_masses(r)
         masses.append(m[valid])
         hits.append(h[valid])
-        V, P = r.attn.shape[-2:]
-        keys = object_key_mask(
-            torch.from_numpy(r.object_maps.astype(np.float32)), torch.from_numpy(r.object_valid), V * P
-        ).numpy()
+        P = r.attn.shape[-1]
+        keys = object_key_masks(r)
         attendable = r.image_masks.sum(-1) * P  # uniform attention over the present cameras' patches
         key_fracs.append(keys.sum(-1)[valid] / np.maximum(attendable[valid], 1))
     mass, hit = np.concatenate(masses), np.concatenate(hits)  # [F, L, N]

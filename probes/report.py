@@ -23,7 +23,7 @@ from guidedvla.demo import resolve
 from guidedvla.errors import UserError
 from guidedvla.model import Pi0Model
 from probes.embed import DEFAULT_TSNE, decoupling
-from probes.extract import EpisodeRecord, ExtractSpec, extract, load_model, open_frames, skill_names
+from probes.extract import ExtractSpec, StepRecord, extract, load_model, open_frames, skill_names
 from probes.grounding import GROUPS, grounding, head_groups, probe_layers
 from probes.skill import fit_linear_probe, skill_features, skill_head, skill_probes
 from probes.sweep import sweep_rows
@@ -54,7 +54,7 @@ def _save(fig, out: Path, name: str) -> str:
 # --- figures ---------------------------------------------------------------------------------------------------
 
 
-def head_heatmaps(records: Sequence[EpisodeRecord], table: dict, label: str, out: Path) -> str:
+def head_heatmaps(records: Sequence[StepRecord], table: dict, label: str, out: Path) -> str:
     """Layer x head heatmaps of the mass inside the mask and of the argmax-hit accuracy."""
     plt = _plt()
     L, N = records[0].attn_heads.shape
@@ -99,7 +99,7 @@ def _upsample(grid_values: np.ndarray, size: int) -> np.ndarray:
 
 
 def keyframe_grid(
-    model: Pi0Model, frames, record: EpisodeRecord, label: str, out: Path
+    model: Pi0Model, frames, record: StepRecord, label: str, out: Path
 ) -> tuple[str, list[int]]:
     """Paper appendix figure: 7 stages of an episode; rows RGB, object-head attention, depth, depth-head
     attention (camera 0, mean over the object / depth heads of the guided layers)."""
@@ -158,7 +158,7 @@ def keyframe_grid(
 
 
 def predicted_skills(
-    records: Sequence[EpisodeRecord], episode: int, model: Pi0Model
+    records: Sequence[StepRecord], episode: int, model: Pi0Model
 ) -> tuple[np.ndarray, str]:
     """[T, K] predicted skill distribution over the episode: the skill head's, or (a model without one) the
     paper's linear probe on f-bar trained on the other episodes."""
@@ -229,6 +229,7 @@ def analyse(
     session: Session,
     out: Path,
     spec: ExtractSpec,
+    step: str | int,
     episodes: Sequence[int] | None,
     keyframe_episode: int,
     tsne_method: str,
@@ -239,7 +240,7 @@ def analyse(
     model = load_model(session, path)
     frames = open_frames(data, model)
     started = time.perf_counter()
-    records = extract(model, frames, session, spec, episodes=episodes, progress=progress)
+    records = extract(model, frames, session, spec, episodes=episodes, step=step, progress=progress)
     extract_seconds = time.perf_counter() - started
     if keyframe_episode not in [r.episode for r in records]:
         raise UserError(
@@ -288,13 +289,14 @@ def build_report(
     compare: str | Path | None = None,
     session_dir: str | Path | None = None,
     spec: ExtractSpec | None = None,
+    step: str | int = "first",
     episodes: Sequence[int] | None = None,
     keyframe_episode: int | None = None,
     tsne_method: str = DEFAULT_TSNE,
     progress: bool = True,
 ) -> dict:
-    """Write OUT/report.html, OUT/results.json and the figures for checkpoint A (and B with `compare`);
-    returns the results dict."""
+    """Write OUT/report.html, OUT/results.json and the figures for checkpoint A (and B with `compare`), every
+    probe read at denoising `step` of the session's records (`EpisodeRecord.at`); returns the results dict."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     spec = spec or ExtractSpec()
@@ -306,7 +308,7 @@ def build_report(
     for label, path in (("A", checkpoint), ("B", compare)):
         if path is not None:
             models[label] = analyse(
-                label, path, data, session, out, spec, episodes, keyframe_episode, tsne_method, progress
+                label, path, data, session, out, spec, step, episodes, keyframe_episode, tsne_method, progress
             )
     sweeps = sweep_rows(session)
     sweep_figures = {name: sweep_figure(name, rows, out) for name, rows in sweeps.items()}
@@ -314,7 +316,7 @@ def build_report(
         "schema": RESULTS_SCHEMA,
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "dataset": {"path": str(Path(data).resolve()), "id": dataset_id},
-        "extraction": dataclasses.asdict(spec),
+        "extraction": dataclasses.asdict(spec) | {"step": step},
         "session": str(session.root),
         "models": models,
         "sweeps": sweeps,

@@ -23,7 +23,7 @@ import torch
 from guidedvla.config import GuidanceConfig
 from guidedvla.errors import UserError
 from guidedvla.losses import soft_accuracy
-from probes.extract import EpisodeRecord
+from probes.extract import StepRecord
 from probes.grounding import GROUPS, head_groups, probe_layers
 
 
@@ -163,7 +163,7 @@ def logistic_probe(
     }
 
 
-def _require_labels(records: Sequence[EpisodeRecord]) -> None:
+def _require_labels(records: Sequence[StepRecord]) -> None:
     if not records:
         raise UserError("no episodes were extracted; pass a dataset with at least one episode")
     if any(r.skill_soft is None or r.skill_id is None for r in records):
@@ -174,7 +174,7 @@ def _require_labels(records: Sequence[EpisodeRecord]) -> None:
 
 
 def skill_features(
-    records: Sequence[EpisodeRecord], layers: Sequence[int], heads: Sequence[int]
+    records: Sequence[StepRecord], layers: Sequence[int], heads: Sequence[int]
 ) -> np.ndarray:
     """Per frame, the mean over `layers` and `heads` of the pooled head outputs: [F, H] (the paper's f-bar
     for the skill heads of the guided layers)."""
@@ -183,7 +183,7 @@ def skill_features(
 
 
 def skill_probes(
-    records: Sequence[EpisodeRecord],
+    records: Sequence[StepRecord],
     guidance: GuidanceConfig,
     *,
     layers: Sequence[int] | None = None,
@@ -227,7 +227,7 @@ def skill_probes(
     }
 
 
-def skill_head(records: Sequence[EpisodeRecord]) -> dict | None:
+def skill_head(records: Sequence[StepRecord]) -> dict | None:
     """The model's own skill head against the labels: soft accuracy (the control loss's S) and top-1."""
     if any(r.skill_logits is None for r in records) or any(r.skill_soft is None for r in records):
         return None

@@ -35,6 +35,7 @@ from guidedvla.config import GuidanceConfig
 from guidedvla.errors import UserError
 from guidedvla.model import Pi0Model
 from guidedvla.model.depth import mix_with_noise
+from guidedvla.processor import PROCESSOR_KEY, Processor
 from probes.extract import (
     ExtractSpec,
     depth_feature_stats,
@@ -180,8 +181,11 @@ def measure(
     docstring)."""
     episodes = probe_episodes(config, frames)
     depth = config.factor == "depth"
-    spec = ExtractSpec(
-        seed=config.seed, depth_delta=level if depth else None, depth_stats=depth_stats if depth else None
+    spec = ExtractSpec(  # quality at t=1: the first velocity evaluation is all a cell needs to record
+        steps="first",
+        seed=config.seed,
+        depth_delta=level if depth else None,
+        depth_stats=depth_stats if depth else None,
     )
     records = extract(model, frames, session, spec, episodes=episodes, progress=False)
     if config.factor == "object":
@@ -229,7 +233,7 @@ class InterventionPolicy(torch.nn.Module):
 
 def dataset_tasks(data: str | Path) -> tuple[str, ...]:
     """The suite tasks a dataset was collected on (its episodes' `task_name`)."""
-    from guidedvla.data.lerobot_v3 import LeRobotV3Dataset
+    from guidedvla.data.lerobot import LeRobotV3Dataset
 
     source = LeRobotV3Dataset(data, cache_episodes=1)
     names = {source.episode(e).get("task_name") for e in range(source.num_episodes)}
@@ -256,12 +260,12 @@ def rollout_success(
     from guidedvla import rollout
     from guidedvla.sim.perturb import Perturbation
 
-    if rollout.PROCESSOR_KEY not in extras:
+    if PROCESSOR_KEY not in extras:
         raise UserError(
             "the checkpoint carries no processor (tokenizer and dataset stats) to roll it out with; "
             "sweep a checkpoint written by `guidedvla train`"
         )
-    processor = rollout.SuiteProcessor.from_json(extras[rollout.PROCESSOR_KEY])
+    processor = Processor.from_json(extras[PROCESSOR_KEY])
     processor.max_token_len = model.config.max_token_len
     result = rollout.evaluate(
         InterventionPolicy(model, intervene),

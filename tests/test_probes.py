@@ -9,12 +9,12 @@ import pytest
 import torch
 
 from guidedvla.capture import Capture
-from guidedvla.data.lerobot_v3 import LeRobotV3Writer
+from guidedvla.data.lerobot import LeRobotV3Writer
 from guidedvla.errors import UserError
 from guidedvla.losses import object_key_mask, object_mass, skill_kl_loss
 from probes import extract as extract_mod
 from probes.embed import decoupling, separation
-from probes.extract import EpisodeRecord, ExtractSpec, extract, extract_episode, open_frames
+from probes.extract import ExtractSpec, StepRecord, extract, extract_episode, open_frames
 from probes.grounding import grounding
 from probes.skill import linear_kl_probe, logistic_probe, probe_objective, skill_probes
 from sessions import Session
@@ -91,20 +91,21 @@ def session(tmp_path) -> Session:
 
 
 @pytest.fixture(scope="module")
-def records(model, data, tmp_path_factory) -> list[EpisodeRecord]:
+def records(model, data, tmp_path_factory) -> list[StepRecord]:
     session = Session.open(tmp_path_factory.mktemp("probe-session"), create=True)
     return extract(model, open_frames(data, model), session, progress=False)
 
 
 def synthetic_record(
     attn: np.ndarray, maps: np.ndarray, valid: np.ndarray, episode: int = 0
-) -> EpisodeRecord:
+) -> StepRecord:
     """A record with given attention maps [T, 1, N, V, P] (argmax derived per frame) and masks [T, V, P]."""
     T, L, N, V, P = attn.shape
-    argmax = np.repeat(attn.reshape(T, L, N, V * P).argmax(-1)[..., None], 3, -1).astype(np.int16)
-    return EpisodeRecord(
+    argmax = np.repeat(attn.reshape(T, 1, L, N, V * P).argmax(-1)[..., None], 3, -1).astype(np.int16)
+    return StepRecord(
         episode=episode,
         task="synthetic",
+        step="first",
         layers=[0],
         places=["expert.0.attn"],
         attn=attn.astype(np.float16),
@@ -129,15 +130,18 @@ def synthetic_record(
 def test_episode_record_has_the_documented_axes_and_is_cached(model, data, session, monkeypatch):
     frames = open_frames(data, model)
     record = extract_episode(model, frames, 1, session)
-    T, L, N = 8, model.config.expert.depth, model.config.expert.num_heads
+    T, K, L, N = 8, model.config.num_steps, model.config.expert.depth, model.config.expert.num_heads
     V, P, A = model.config.num_cameras, model.config.tokens_per_view, model.config.action_horizon
-    assert record.attn.shape == (T, L, N, V, P) and record.attn.dtype == np.float16
-    assert record.argmax.shape == (T, L, N, A) and record.head_out.shape == (T, L, N, 16)
-    assert record.depth_attn.shape == (T, L, N, model.guidance.depth_grid**2)
+    assert record.attn.shape == (T, K, L, N, V, P) and record.attn.dtype == np.float16
+    assert record.argmax.shape == (T, K, L, N, A) and record.head_out.shape == (T, K, L, N, 16)
+    assert record.depth_attn.shape == (T, K, L, N, model.guidance.depth_grid**2)
+    assert record.actions.shape == (T, A, 4)  # the sampled chunk in the dataset's 4 action dims
+    step = record.at("first")
+    assert step.attn.shape == (T, L, N, V, P) and step.argmax.shape == (T, 1, L, N, A)
     assert record.places[4] == "expert.4.branch" and record.places[0] == "expert.0.attn"
     # depth heads of the guided layers attend only the depth tokens
     assert not record.attn_heads[4, 4] and record.depth_heads[4, 4] and record.attn_heads[0, 4]
-    assert record.skill_logits.shape == (T, 4) and record.skill_id.tolist() == [1, 1, 1, 2, 2, 2, 3, 3]
+    assert record.skill_logits.shape == (T, K, 4) and record.skill_id.tolist() == [1, 1, 1, 2, 2, 2, 3, 3]
     assert record.object_valid[:, 0].all() and not record.object_valid[:, 1:].any()
 
     def fail(*args, **kwargs):
@@ -150,10 +154,10 @@ def test_episode_record_has_the_documented_axes_and_is_cached(model, data, sessi
 
 def test_records_do_not_depend_on_batching(model, data, records, tmp_path):
     frames = open_frames(data, model)
-    a = records[0]  # batch size 16: the whole episode at once
+    a = records[0]  # batch size 8: the whole episode at once
     b = extract_episode(
         model, frames, 0, Session.open(tmp_path / "b", create=True), ExtractSpec(batch_size=3)
-    )
+    ).at("first")
     np.testing.assert_allclose(a.head_out, b.head_out, atol=1e-5)
     np.testing.assert_array_equal(a.argmax, b.argmax)
 
@@ -161,14 +165,19 @@ def test_records_do_not_depend_on_batching(model, data, records, tmp_path):
 def test_mean_over_steps_is_the_mean_of_the_step_records(model, data, tmp_path):
     frames = open_frames(data, model)
     session = Session.open(tmp_path / "s", create=True)
-    steps = [extract_episode(model, frames, 2, session, ExtractSpec(step=k, num_steps=2)) for k in (0, 1)]
-    mean = extract_episode(model, frames, 2, session, ExtractSpec(step="mean", num_steps=2))
+    record = extract_episode(model, frames, 2, session, ExtractSpec(num_steps=2))
+    steps, mean = [record.at(k) for k in (0, 1)], record.at("mean")
     np.testing.assert_allclose(mean.head_out, (steps[0].head_out + steps[1].head_out) / 2, atol=1e-5)
     np.testing.assert_allclose(
         mean.skill_logits, (steps[0].skill_logits + steps[1].skill_logits) / 2, atol=1e-5
     )
-    first = extract_episode(model, frames, 2, session, ExtractSpec(num_steps=2))  # t=1 alone
-    np.testing.assert_allclose(first.head_out, steps[0].head_out, atol=1e-5)
+    assert not np.allclose(steps[0].head_out, steps[1].head_out)  # the steps differ: the mean is not trivial
+    # steps="first" runs t=1 alone against the cached prefix: the same numbers as step 0 of the full sampling
+    first = extract_episode(model, frames, 2, session, ExtractSpec(steps="first", num_steps=2))
+    assert first.num_steps == 1 and first.actions is None
+    np.testing.assert_allclose(first.at("first").head_out, steps[0].head_out, atol=1e-5)
+    with pytest.raises(UserError, match="first step only"):
+        first.at(1)
 
 
 def test_plain_pi0_is_ranked_over_every_head_of_every_layer(data, session):
@@ -187,11 +196,7 @@ def test_extracted_mass_equals_the_loss_definition(model, data, records):
     """m from the reduced record == guidedvla.losses.object_mass on the full captured pattern."""
     frames = open_frames(data, model)
     mass_rec = grounding(records[:1], model.guidance)
-    from guidedvla.data.batches import Collate
-
-    batch = Collate(extract_mod.tokenizer_for(model, frames), model.config.max_token_len)(
-        [frames[i] for i in range(8)]
-    )
+    batch = extract_mod.collate(frames, range(8), model.config.max_token_len)
     noise = torch.stack([extract_mod.frame_noise(0, 0, t, 10, 32) for t in range(8)])
     cache = model.encode_prefix(batch.observation)
     _, rec = model.denoise_step(
@@ -234,13 +239,20 @@ def test_uniform_attention_gives_the_mask_fraction():
         assert row["mass"] == pytest.approx(table["mask_fraction"], rel=1e-3)
 
 
-def test_dataset_without_masks_or_skill_labels_is_a_user_error(model, tmp_path):
+def test_dataset_without_masks_or_skill_labels_extracts_and_the_probes_name_the_missing_column(
+    model, tmp_path
+):
+    session = Session.open(tmp_path / "s", create=True)
     root = write_dataset(tmp_path / "nomask", episodes=1, length=3, masks=False)
-    with pytest.raises(UserError, match="no object masks"):
-        open_frames(root, model)
+    records = extract(model, open_frames(root, model), session, progress=False)
+    assert records[0].attn.shape[0] == 3 and not records[0].object_valid.any()
+    with pytest.raises(UserError, match="no labelled object mask"):
+        grounding(records, model.guidance)
     root = write_dataset(tmp_path / "noskill", episodes=1, length=3, skills=False)
-    with pytest.raises(UserError, match="no feature 'observation.skill_id'"):
-        open_frames(root, model)
+    records = extract(model, open_frames(root, model), session, progress=False)
+    assert records[0].skill_soft is None and records[0].skill_id is None
+    with pytest.raises(UserError, match="observation.skill_id"):
+        skill_probes(records, model.guidance)
 
 
 def test_episode_out_of_range_and_nan_records_are_user_errors(model, data, session):

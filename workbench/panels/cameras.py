@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from workbench.state import DISPLAY_SIZE
+from workbench.render import DISPLAY_SIZE
 
 GAP = 6  # white pixels between the two checkpoints' images
 PANEL_WIDTH = 2 * DISPLAY_SIZE + GAP + 24  # room for the two checkpoints side by side
@@ -36,9 +36,9 @@ class CamerasPanel:
             label = self._label(self.cameras[cam], compare)
             if image.label != label:
                 image.label = label
-            frame = wb.frame_image(0, cam, view)
+            frame = wb.renderer.frame_image(0, cam, view)
             if compare:
-                other = wb.frame_image(1, cam, view)
+                other = wb.renderer.frame_image(1, cam, view)
                 gap = np.full((frame.shape[0], GAP, 3), 255, np.uint8)
                 frame = np.concatenate([frame, gap, other], axis=1)
             image.image = frame

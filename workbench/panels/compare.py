@@ -1,12 +1,12 @@
 """Compare: a second checkpoint side by side on the same frame with the same overlays, and the numbers that
-tell them apart (object-head mass inside the object mask per camera, distance between their action chunks)."""
+tell them apart (the object heads' mass inside the object mask, per camera, and the distance between their action
+chunks)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from guidedvla.data import annotate
-from workbench import measures
+from workbench.analysis import frame_object_mass
 
 TITLE = "Compare"
 
@@ -29,29 +29,26 @@ class ComparePanel:
         wb.frame_listeners.append(self.update)
 
     def update(self, wb) -> None:
-        view, episode = wb.view, wb.episode()
-        t = view.frame
-        rows = ["| checkpoint | " + " | ".join(f"object mass · {c}" for c in wb.models[0].cameras) + " |"]
-        rows.append("|---" * (1 + len(wb.models[0].cameras)) + "|")
+        """The object heads' mass in the mask (the paper's m, `probes.grounding`: mean over the object heads of
+        the guided layers, at the view's denoising step), split by camera, and the gap between the chunks."""
+        view, t = wb.view, wb.view.frame
+        cams = wb.models[0].cameras
+        rows = ["| checkpoint | object mass m | " + " | ".join(f"of which on {c}" for c in cams) + " |"]
+        rows.append("|---" * (2 + len(cams)) + "|")
         chunks = []
         for m, handle in enumerate(wb.models):
             rec = wb.record(m)
-            if rec is None or t >= len(rec["actions"]):
+            if rec is None or t >= rec.num_frames:
                 rows.append(f"| {handle.name} | analysing… |")
                 continue
-            cells = []
-            attn = rec["image_attn"][t, min(view.step, rec["image_attn"].shape[1] - 1)].mean(0)  # [N, V, P]
-            heads = list(handle.heads("object"))
-            for v, cam in enumerate(handle.cameras):
-                mask = episode.masks.get(cam)
-                if mask is None:
-                    cells.append("–")
-                    continue
-                coverage = annotate.patch_coverage(mask[t], handle.image_size, handle.patch_size)
-                mass = measures.object_mass(attn[heads, v].mean(0), coverage)
-                cells.append("unlabelled" if mass is None else f"{mass:.3f}")
-            rows.append(f"| {handle.name} | " + " | ".join(cells) + " |")
-            chunks.append(rec["actions"][t])
+            by_view = frame_object_mass(rec, handle, t, view.step)
+            if by_view is None:
+                rows.append(f"| {handle.name} | unlabelled frame |")
+            else:
+                cells = [f"{by_view.sum():.3f}"] + [f"{x:.3f}" for x in by_view]
+                rows.append(f"| {handle.name} | " + " | ".join(cells) + " |")
+            if rec.actions is not None:
+                chunks.append(rec.actions[t])
         text = "\n".join(rows)
         if len(chunks) == 2:
             gap = np.linalg.norm(chunks[0] - chunks[1], axis=-1).mean()

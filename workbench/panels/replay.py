@@ -22,6 +22,7 @@ class ReplayPanel:
         )
         with gui.add_folder("Playback"):
             self.playing = gui.add_checkbox("Playing", False)
+            self.playing.on_update(lambda _: wb.update_view(playing=bool(self.playing.value)))
             self.speed = gui.add_dropdown("Speed", SPEEDS, initial_value="1x")
             self.step_buttons = gui.add_button_group("Step", ("◀ prev", "next ▶"))
         self.episode.on_update(lambda _: self._pick(self.episode.value))
@@ -42,11 +43,13 @@ class ReplayPanel:
         T = self.wb.episodes[self.wb.view.episode].length
         self.frame.value = int((self.wb.view.frame + delta) % T)
 
-    def go_to(self, e: int, t: int) -> None:
-        """Show episode e at frame t, moving the controls with it."""
-        if e != self.wb.view.episode:
-            self.episode.value = self.episode.options[e]
-        self.frame.value = int(min(max(t, 0), self.wb.episodes[e].length - 1))
+    def on_frame(self, wb) -> None:
+        """The view moved elsewhere (a t-SNE click): the controls follow."""
+        label = self.episode.options[wb.view.episode]
+        if self.episode.value != label:
+            self.episode.value = label
+        if self.frame.value != wb.view.frame:
+            self.frame.value = wb.view.frame
 
     def on_episode(self, wb) -> None:
         info = wb.episodes[wb.view.episode]

@@ -137,7 +137,7 @@ class ScenePanel:
             hand = episode.state[:, :3]
             nodes = []
             for t in range(episode.length):
-                path = lift.chunk_trajectory(hand[t], rec["actions"][t])
+                path = lift.chunk_trajectory(hand[t], rec.actions[t])
                 nodes.append(
                     scene.add_line_segments(
                         f"/episode/t{t}/predicted{m}",
@@ -172,7 +172,7 @@ class ScenePanel:
                     self._whatif_node.visible = False
             self._shown = t if live else None
 
-    def show_whatif(self, path: np.ndarray | None) -> None:
+    def on_whatif(self, wb, path: np.ndarray | None) -> None:
         with self._lock:
             self.whatif = path
             if path is None:
@@ -190,7 +190,7 @@ class ScenePanel:
             episode = wb.episode()
             colours = episode.cameras[wb.models[0].cameras[0]][t].reshape(-1, 3)[pixels]
             if self.colour.value == "attention":
-                heat = wb.heat(0, 0)
+                heat = wb.renderer.heat(0, 0, wb.view)
                 if heat is not None:
                     lut = overlay.colormap_lut(wb.view.colormap)
                     colours = lut[(overlay.normalise(heat).reshape(-1)[pixels] * 255).astype(np.uint8)]
@@ -206,8 +206,7 @@ class ScenePanel:
         while not self._stop.is_set():
             if not self._wake.wait(0.5):
                 continue
-            playing = bool(wb.panels["replay"].playing.value) if "replay" in wb.panels else False
-            if playing:
+            if wb.view.playing:
                 time.sleep(PLAY_PERIOD_S)
                 self._wake.clear()
             else:

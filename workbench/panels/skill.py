@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 import plotly.graph_objects as go
 
+from workbench.analysis import skill_probs
+
 TITLE = "Skill"
 
 
@@ -30,8 +32,8 @@ class SkillPanel:
     def refresh(self, wb) -> None:
         rec, episode = wb.record(0), wb.episode()
         fig = go.Figure()
-        if rec is not None and "skill_probs" in rec:
-            probs = rec["skill_probs"][:, -1]  # [T, C] at the last denoising step
+        probs = None if rec is None else skill_probs(rec)  # [T, C] at the last denoising step
+        if probs is not None:
             names = self.class_names(wb, probs.shape[1])
             fig.add_trace(
                 go.Heatmap(z=probs.T, y=names, colorscale="Viridis", zmin=0, zmax=1, name="skill head")
@@ -53,12 +55,12 @@ class SkillPanel:
         self.plot.figure = fig
 
     def _probe(self, ticket) -> None:
-        """probes.skill.skill_probes over every episode (probes' own cached extraction in this session)."""
+        """probes.skill.skill_probes over every episode, on the session's records (the report's)."""
         from probes.skill import skill_head, skill_probes
 
         wb = self.wb
-        records = probe_records(
-            wb,
+        records = wb.step_records(
+            0,
             lambda done, total: setattr(
                 self.result, "content", f"probe: extracting head outputs, episode {done}/{total}…"
             ),
@@ -66,9 +68,8 @@ class SkillPanel:
         if ticket.stale:
             return
         self.result.content = "probe: fitting…"
-        model = records[0][1]
-        result = skill_probes([r for r, _ in records], model.guidance)
-        head = skill_head([r for r, _ in records])
+        result = skill_probes(records, wb.models[0].model.guidance)
+        head = skill_head(records)
         wb.session.write_result(
             f"workbench/skill_probe_{wb.models[0].name}", {"probes": result, "skill_head": head}
         )
@@ -91,20 +92,6 @@ class SkillPanel:
             f"linear skill probe done: {result['frames']} frames, {result['episodes']} episodes "
             f"(held-out episodes)  \n{own}\n" + "\n".join(rows)
         )
-
-
-def probe_records(wb, progress=None):
-    """probes.extract records of every episode under the primary checkpoint: [(EpisodeRecord, model)]."""
-    from probes.extract import ExtractSpec, extract_episode, open_frames
-
-    model = wb.probe_model()
-    frames = open_frames(wb.source.root, model, cameras=wb.source.camera_keys[: model.config.num_cameras])
-    out = []
-    for e in range(len(wb.episodes)):
-        if progress is not None:
-            progress(e, len(wb.episodes))
-        out.append((extract_episode(model, frames, e, wb.session, ExtractSpec()), model))
-    return out
 
 
 def build(wb) -> SkillPanel:

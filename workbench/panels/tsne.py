@@ -72,29 +72,27 @@ class TsnePanel:
         if not 0 <= e < len(self.wb.episodes):
             self.wb.notify(f"episode {e} is out of range 0..{len(self.wb.episodes) - 1}")
             return
-        self.wb.panels["replay"].go_to(e, t)
+        self.wb.go_to(e, min(t, self.wb.episodes[e].length - 1))
 
     def _compute(self, ticket) -> None:
         """Head outputs of the guided layers (probes' records), one point per (frame, layer, head), embedded
         with probes.embed.tsne; each point remembers its episode and frame."""
         from probes.embed import tsne
         from probes.grounding import head_groups, probe_layers
-        from workbench.panels.skill import probe_records
-
         wb = self.wb
-        pairs = probe_records(
-            wb,
+        records = wb.step_records(
+            0,
             lambda done, total: setattr(
                 self.info, "content", f"extracting head outputs, episode {done}/{total}…"
             ),
         )
-        model = pairs[0][1]
+        model = wb.models[0].model
         N = model.config.expert.num_heads
         names = head_groups(model.guidance, N)
-        total = sum(r.num_frames for r, _ in pairs)
+        total = sum(r.num_frames for r in records)
         stride = max(1, -(-total // MAX_FRAMES))
         feats, meta = [], []
-        for record, _ in pairs:
+        for record in records:
             rows = [record.layers.index(layer) for layer in probe_layers(model.guidance, len(record.layers))]
             for t in range(0, record.num_frames, stride):
                 for row in rows:
@@ -124,7 +122,7 @@ class TsnePanel:
         )
         self.plot.figure = fig
         self.info.content = (
-            f"{len(feats)} points: one per head per guided layer per frame, {len(pairs)} episodes"
+            f"{len(feats)} points: one per head per guided layer per frame, {len(records)} episodes"
         )
 
 

@@ -1,0 +1,187 @@
+"""The one processor: how raw frames (a dataset's or the simulator's) become the model's `Observation`, and how the
+model's normalised action chunks become raw actions again. Training writes it into the checkpoint (extra
+`processor`); evaluation, the probes and the workbench read it back from there, so every consumer feeds the model
+exactly what it was trained on (lerobot's configuration / modeling / processor split).
+
+    processor = processor_for(model.config, extras, dataset)   # the checkpoint's, else the dataset's stats
+    obs = processor.observation({"front": rgb[B, H, W, 3], ...}, state[B, D], prompts)
+    raw = processor.env_action(chunk)                           # [B, horizon, 32] normalised -> [B, horizon, D]
+
+Images: uint8 RGB per camera short name, resized to the model's image size with `resize_frames` (the patch
+targets share its geometry), to [-1, 1] channels-first, camera-major in `cameras` order; slots past them are
+filled with -1 and masked out, as pi0 pads missing cameras. State and actions: mean/std normalised with the
+training data's stats and zero-padded to 32.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from guidedvla.data.annotate import Normalizer
+from guidedvla.errors import UserError
+from guidedvla.observation import Observation
+from guidedvla.tokenizer import WordTokenizer
+
+PROCESSOR_KEY = "processor"  # checkpoint extra holding `Processor.to_json()`
+TOKENIZER_KEY = "tokenizer"  # checkpoint extra holding a bare tokenizer (checkpoints without a processor)
+CAMERA_PREFIX = "observation.images."
+
+
+def camera_key(short: str) -> str:
+    """`front` -> `observation.images.front` (the LeRobot feature key of a camera)."""
+    return CAMERA_PREFIX + short
+
+
+def camera_name(key: str) -> str:
+    """`observation.images.front` -> `front`."""
+    return key.rsplit(".", 1)[-1]
+
+
+def build_tokenizer(texts: Sequence[str], vocab_size: int, what: str) -> WordTokenizer:
+    """The word tokenizer training builds over a dataset's task strings; UserError when the words do not fit the
+    model's vocabulary or there are none (every instruction word would be unknown)."""
+    tokenizer = WordTokenizer.from_texts(list(texts))
+    if not texts:
+        raise UserError(f"{what} lists no task instructions (meta/tasks.parquet); collect it again")
+    if tokenizer.vocab_size > vocab_size:
+        raise UserError(
+            f"{what} needs a vocabulary of {tokenizer.vocab_size} words; the model has {vocab_size}"
+        )
+    return tokenizer
+
+
+@dataclasses.dataclass
+class Processor:
+    """Raw frames <-> model inputs and outputs for one checkpoint (module docstring)."""
+
+    tokenizer: WordTokenizer
+    state_norm: Normalizer
+    action_norm: Normalizer
+    cameras: tuple[str, ...] = ("front", "wrist")  # camera short names filling the first view slots
+    num_views: int = 3
+    max_token_len: int = 16
+    image_size: int | None = None  # None: images are fed at their own size (the suite renders at model size)
+
+    def __post_init__(self):
+        self.cameras = tuple(self.cameras)
+        if len(self.cameras) > self.num_views:
+            raise UserError(f"{len(self.cameras)} cameras do not fit the model's {self.num_views} view slots")
+
+    @classmethod
+    def from_stats(cls, stats: Mapping, tokenizer: WordTokenizer, **kwargs) -> Processor:
+        """From a dataset's `meta/stats.json` contents (the keys `observation.state` and `action`)."""
+        return cls(
+            tokenizer=tokenizer,
+            state_norm=Normalizer.from_stats(stats, "observation.state"),
+            action_norm=Normalizer.from_stats(stats, "action"),
+            **kwargs,
+        )
+
+    @property
+    def slot_keys(self) -> list[str | None]:
+        """The dataset camera key of each of the model's view slots (None: an empty, masked slot)."""
+        return [camera_key(c) for c in self.cameras] + [None] * (self.num_views - len(self.cameras))
+
+    def images(self, rgb: Mapping[str, np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
+        """uint8 [B, H, W, 3] per camera short name -> images [B, V, 3, S, S] in [-1, 1] and masks [B, V]."""
+        from guidedvla.data.batches import resize_frames
+
+        missing = [c for c in self.cameras if c not in rgb]
+        if missing:
+            raise UserError(f"the frames lack the camera(s) {missing} this checkpoint reads ({list(self.cameras)})")
+        first = np.asarray(rgb[self.cameras[0]])
+        B = first.shape[0]
+        size = self.image_size or first.shape[1]
+        pixels = np.zeros((B, self.num_views, size, size, 3), dtype=np.uint8)
+        for v, cam in enumerate(self.cameras):
+            pixels[:, v] = resize_frames(np.asarray(rgb[cam]), size)
+        images = torch.from_numpy(pixels).permute(0, 1, 4, 2, 3).float() / 127.5 - 1.0
+        masks = torch.zeros(B, self.num_views, dtype=torch.bool)
+        masks[:, : len(self.cameras)] = True
+        images[:, len(self.cameras) :] = -1.0
+        return images, masks
+
+    def observation(
+        self, rgb: Mapping[str, np.ndarray], state: np.ndarray, prompts: Sequence[str]
+    ) -> Observation:
+        """The model's input for B frames: RGB per camera short name [B, H, W, 3], raw state [B, D], prompts."""
+        images, image_masks = self.images(rgb)
+        tokens, token_masks = self.tokenizer(list(prompts), self.max_token_len)
+        state = torch.from_numpy(self.state_norm.normalize(np.asarray(state, np.float32)))
+        return Observation(images, image_masks, tokens, token_masks, state)
+
+    def env_observation(self, frames: Sequence, instructions: Sequence[str]) -> Observation:
+        """The input for simulator frames (`guidedvla.sim.env.Frame`: `.rgb` per camera, `.state`)."""
+        rgb = {c: np.stack([f.rgb[c] for f in frames]) for c in self.cameras}
+        return self.observation(rgb, np.stack([f.state for f in frames]), instructions)
+
+    def env_action(self, chunk: torch.Tensor) -> np.ndarray:
+        """[B, horizon, 32] normalised -> [B, horizon, D] raw actions (D: the dataset's action dims)."""
+        return np.asarray(
+            self.action_norm.unnormalize(chunk.detach().float().cpu().numpy()), dtype=np.float32
+        )
+
+    def to_json(self) -> str:
+        return json.dumps(
+            {
+                "tokenizer": json.loads(self.tokenizer.to_json()),
+                "state": {"mean": self.state_norm.mean.tolist(), "std": self.state_norm.std.tolist()},
+                "action": {"mean": self.action_norm.mean.tolist(), "std": self.action_norm.std.tolist()},
+                "cameras": list(self.cameras),
+                "num_views": self.num_views,
+                "max_token_len": self.max_token_len,
+                "image_size": self.image_size,
+            }
+        )
+
+    @classmethod
+    def from_json(cls, text: str) -> Processor:
+        d = json.loads(text)
+        norm = {
+            k: Normalizer(np.array(d[k]["mean"], np.float32), np.array(d[k]["std"], np.float32))
+            for k in ("state", "action")
+        }
+        return cls(
+            tokenizer=WordTokenizer.from_json(json.dumps(d["tokenizer"])),
+            state_norm=norm["state"],
+            action_norm=norm["action"],
+            cameras=tuple(d["cameras"]),
+            num_views=int(d["num_views"]),
+            max_token_len=int(d["max_token_len"]),
+            image_size=d.get("image_size"),
+        )
+
+
+def processor_for(config, extras: Mapping[str, str], dataset) -> Processor:
+    """The processor of a checkpoint (model `config`, its string `extras`) reading `dataset` (a
+    `LeRobotV3Dataset`): the one training wrote into the checkpoint, else the dataset's own stats, the
+    checkpoint's bare tokenizer or the word tokenizer training would build over the dataset's tasks, and the
+    dataset's cameras in order. UserError when the checkpoint reads a camera the dataset lacks."""
+    cameras = [camera_name(k) for k in dataset.camera_keys]
+    if PROCESSOR_KEY in extras:
+        processor = Processor.from_json(extras[PROCESSOR_KEY])
+        missing = [c for c in processor.cameras if c not in cameras]
+        if missing:
+            raise UserError(
+                f"the checkpoint reads cameras {list(processor.cameras)}; dataset {dataset.root} lacks {missing}"
+            )
+        processor.image_size = config.vision.image_size
+        return processor
+    if TOKENIZER_KEY in extras:
+        tokenizer = WordTokenizer.from_json(extras[TOKENIZER_KEY])
+    else:
+        tokenizer = build_tokenizer(dataset.tasks, config.vocab_size, f"dataset {Path(dataset.root)}")
+    return Processor.from_stats(
+        dataset.stats,
+        tokenizer,
+        cameras=tuple(cameras[: config.num_cameras]),
+        num_views=config.num_cameras,
+        max_token_len=config.max_token_len,
+        image_size=config.vision.image_size,
+    )
