@@ -86,7 +86,7 @@ def breakdown() -> dict[str, float]:
             if success:
                 break
         episode = run_expert(env, 0)
-    from guidedvla.data.lerobot_v3 import LeRobotV3Writer
+    from guidedvla.data.lerobot import LeRobotV3Writer
 
     out = Path(tempfile.mkdtemp(prefix="bench_write_"))
     try:

@@ -9,7 +9,7 @@ import argparse
 import shutil
 from pathlib import Path
 
-from guidedvla.data.lerobot_v3 import LeRobotV3Dataset, LeRobotV3Writer, read_episode_rows
+from guidedvla.data.lerobot import LeRobotV3Dataset, LeRobotV3Writer, read_episode_rows
 
 _SKIP = {"episode_index", "tasks", "length", "dataset_from_index", "dataset_to_index", "task"}
 

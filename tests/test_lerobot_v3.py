@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import shutil
 import subprocess
@@ -14,9 +15,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from PIL import Image
 
-from guidedvla.data import lerobot_v3
-from guidedvla.data.lerobot_v3 import LeRobotV3Dataset, LeRobotV3Writer
+from guidedvla.data.lerobot import LeRobotV3Dataset, LeRobotV3Writer
+from guidedvla.data.lerobot import writer as lerobot_writer
 from guidedvla.errors import UserError
 from tests.fixture_paths import lerobot_v3_fixture
 
@@ -112,7 +114,7 @@ def test_cameras_that_split_files_at_different_episodes(tmp_path, sample):
     root = tmp_path / "split"
     shutil.copytree(SAMPLE, root)
     wrist_ep1 = sample.read_video(1, WRIST)
-    lerobot_v3._encode_video(root / "videos" / WRIST / "chunk-000" / "file-001.mp4", wrist_ep1, 20)
+    lerobot_writer._encode_video(root / "videos" / WRIST / "chunk-000" / "file-001.mp4", wrist_ep1, 20)
     episodes_file = root / "meta" / "episodes" / "chunk-000" / "file-000.parquet"
     table = pq.read_table(episodes_file)
     for column, value in ((f"videos/{WRIST}/file_index", 1), (f"videos/{WRIST}/from_timestamp", 0.0)):
@@ -287,7 +289,7 @@ def test_reopen_continues_indices_and_knows_what_is_done(tmp_path):
 
 
 def test_episode_rows_roll_over_into_new_meta_files(tmp_path, monkeypatch):
-    monkeypatch.setattr(lerobot_v3, "EPISODES_PER_META_FILE", 2)
+    monkeypatch.setattr(lerobot_writer, "EPISODES_PER_META_FILE", 2)
     write_dataset(tmp_path / "ds", episodes=3)
     files = sorted(p.name for p in (tmp_path / "ds" / "meta" / "episodes" / "chunk-000").iterdir())
     assert files == ["file-000.parquet", "file-001.parquet"]
@@ -326,7 +328,7 @@ def test_failure_mid_episode_leaves_no_partial_episode(tmp_path, monkeypatch):
     def crash(path, frames, fps):
         raise RuntimeError("simulated crash while encoding video")
 
-    monkeypatch.setattr(lerobot_v3, "_encode_video", crash)
+    monkeypatch.setattr(lerobot_writer, "_encode_video", crash)
     with pytest.raises(RuntimeError):
         writer.add_episode(make_frames(1), task="new task", meta={"seed": 1})
     assert (root / "data" / "chunk-000" / "file-001.parquet").exists()  # the data file was written ...
@@ -347,19 +349,21 @@ def test_killed_process_mid_episode_leaves_a_readable_dataset(tmp_path):
         import os, sys
         sys.path.insert(0, {str(Path(__file__).parent)!r})
         from test_lerobot_v3 import FEATURES, make_frames
-        from guidedvla.data import lerobot_v3
-        writer = lerobot_v3.LeRobotV3Writer.open_or_create({str(root)!r}, fps=10, features=FEATURES)
-        real_commit = lerobot_v3._commit
-        def commit_then_die(tmp, final):
-            real_commit(tmp, final)
-            if final.suffix == ".mp4":
-                os._exit(9)  # killed after the data file and one video are in place
-        lerobot_v3._commit = commit_then_die
+        from guidedvla.data.lerobot import writer as lerobot_writer
+        writer = lerobot_writer.LeRobotV3Writer.open_or_create({str(root)!r}, fps=10, features=FEATURES)
+        real_encode, calls = lerobot_writer._encode_video, []
+        def encode_then_die(path, frames, fps):
+            real_encode(path, frames, fps)
+            calls.append(path)
+            if len(calls) == 2:
+                os._exit(9)  # killed with the data file and one video in place, the second one still a temp
+        lerobot_writer._encode_video = encode_then_die
         writer.add_episode(make_frames(1), task="task 1", meta={{"seed": 1}})
         """
     )
     result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
     assert result.returncode == 9, result.stderr
+    assert len(list(root.rglob(".file-001.mp4.tmp-*"))) == 1  # the second camera's video, cut off
     dataset = LeRobotV3Dataset(root)
     assert dataset.num_episodes == 1 and dataset.num_frames == T
     writer = LeRobotV3Writer.open_or_create(root, fps=10, features=FEATURES)
@@ -405,3 +409,124 @@ def test_writer_refuses_mismatched_frames_and_settings(tmp_path):
         LeRobotV3Writer.open_or_create(tmp_path / "ds", fps=20, features=FEATURES)
     with pytest.raises(UserError, match="clash"):
         writer.add_episode(make_frames(0), task="t", meta={"length": 3})
+
+
+def truncate(path: Path) -> None:
+    """Keep the first half of the file's bytes, as a copy or a download cut off midway leaves it."""
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+def edit_info(root: Path, edit) -> None:
+    info = json.loads((root / "meta" / "info.json").read_text())
+    edit(info)
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+
+
+def _shape(key: str, shape: list[int]):
+    return lambda info: info["features"][key].update(shape=shape)
+
+
+DATA_0, DATA_1 = "data/chunk-000/file-000.parquet", "data/chunk-000/file-001.parquet"
+FRONT_0 = f"videos/{FRONT}/chunk-000/file-000.mp4"
+EPISODES_META = "meta/episodes/chunk-000/file-000.parquet"
+CORRUPTIONS = {
+    # name: (damage done to the dataset root, a read of the damaged dataset, the file its error must name)
+    "truncated data parquet": (
+        lambda r: truncate(r / DATA_1),
+        lambda r: LeRobotV3Dataset(r).read_episode(1),
+        DATA_1,
+    ),
+    "missing data parquet": (
+        lambda r: (r / DATA_1).unlink(),
+        lambda r: LeRobotV3Dataset(r).read_episode(1),
+        DATA_1,
+    ),
+    "truncated mp4": (
+        lambda r: truncate(r / FRONT_0),
+        lambda r: LeRobotV3Dataset(r).read_video(0, FRONT),
+        FRONT_0,
+    ),
+    "garbage mp4": (
+        lambda r: (r / FRONT_0).write_bytes(b"\0" * 4096),
+        lambda r: LeRobotV3Dataset(r).read_video(0, FRONT),
+        FRONT_0,
+    ),
+    "missing mp4": (
+        lambda r: (r / FRONT_0).unlink(),
+        lambda r: LeRobotV3Dataset(r).read_video(0, FRONT),
+        FRONT_0,
+    ),
+    "state shape changed in info.json": (
+        lambda r: edit_info(r, _shape("observation.state", [5])),
+        lambda r: LeRobotV3Dataset(r).read_episode(0, ["observation.state"]),
+        "info.json",
+    ),
+    "depth image shape changed in info.json": (
+        lambda r: edit_info(r, _shape("observation.depth", [16, 16, 1])),
+        lambda r: LeRobotV3Dataset(r).read_episode(0, ["observation.depth"]),
+        "info.json",
+    ),
+    "camera shape changed in info.json": (
+        lambda r: edit_info(r, _shape(FRONT, [16, 16, 3])),
+        lambda r: LeRobotV3Dataset(r).read_video(0, FRONT),
+        "info.json",
+    ),
+    "a feature info.json lists but the data lacks": (
+        lambda r: edit_info(r, lambda i: i["features"].update(extra={"dtype": "float32", "shape": [2]})),
+        lambda r: LeRobotV3Dataset(r).read_episode(0),
+        DATA_0,
+    ),
+    "info.json without features": (
+        lambda r: edit_info(r, lambda i: i.pop("features")),
+        LeRobotV3Dataset,
+        "info.json",
+    ),
+    "truncated episodes metadata": (lambda r: truncate(r / EPISODES_META), LeRobotV3Dataset, EPISODES_META),
+    "truncated tasks parquet": (
+        lambda r: truncate(r / "meta/tasks.parquet"),
+        LeRobotV3Dataset,
+        "tasks.parquet",
+    ),
+    "missing tasks parquet": (
+        lambda r: (r / "meta/tasks.parquet").unlink(),
+        LeRobotV3Dataset,
+        "tasks.parquet",
+    ),
+    "truncated stats.json": (lambda r: truncate(r / "meta/stats.json"), LeRobotV3Dataset, "stats.json"),
+    "missing meta/episodes": (
+        lambda r: shutil.rmtree(r / "meta/episodes"),
+        LeRobotV3Dataset,
+        "meta/episodes",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", CORRUPTIONS)
+def test_a_damaged_dataset_is_one_sentence_naming_the_file_not_a_library_traceback(tmp_path, case):
+    damage, read, file_named = CORRUPTIONS[case]
+    root = tmp_path / "ds"
+    write_dataset(root, episodes=2)
+    damage(root)
+    with pytest.raises(UserError) as caught:
+        read(root)
+    message = str(caught.value)
+    assert file_named in message and "\n" not in message, message
+
+
+def test_a_camera_stored_as_images_reads_through_read_video(tmp_path):
+    """lerobot's `image` dtype keeps a camera's PNGs in the data parquet, with no videos/ columns to look up."""
+    root = tmp_path / "ds"
+    write_dataset(root, episodes=1)
+    front = make_frames(0)[FRONT]
+    cells = []
+    for i, rgb in enumerate(front):
+        buffer = io.BytesIO()
+        Image.fromarray(rgb).save(buffer, format="PNG")
+        cells.append({"bytes": buffer.getvalue(), "path": f"frame-{i:06d}.png"})
+    table = pq.read_table(root / DATA_0)
+    pq.write_table(table.append_column("observation.images.side", pa.array(cells)), root / DATA_0)
+    side = {"dtype": "image", "shape": [SIZE, SIZE, 3], "names": ["height", "width", "channels"]}
+    edit_info(root, lambda info: info["features"].update({"observation.images.side": side}))
+    dataset = LeRobotV3Dataset(root)
+    assert "observation.images.side" in dataset.camera_keys
+    np.testing.assert_array_equal(dataset.read_video(0, "observation.images.side"), front)

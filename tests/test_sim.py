@@ -11,7 +11,7 @@ import pytest
 from guidedvla.cli import main
 from guidedvla.data.annotate import soft_skill_labels
 from guidedvla.data.batches import FrameDataset
-from guidedvla.data.lerobot_v3 import LeRobotV3Dataset
+from guidedvla.data.lerobot import LeRobotV3Dataset
 from guidedvla.errors import UserError
 from guidedvla.sim.collect import collect
 from guidedvla.sim.env import CAMERAS, IMAGE_SIZE, SuiteEnv
@@ -223,10 +223,10 @@ def test_preview_writes_one_grid_per_knob_whose_rows_differ_as_intended(tmp_path
 def test_collection_resumes_after_an_interrupt_without_half_written_episodes(tmp_path, dataset, monkeypatch):
     """Interrupted while writing its second episode's videos, a collection leaves one whole episode; the rerun
     keeps it, writes the rest, and ends with the same episodes as an uninterrupted run with 2 workers."""
-    import guidedvla.data.lerobot_v3 as lerobot_v3
+    from guidedvla.data.lerobot import writer as lerobot_writer
 
     task = resolve_tasks(tasks="button-press-topdown")
-    encode, calls = lerobot_v3._encode_video, {"n": 0}
+    encode, calls = lerobot_writer._encode_video, {"n": 0}
 
     def interrupted(*args, **kwargs):
         calls["n"] += 1
@@ -234,11 +234,11 @@ def test_collection_resumes_after_an_interrupt_without_half_written_episodes(tmp
             raise KeyboardInterrupt
         return encode(*args, **kwargs)
 
-    monkeypatch.setattr(lerobot_v3, "_encode_video", interrupted)
+    monkeypatch.setattr(lerobot_writer, "_encode_video", interrupted)
     with pytest.raises(KeyboardInterrupt):
         collect(task, 2, tmp_path / "ds", workers=1, progress=False)
     assert LeRobotV3Dataset(tmp_path / "ds").num_episodes == 1
-    monkeypatch.setattr(lerobot_v3, "_encode_video", encode)
+    monkeypatch.setattr(lerobot_writer, "_encode_video", encode)
 
     report = collect(task, 2, tmp_path / "ds", workers=1, progress=False)
     assert (report.skipped, report.written) == (1, 1)

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from guidedvla.data.batches import PRIMARY_DEPTH, mask_key
-from guidedvla.data.lerobot_v3 import LeRobotV3Dataset
+from guidedvla.data.lerobot import LeRobotV3Dataset
 from guidedvla.errors import UserError
 
 SKILL_KEY = "observation.skill_id"

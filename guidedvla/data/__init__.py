@@ -1,5 +1,5 @@
 """LeRobot v3.0 datasets (read and write) and the factor annotation that turns them into training batches."""
 
-from guidedvla.data.lerobot_v3 import LeRobotV3Dataset, LeRobotV3Writer
+from guidedvla.data.lerobot import LeRobotV3Dataset, LeRobotV3Writer
 
 __all__ = ["LeRobotV3Dataset", "LeRobotV3Writer"]

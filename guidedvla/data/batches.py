@@ -17,7 +17,7 @@ import torch
 from PIL import Image
 
 from guidedvla.data import annotate
-from guidedvla.data.lerobot_v3 import LeRobotV3Dataset
+from guidedvla.data.lerobot import LeRobotV3Dataset
 from guidedvla.errors import UserError
 from guidedvla.observation import GuidanceTargets, Observation
 

@@ -140,7 +140,7 @@ def collect(
     progress: bool = True,
 ) -> CollectReport:
     """Collect `episodes` successful expert episodes per task into the LeRobot v3 dataset at `out`."""
-    from guidedvla.data.lerobot_v3 import LeRobotV3Writer
+    from guidedvla.data.lerobot import LeRobotV3Writer
 
     conditions = list(conditions) or [NONE]
     root = Path(out)

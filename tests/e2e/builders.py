@@ -13,7 +13,7 @@ import torch
 
 from guidedvla.checkpoint import save_checkpoint
 from guidedvla.config import GuidanceConfig
-from guidedvla.data.lerobot_v3 import LeRobotV3Writer
+from guidedvla.data.lerobot import LeRobotV3Writer
 from guidedvla.model import Pi0Model
 from guidedvla.sim.collect import dataset_features, write_suite_meta
 from guidedvla.sim.tasks import SKILLS
