@@ -167,7 +167,7 @@ class Batches:
 
 def open_data(data: str | Path, model_cfg, skill_classes: int, seed: int):
     from guidedvla.data.batches import Collate, FrameDataset, split_episodes
-    from guidedvla.data.lerobot_v3 import read_tasks
+    from guidedvla.data.lerobot import read_tasks
     from guidedvla.tokenizer import WordTokenizer
 
     # the policy never reads the depth column (the depth heads read the frozen encoder's features of the RGB)
