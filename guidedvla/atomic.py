@@ -1,4 +1,4 @@
-"""Atomic file writes and safetensors records, for everything the project writes (checkpoints, results, sessions).
+"""Atomic file writes and safetensors records, for every file the project writes.
 
 Every write goes to a hidden temp file in the destination's directory, is flushed and fsynced, then renamed
 over the destination with `os.replace`. A reader sees the old file or the new one, never half of one; a

@@ -10,6 +10,9 @@ key = {"checkpoint": ckpt, "dataset": data, "episode": 3, "frame": 10, "capture"
 record = session.get_or_compute("attention", key, lambda: {"probs": probs}, schema=ATTENTION_SCHEMA)
 session.write_result("grounding", {"object_mass": 0.71})   # results/grounding.json, atomically
 ```
+
+Modules: `store` (Session: manifest, binding, results, gc), `cache` (entries), `cells` (sweep cells), `lock`
+(the session lock, owner liveness), `layout` (folder names), `keys` (content ids); writes via `guidedvla.atomic`.
 """
 
 from guidedvla.atomic import (
@@ -21,6 +24,8 @@ from guidedvla.atomic import (
     load_tensors,
     save_tensors,
 )
+from sessions.cache import CacheEntry, EntryInfo, NonFiniteRecordError, Record, check_no_nan
+from sessions.cells import Cell
 from sessions.keys import (
     CACHE_SCHEMA_VERSION,
     canonical_json,
@@ -29,16 +34,7 @@ from sessions.keys import (
     dataset_id,
     digest,
 )
-from sessions.store import (
-    CacheEntry,
-    Cell,
-    EntryInfo,
-    NonFiniteRecordError,
-    Record,
-    Removal,
-    Session,
-    check_no_nan,
-)
+from sessions.store import Removal, Session
 
 __all__ = [
     "CACHE_SCHEMA_VERSION",

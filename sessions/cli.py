@@ -9,7 +9,9 @@ from datetime import datetime
 from pathlib import Path
 
 from guidedvla.errors import UserError
-from sessions.store import CACHE_DIR, CELL_STATES, MANIFEST, Session
+from sessions.cells import CELL_STATES
+from sessions.layout import CACHE_DIR, MANIFEST
+from sessions.store import Session
 
 
 def _size(n: float) -> str:

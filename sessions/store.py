@@ -1,406 +1,66 @@
-"""A session: the folder of one analysis — manifest, cached records, results, figures, recordings, cells.
+"""A session: the folder of one analysis. `Session` keeps its manifest (bound checkpoints and datasets),
+hands out cache entries and sweep cells, writes results, figures and recordings, and collects garbage.
 
-```
-SESSION/
-  manifest.json                    format, code version, bound checkpoints/datasets (content ids),
-                                   capture specs, per-namespace record schemas
-  hashes.json                      sha256 of checkpoint files by (path, size, mtime): big files hash once
-  .lock                            flock'ed (exclusive) around manifest edits, cell transitions and gc
-  cache/NAMESPACE/KEY.safetensors  a record: tensors + string metadata (namespace, key parts, code version)
-  cells/SWEEP/KEY.json             a sweep cell: params, status pending|running|done|failed, owner, result
-  results/NAME.json|.parquet       figures/NAME.png       recordings/NAME.rrd
-```
-
-KEY is a hash of (namespace, key parts, code version); key parts name the checkpoint and dataset by content
-id, so an entry from other checkpoint bytes, another dataset or another code version is a different file
-and is never served.
-Every file is written atomically (see `guidedvla.atomic`).
+The folder's layout is in `sessions.layout`; entries in `sessions.cache`, cells in `sessions.cells`, the lock
+in `sessions.lock`.
 """
 
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import json
 import logging
 import os
-import re
-import socket
-import threading
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
-from datetime import UTC, datetime
 from pathlib import Path, PurePosixPath
 from typing import Any
-
-import numpy as np
 
 from guidedvla.atomic import (
     CorruptFileError,
     atomic_path,
     atomic_write_json,
-    dumps_json,
     is_temp_file,
-    load_tensors,
     read_safetensors_header,
-    save_tensors,
     temp_owner_pid,
 )
 from guidedvla.errors import UserError
+from sessions.cache import (
+    BOUND_PARTS,
+    ENTRY_SUFFIX,
+    META_CODE,
+    META_NAMESPACE,
+    META_PARTS,
+    CacheEntry,
+    EntryInfo,
+    Record,
+    content_ids,
+)
+from sessions.cells import Cell
 from sessions.keys import (
     CACHE_SCHEMA_VERSION,
     canonical,
-    canonical_json,
     checkpoint_id,
     code_version,
     dataset_id,
     digest,
     package_version,
 )
+from sessions.layout import (
+    CACHE_DIR,
+    CELLS_DIR,
+    FIGURES_DIR,
+    FORMAT,
+    HASHES,
+    MANIFEST,
+    RECORDINGS_DIR,
+    RESULTS_DIR,
+    check_name,
+    now,
+)
+from sessions.lock import lock_for, process_start
 
 log = logging.getLogger("sessions")
-
-FORMAT = "guidedvla-session/1"
-MANIFEST = "manifest.json"
-HASHES = "hashes.json"
-LOCK = ".lock"
-CACHE_DIR, CELLS_DIR = "cache", "cells"
-RESULTS_DIR, FIGURES_DIR, RECORDINGS_DIR = "results", "figures", "recordings"
-ENTRY_SUFFIX = ".safetensors"
-CELL_STATES = ("pending", "running", "done", "failed")
-
-# safetensors metadata written into every cache entry
-META_NAMESPACE, META_PARTS, META_CODE = "session.namespace", "session.key_parts", "session.code"
-META_USER, META_CREATED = "session.meta", "session.created"
-# key parts whose values are content ids that must be bound in the manifest
-BOUND_PARTS = {"checkpoint": "checkpoints", "dataset": "datasets"}
-
-_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
-
-
-def _now() -> str:
-    return datetime.now(UTC).isoformat(timespec="seconds")
-
-
-def _check_name(name: str, what: str) -> str:
-    if not isinstance(name, str) or not _NAME_RE.match(name):
-        raise ValueError(f"{what} {name!r} must be letters, digits, '_', '.', '-' (no slashes)")
-    return name
-
-
-def _ids(value: Any) -> list[str]:
-    return [] if value is None else [value] if isinstance(value, str) else list(value)
-
-
-class NonFiniteRecordError(UserError, ValueError):
-    """A record with NaN values was about to be cached."""
-
-
-def check_no_nan(tensors: Mapping[str, Any], what: str) -> None:
-    """Raise NonFiniteRecordError naming `what` and the tensor if any floating tensor/array holds NaN."""
-    for name, value in tensors.items():
-        if isinstance(value, np.ndarray):
-            count = int(np.isnan(value).sum()) if value.dtype.kind in "fc" else 0
-        elif hasattr(value, "is_floating_point") and (value.is_floating_point() or value.is_complex()):
-            count = int(value.isnan().sum())
-        else:
-            count = 0
-        if count:
-            raise NonFiniteRecordError(
-                f"{what} has {count} NaN value(s) in {name!r} (shape {tuple(value.shape)}) and was not "
-                "stored; the computation that made it diverged: check the checkpoint and inputs, then rerun"
-            )
-
-
-# ------------------------------------------------------------------------------------------------------------
-# processes and the session lock
-
-
-def _process_start(pid: int) -> str | None:
-    """Start time of a live process (from /proc), '' where /proc is absent, None if no such live process."""
-    proc = Path("/proc")
-    if not proc.is_dir():
-        try:
-            os.kill(pid, 0)
-        except ProcessLookupError:
-            return None
-        except PermissionError:
-            pass
-        return ""
-    try:
-        fields = (proc / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()
-    except (OSError, IndexError):
-        return None
-    return None if fields[0] in ("Z", "X") else fields[19]  # state, starttime (fields 3 and 22 of proc(5))
-
-
-def _this_process() -> dict[str, Any]:
-    return {"host": socket.gethostname(), "pid": os.getpid(), "start": _process_start(os.getpid())}
-
-
-def _owner_alive(owner: Mapping[str, Any] | None) -> bool:
-    """Whether the process that claimed something still runs; a process on another host is assumed alive."""
-    if not owner:
-        return False
-    if owner.get("host") != socket.gethostname():
-        return True
-    start = _process_start(int(owner["pid"]))
-    return start is not None and start in ("", owner.get("start"))
-
-
-class _SessionLock:
-    """Exclusive flock on SESSION/.lock: serialises writers across processes and threads; re-entrant."""
-
-    def __init__(self, path: Path):
-        self.path = path
-        self._local = threading.local()
-
-    @contextlib.contextmanager
-    def hold(self) -> Iterator[None]:
-        if getattr(self._local, "depth", 0):
-            self._local.depth += 1
-            try:
-                yield
-            finally:
-                self._local.depth -= 1
-            return
-        # a fresh open file description per holder, so threads of one process exclude each other too
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX)
-            self._local.depth = 1
-            try:
-                yield
-            finally:
-                self._local.depth = 0
-        finally:
-            os.close(fd)
-
-
-_LOCKS: dict[Path, _SessionLock] = {}
-_LOCKS_GUARD = threading.Lock()
-
-
-def _lock_for(root: Path) -> _SessionLock:
-    with _LOCKS_GUARD:
-        return _LOCKS.setdefault(root, _SessionLock(root / LOCK))
-
-
-# ------------------------------------------------------------------------------------------------------------
-# cache entries
-
-
-@dataclass(frozen=True)
-class Record:
-    """A cached record: named tensors (torch or numpy, as saved) and JSON metadata."""
-
-    tensors: dict[str, Any]
-    meta: dict[str, Any]
-
-
-@dataclass(frozen=True)
-class EntryInfo:
-    """A cache file found on disk (cheap: no header read)."""
-
-    namespace: str
-    key: str
-    path: Path
-    size: int
-    mtime: float
-
-
-class CacheEntry:
-    """One cached record, addressed by (namespace, key parts, code version). Get one from `Session.cache`."""
-
-    def __init__(self, session: Session, namespace: str, key_parts: dict[str, Any], code: dict[str, Any]):
-        self.session = session
-        self.namespace = namespace
-        self.key_parts = key_parts
-        self.code = code
-        self.key = digest({"namespace": namespace, "parts": key_parts, "code": code})[:32]
-        self.path = session.root / CACHE_DIR / namespace / f"{self.key}{ENTRY_SUFFIX}"
-
-    def describe(self) -> str:
-        """`namespace/key` plus the scalar key parts, e.g. `attention/3f2a9c01d4e5 (episode=3, frame=10)`."""
-        shown = ", ".join(
-            f"{k}={v}"
-            for k, v in self.key_parts.items()
-            if k not in BOUND_PARTS and k != "capture" and isinstance(v, int | float | str)
-        )
-        return f"{self.namespace}/{self.key[:12]}" + (f" ({shown})" if shown else "")
-
-    def __repr__(self) -> str:
-        return f"CacheEntry({self.describe()})"
-
-    def _identity(self) -> dict[str, str]:
-        return {
-            META_NAMESPACE: self.namespace,
-            META_PARTS: canonical_json(self.key_parts),
-            META_CODE: canonical_json(self.code),
-        }
-
-    def _check_identity(self, metadata: Mapping[str, str]) -> None:
-        if any(metadata.get(k) != v for k, v in self._identity().items()):
-            raise CorruptFileError("its metadata does not match its key")
-
-    def exists(self) -> bool:
-        """True if a complete entry for this key is on disk (reads only the header)."""
-        try:
-            self._check_identity(read_safetensors_header(self.path).get("__metadata__") or {})
-        except (FileNotFoundError, CorruptFileError):
-            return False
-        return True
-
-    def load(self) -> Record | None:
-        """The record, or None if absent or corrupt (a corrupt one is logged in one line and left for gc)."""
-        try:
-            tensors, metadata = load_tensors(self.path)
-            self._check_identity(metadata)
-            meta = json.loads(metadata.get(META_USER, "{}"))
-        except FileNotFoundError:
-            return None
-        except (CorruptFileError, ValueError) as err:
-            log.warning(
-                "corrupt cache entry %s (%s): %s; treating it as missing", self.describe(), self.path, err
-            )
-            return None
-        return Record(tensors, meta)
-
-    def save(self, tensors: Mapping[str, Any], meta: Mapping[str, Any] | None = None) -> Record:
-        """Store `tensors` (torch tensors / numpy arrays) and JSON-able `meta` atomically; NaN is refused."""
-        self.session._check_writable()
-        what = f"cache entry {self.describe()}"
-        check_no_nan(tensors, what)
-        meta_json = dumps_json(dict(meta or {}), indent=None, what=f"the metadata of {what}")
-        save_tensors(
-            self.path,
-            tensors,
-            self._identity() | {META_USER: meta_json, META_CREATED: _now()},
-            sync_dir=False,  # a lost rename on power loss only means a recompute
-        )
-        return Record(dict(tensors), json.loads(meta_json))
-
-
-# ------------------------------------------------------------------------------------------------------------
-# sweep cells
-
-
-class Cell:
-    """One sweep cell (a parameter combination) with an atomic status: pending -> running -> done | failed.
-
-    `claim()` is the only way to start one: it refuses a done cell and one a live process is running, and
-    takes over one whose process died (an interrupted cell), so a resumed sweep reruns what did not finish.
-    Put everything the result depends on (checkpoint id, levels, seeds, episodes) in `params`.
-    """
-
-    def __init__(self, session: Session, sweep: str, params: Mapping[str, Any]):
-        self.session = session
-        self.sweep = _check_name(sweep, "sweep name")
-        self.params = canonical(dict(params))
-        self.key = digest({"sweep": sweep, "params": self.params})[:16]
-        self.path = session.root / CELLS_DIR / sweep / f"{self.key}.json"
-
-    def __repr__(self) -> str:
-        return f"Cell({self.sweep}/{self.key} {self.params} {self.status})"
-
-    def state(self) -> dict[str, Any]:
-        """The stored state (a fresh pending one if the cell was never written)."""
-        try:
-            state = json.loads(self.path.read_text())
-            if state.get("status") in CELL_STATES:
-                return state
-            raise ValueError(f"unknown status {state.get('status')!r}")
-        except FileNotFoundError:
-            pass
-        except ValueError as err:
-            log.warning("unreadable sweep cell %s (%s); treating it as pending", self.path, err)
-        return {
-            "sweep": self.sweep,
-            "key": self.key,
-            "params": self.params,
-            "status": "pending",
-            "attempts": 0,
-            "owner": None,
-            "created": _now(),
-            "updated": _now(),
-            "result": None,
-            "error": None,
-        }
-
-    @property
-    def status(self) -> str:
-        return self.state()["status"]
-
-    @property
-    def interrupted(self) -> bool:
-        """Running, but the process that claimed it is gone: the next `claim()` reruns it."""
-        state = self.state()
-        return state["status"] == "running" and not _owner_alive(state["owner"])
-
-    @property
-    def result(self) -> Any:
-        """The result of a done cell, else None."""
-        state = self.state()
-        return state["result"] if state["status"] == "done" else None
-
-    def _write(self, state: dict[str, Any]) -> None:
-        state["updated"] = _now()
-        atomic_write_json(self.path, state)
-
-    def ensure(self) -> None:
-        """Write the cell as pending if it is not on disk yet (a sweep's plan is visible before it runs)."""
-        with self.session.lock():
-            if not self.path.exists():
-                self._write(self.state())
-
-    def claim(self, *, retry_failed: bool = True, force: bool = False) -> bool:
-        """Mark the cell running for this process; False if it is done, or running in a live process.
-
-        `force` takes over a running cell whatever its owner (use it for an owner on another host known dead).
-        """
-        with self.session.lock():
-            state = self.state()
-            status = state["status"]
-            if status == "done" or (status == "failed" and not retry_failed):
-                return False
-            if status == "running" and not force:
-                if _owner_alive(state["owner"]):
-                    return False
-                log.info(
-                    "sweep cell %s/%s was interrupted (%s); running it again",
-                    self.sweep,
-                    self.key,
-                    state["owner"],
-                )
-            state.update(status="running", owner=_this_process(), attempts=state["attempts"] + 1, error=None)
-            self._write(state)
-            return True
-
-    def _finish(self, status: str, **fields: Any) -> None:
-        with self.session.lock():
-            state = self.state()
-            me = _this_process()
-            if state["status"] != "running" or state["owner"] != me:
-                raise RuntimeError(
-                    f"sweep cell {self.sweep}/{self.key} is {state['status']} (owner {state['owner']}); "
-                    "claim() it in this process before finishing it"
-                )
-            state.update(status=status, owner=None, **fields)
-            self._write(state)
-
-    def finish(self, result: Any) -> None:
-        """Record the JSON-able `result` and mark the cell done (it will never run again)."""
-        self._finish(
-            "done", result=json.loads(dumps_json(result, what=f"the result of cell {self.sweep}/{self.key}"))
-        )
-
-    def fail(self, error: str) -> None:
-        """Mark the cell failed with a message; `claim()` retries it unless `retry_failed=False`."""
-        self._finish("failed", error=str(error))
-
-
-# ------------------------------------------------------------------------------------------------------------
-# the session
 
 
 @dataclass(frozen=True)
@@ -419,7 +79,7 @@ class Session:
     def __init__(self, root: Path, *, readonly: bool = False):
         self.root = root
         self.readonly = readonly
-        self._lock = _lock_for(root)
+        self._lock = lock_for(root)
         self._manifest = self._read_manifest()
         self._hash_memo: dict[str, list] | None = None
 
@@ -439,15 +99,15 @@ class Session:
                     "or run `guidedvla sessions list` to find one"
                 )
             root.mkdir(parents=True, exist_ok=True)
-            with _lock_for(root).hold():
+            with lock_for(root).hold():
                 if not manifest.is_file():
-                    now = _now()
+                    created = now()
                     atomic_write_json(
                         manifest,
                         {
                             "format": FORMAT,
-                            "created": now,
-                            "updated": now,
+                            "created": created,
+                            "updated": created,
                             "code": code,
                             "checkpoints": {},
                             "datasets": {},
@@ -508,7 +168,7 @@ class Session:
         with self.lock():
             manifest = self._read_manifest()
             yield manifest
-            manifest["updated"] = _now()
+            manifest["updated"] = now()
             atomic_write_json(self.root / MANIFEST, manifest)
             self._manifest = manifest
 
@@ -541,7 +201,7 @@ class Session:
             if current and {k: current.get(k) for k in entry} == entry:
                 return
             with self.edit_manifest() as m:
-                m[table][name] = entry | {"bound": _now()}
+                m[table][name] = entry | {"bound": now()}
         if current and current["id"] != content_id:
             log.info(
                 "%s %s changed; entries made from its old content are no longer served", table[:-1], name
@@ -576,10 +236,10 @@ class Session:
         (a str or a list of them); a `"capture"` spec is also recorded in the manifest. `schema` is the
         probe's record-format version: bump it and old entries are no longer served.
         """
-        _check_name(namespace, "cache namespace")
+        check_name(namespace, "cache namespace")
         parts = canonical(dict(key_parts))
         for part, table in BOUND_PARTS.items():
-            unbound = [i for i in _ids(parts.get(part)) if i not in self._bound_ids(table)]
+            unbound = [i for i in content_ids(parts.get(part)) if i not in self._bound_ids(table)]
             if unbound:
                 self.reload()  # another process may have bound it since this one last read the manifest
                 unbound = [i for i in unbound if i not in self._bound_ids(table)]
@@ -624,7 +284,7 @@ class Session:
         """Cache files on disk (temp files excluded), by namespace then key. Cheap: no file is opened."""
         base = self.root / CACHE_DIR
         if namespace is not None:
-            folders = [base / _check_name(namespace, "cache namespace")]
+            folders = [base / check_name(namespace, "cache namespace")]
         else:
             folders = sorted(p for p in base.iterdir() if p.is_dir()) if base.is_dir() else []
         infos = []
@@ -661,7 +321,7 @@ class Session:
         if code != current:
             return f"stale: made by code {code}, current is {current}"
         for part, table in BOUND_PARTS.items():
-            unbound = [i for i in _ids(parts.get(part)) if i not in self._bound_ids(table)]
+            unbound = [i for i in content_ids(parts.get(part)) if i not in self._bound_ids(table)]
             if unbound:
                 return f"stale: {part} {unbound[0][:12]} is no longer bound to the session"
         return "valid"
@@ -758,7 +418,7 @@ class Session:
     def cells(self, sweep: str | None = None) -> list[Cell]:
         """The cells on disk, of one sweep or all, in a stable order."""
         base = self.root / CELLS_DIR
-        pattern = f"{_check_name(sweep, 'sweep name')}/*.json" if sweep else "*/*.json"
+        pattern = f"{check_name(sweep, 'sweep name')}/*.json" if sweep else "*/*.json"
         cells = []
         for path in sorted(base.glob(pattern)) if base.is_dir() else []:
             if is_temp_file(path):
@@ -789,7 +449,7 @@ class Session:
                     kind, _, reason = status.partition(": ")
                     removals.append(Removal(info.path, info.size, kind, reason))
             for path in sorted(self.root.rglob(".*")):
-                if path.is_file() and is_temp_file(path) and _process_start(temp_owner_pid(path)) is None:
+                if path.is_file() and is_temp_file(path) and process_start(temp_owner_pid(path)) is None:
                     removals.append(
                         Removal(path, path.stat().st_size, "temp", "left by an interrupted write")
                     )
