@@ -18,7 +18,8 @@ import torch
 from guidedvla.config import preset
 from guidedvla.data.annotate import Normalizer
 from guidedvla.model.pi0 import Pi0Model
-from guidedvla.rollout import SuiteProcessor, evaluate
+from guidedvla.processor import Processor
+from guidedvla.rollout import evaluate
 from guidedvla.sim.tasks import TASKS
 from guidedvla.tokenizer import WordTokenizer
 
@@ -40,7 +41,7 @@ def main() -> None:
     model = Pi0Model(preset("tiny")).eval()
     tokenizer = WordTokenizer.from_texts([x for t in TASKS.values() for x in t.instructions])
     unit = Normalizer(np.zeros(4, np.float32), np.full(4, 0.3, np.float32))
-    processor = SuiteProcessor(tokenizer, unit, unit, max_token_len=model.config.max_token_len)
+    processor = Processor(tokenizer, unit, unit, max_token_len=model.config.max_token_len)
     print(f"load average before: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     runs: dict[int, list[dict]] = {w: [] for w in counts}
     for _ in range(args.repeats):

@@ -68,7 +68,7 @@ def main() -> None:
     parts = set(args.parts.split(","))
 
     if "extraction" in parts:
-        extraction_rate(args.batch, args.repeats)
+        extraction_rate(args.batch, args.repeats)  # steps=all: the record the report and the workbench share
     if "tsne" in parts:
         compare_tsne(args.points, args.repeats)
     if "probes" in parts:
@@ -79,12 +79,12 @@ def extraction_rate(batch: int, repeats: int) -> None:
     model, obs, noise = tiny_batch(batch)
     for threads in (1, 2):
         torch.set_num_threads(threads)
-        for step in ("first", "mean"):
-            spec = ExtractSpec(step=step)
+        for steps in ("first", "all"):
+            spec = ExtractSpec(steps=steps)
             run_batch(model, obs, noise, spec)  # warm-up
             seconds = median_seconds(lambda spec=spec: run_batch(model, obs, noise, spec), repeats)
             print(
-                f"extraction tiny, 2 cameras, batch {batch}, step={step}, {threads} torch thread(s): "
+                f"extraction tiny, 2 cameras, batch {batch}, steps={steps}, {threads} torch thread(s): "
                 f"{batch / seconds:.1f} frames/s",
                 flush=True,
             )

@@ -22,7 +22,9 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from PIL import Image
 
+from guidedvla.data import annotate
 from guidedvla.data.annotate import Normalizer
 from guidedvla.errors import UserError
 from guidedvla.observation import Observation
@@ -54,6 +56,27 @@ def build_tokenizer(texts: Sequence[str], vocab_size: int, what: str) -> WordTok
             f"{what} needs a vocabulary of {tokenizer.vocab_size} words; the model has {vocab_size}"
         )
     return tokenizer
+
+
+def resize_frames(frames: np.ndarray, image_size: int, pad: bool = False) -> np.ndarray:
+    """uint8 [T,H,W,3] -> uint8 [T,S,S,3]: antialiased bilinear resize (PIL), stretched or padded with black
+    (openpi `resize_with_pad`); the geometry is `annotate.resize_geometry`, shared with the patch targets."""
+    T, H, W, _ = frames.shape
+    if H == W == image_size:
+        return frames
+    geometry = annotate.resize_geometry(H, W, image_size, pad)
+    h, w = geometry.resized_hw
+    out = np.zeros((T, image_size, image_size, 3), dtype=np.uint8)
+    for t, frame in enumerate(frames):
+        resized = Image.fromarray(frame).resize((w, h), Image.Resampling.BILINEAR)
+        out[t, geometry.offset_y : geometry.offset_y + h, geometry.offset_x : geometry.offset_x + w] = resized
+    return out
+
+
+def to_model_range(pixels: np.ndarray) -> np.ndarray:
+    """uint8 pixels -> float32 in [-1, 1] (pi0's image range); numpy, not torch: on a busy 2-core machine a
+    per-item torch op costs milliseconds in thread handoffs."""
+    return pixels.astype(np.float32) * np.float32(1 / 127.5) - np.float32(1.0)
 
 
 @dataclasses.dataclass
@@ -90,8 +113,6 @@ class Processor:
 
     def images(self, rgb: Mapping[str, np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
         """uint8 [B, H, W, 3] per camera short name -> images [B, V, 3, S, S] in [-1, 1] and masks [B, V]."""
-        from guidedvla.data.batches import resize_frames
-
         missing = [c for c in self.cameras if c not in rgb]
         if missing:
             raise UserError(f"the frames lack the camera(s) {missing} this checkpoint reads ({list(self.cameras)})")
@@ -101,7 +122,7 @@ class Processor:
         pixels = np.zeros((B, self.num_views, size, size, 3), dtype=np.uint8)
         for v, cam in enumerate(self.cameras):
             pixels[:, v] = resize_frames(np.asarray(rgb[cam]), size)
-        images = torch.from_numpy(pixels).permute(0, 1, 4, 2, 3).float() / 127.5 - 1.0
+        images = torch.from_numpy(to_model_range(pixels.transpose(0, 1, 4, 2, 3)))
         masks = torch.zeros(B, self.num_views, dtype=torch.bool)
         masks[:, : len(self.cameras)] = True
         images[:, len(self.cameras) :] = -1.0

@@ -1,9 +1,10 @@
 """Closed-loop evaluation on the built-in suite: any policy with pi0's `sample_actions` interface.
 
 The loop: worker processes each hold one `SuiteEnv`; the parent batches the current frame of every running
-episode through a `Processor` into one `Observation`, calls `policy.sample_actions` once, turns the normalised
-chunk [B, horizon, 32] back into env actions [B, horizon, 4], and sends each worker the first `replan_every`
-of them. Workers render only at replanning points (the policy sees no other frame), and no depth or masks.
+episode through the checkpoint's `guidedvla.processor.Processor` into one `Observation`, calls
+`policy.sample_actions` once, turns the normalised chunk [B, horizon, 32] back into env actions [B, horizon, 4],
+and sends each worker the first `replan_every` of them. Workers render only at replanning points (the policy
+sees no other frame), and no depth or masks.
 
 Episode i of a task uses seed `seed + i` under every condition, so conditions are compared on the same scenes.
 Eval seeds start at 100000 by default, apart from collection's (0, 1, ...).
@@ -17,24 +18,23 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
 import math
 import multiprocessing
 import time
 import traceback
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Protocol
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
 from guidedvla.atomic import atomic_write_json
-from guidedvla.data.annotate import MODEL_DIM, Normalizer
+from guidedvla.data.annotate import MODEL_DIM
 from guidedvla.errors import UserError
 from guidedvla.observation import Observation
-from guidedvla.sim.env import CAMERAS, Frame, SuiteEnv
+from guidedvla.processor import PROCESSOR_KEY, Processor
+from guidedvla.sim.env import SuiteEnv
 from guidedvla.sim.perturb import NONE, Perturbation
 from guidedvla.sim.tasks import TASKS, TaskSpec
 
@@ -46,96 +46,6 @@ DEFAULT_REPLAN_EVERY = 2
 # Env processes. The parent batches every running episode into one policy call, so more workers mean larger,
 # cheaper-per-episode batches (benchmarks/bench_eval.py, tiny pi0 on 2 cores: 1.77x the env steps/s of 1 worker).
 DEFAULT_EVAL_WORKERS = 8
-PROCESSOR_KEY = "processor"  # checkpoint extra holding `SuiteProcessor.to_json()`
-
-
-class Processor(Protocol):
-    """Turns env frames into model inputs and model outputs into env actions."""
-
-    def observation(self, frames: Sequence[Frame], instructions: Sequence[str]) -> Observation: ...
-
-    def env_action(self, chunk: torch.Tensor) -> np.ndarray: ...
-
-
-@dataclasses.dataclass
-class SuiteProcessor:
-    """The suite's processor: RGB at its rendered size (112, no resize) to [-1, 1], camera-major in `cameras`
-    order with missing slots filled with -1 and masked out (as pi0 pads cameras, and as `FrameDataset`
-    does), the instruction tokenised, state normalised with the dataset's stats and zero-padded to 32."""
-
-    tokenizer: object  # callable(texts, max_len) -> (tokens [B, L], masks [B, L]), e.g. WordTokenizer
-    state_norm: Normalizer
-    action_norm: Normalizer
-    cameras: tuple[str, ...] = CAMERAS
-    num_views: int = 3
-    max_token_len: int = 16
-
-    def __post_init__(self):
-        if len(self.cameras) > self.num_views:
-            raise ValueError(f"{len(self.cameras)} cameras do not fit {self.num_views} view slots")
-
-    @classmethod
-    def from_stats(cls, stats: dict, tokenizer, **kwargs) -> SuiteProcessor:
-        """From a dataset's `meta/stats.json` contents (the keys `observation.state` and `action`)."""
-        return cls(
-            tokenizer=tokenizer,
-            state_norm=Normalizer.from_stats(stats, "observation.state"),
-            action_norm=Normalizer.from_stats(stats, "action"),
-            **kwargs,
-        )
-
-    def observation(self, frames: Sequence[Frame], instructions: Sequence[str]) -> Observation:
-        B, V = len(frames), self.num_views
-        size = frames[0].rgb[self.cameras[0]].shape[0]
-        pixels = np.zeros((B, V, size, size, 3), dtype=np.uint8)
-        for b, frame in enumerate(frames):
-            for v, cam in enumerate(self.cameras):
-                pixels[b, v] = frame.rgb[cam]
-        images = torch.from_numpy(pixels).permute(0, 1, 4, 2, 3).float() / 127.5 - 1.0
-        image_masks = torch.zeros(B, V, dtype=torch.bool)
-        image_masks[:, : len(self.cameras)] = True
-        images[:, len(self.cameras) :] = -1.0
-        tokens, token_masks = self.tokenizer(list(instructions), self.max_token_len)
-        state = torch.from_numpy(self.state_norm.normalize(np.stack([f.state for f in frames])))
-        return Observation(images, image_masks, tokens, token_masks, state)
-
-    def env_action(self, chunk: torch.Tensor) -> np.ndarray:
-        """[B, horizon, 32] normalised -> [B, horizon, 4] env actions."""
-        return np.asarray(
-            self.action_norm.unnormalize(chunk.detach().float().cpu().numpy()), dtype=np.float32
-        )
-
-    def to_json(self) -> str:
-        return json.dumps(
-            {
-                "tokenizer": json.loads(self.tokenizer.to_json()),
-                "state": {"mean": self.state_norm.mean.tolist(), "std": self.state_norm.std.tolist()},
-                "action": {"mean": self.action_norm.mean.tolist(), "std": self.action_norm.std.tolist()},
-                "cameras": list(self.cameras),
-                "num_views": self.num_views,
-                "max_token_len": self.max_token_len,
-            }
-        )
-
-    @classmethod
-    def from_json(cls, text: str) -> SuiteProcessor:
-        from guidedvla.tokenizer import WordTokenizer
-
-        d = json.loads(text)
-        norm = {
-            k: Normalizer(np.array(d[k]["mean"], np.float32), np.array(d[k]["std"], np.float32))
-            for k in ("state", "action")
-        }
-        return cls(
-            tokenizer=WordTokenizer.from_json(json.dumps(d["tokenizer"])),
-            state_norm=norm["state"],
-            action_norm=norm["action"],
-            cameras=tuple(d["cameras"]),
-            num_views=int(d["num_views"]),
-            max_token_len=int(d["max_token_len"]),
-        )
-
-
 @dataclasses.dataclass(frozen=True)
 class EpisodeSpec:
     """One evaluation episode: which scene, under which condition."""
@@ -374,7 +284,7 @@ def evaluate(
 
             active = [w for w, s in enumerate(slots) if s is not None]
             t0 = time.perf_counter()
-            obs = processor.observation(
+            obs = processor.env_observation(
                 [slots[w]["frame"] for w in active], [slots[w]["instruction"] for w in active]
             )
             t1 = time.perf_counter()
@@ -451,7 +361,7 @@ class ExpertReplayPolicy:
     """
 
     def __init__(
-        self, processor: SuiteProcessor, replan_every: int, horizon: int = 50, state_tol: float = 1e-3
+        self, processor: Processor, replan_every: int, horizon: int = 50, state_tol: float = 1e-3
     ):
         self.processor, self.replan_every, self.horizon, self.state_tol = (
             processor,
@@ -521,7 +431,7 @@ class RandomChunkPolicy(torch.nn.Module):
 
 def load_policy(ckpt: str | Path):
     """(policy, processor) from a checkpoint: the model through `guidedvla.checkpoint`, the processor from the
-    checkpoint's `processor` extra (written at training time with `SuiteProcessor.to_json()`)."""
+    checkpoint's `processor` extra (written at training time with `Processor.to_json()`)."""
     from guidedvla.checkpoint import load_checkpoint
 
     path = Path(ckpt)
@@ -533,7 +443,7 @@ def load_policy(ckpt: str | Path):
             f"--ckpt {path} carries no '{PROCESSOR_KEY}' entry (tokenizer and dataset stats); evaluate a "
             "checkpoint trained on a suite dataset, or save one with extras={'processor': processor.to_json()}."
         )
-    processor = SuiteProcessor.from_json(extras[PROCESSOR_KEY])
+    processor = Processor.from_json(extras[PROCESSOR_KEY])
     if len(processor.cameras) > model.config.num_cameras:
         raise UserError(
             f"--ckpt {path}: its processor feeds {len(processor.cameras)} cameras to a model with "

@@ -39,7 +39,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from guidedvla.capture import Capture, ClampObjectMass, Intervention, MixDepth, Record
+from guidedvla.capture import Capture, ClampObjectMass, Intervention, MixDepth, Record, place
 from guidedvla.checkpoint import load_checkpoint, save_checkpoint
 from guidedvla.data.batches import Collate, FrameDataset, TrainingBatch, mask_key
 from guidedvla.demo import resolve
@@ -187,17 +187,6 @@ class EpisodeRecord:
             if f.name not in _STEP_FIELDS and f.name != "step"
         }
         return StepRecord(step=step, **shared, **{name: read(name) for name in _STEP_FIELDS})
-
-    def head(self, frames: int) -> EpisodeRecord:
-        """The record of the first `frames` frames (a partial record while an extraction runs)."""
-        return dataclasses.replace(
-            self,
-            **{
-                name: value[:frames]
-                for name, value in self.tensors().items()
-                if value.ndim and name not in ("attn_heads", "depth_heads")
-            },
-        )
 
     def tensors(self) -> dict[str, np.ndarray]:
         return {
@@ -349,21 +338,21 @@ def _reduce(model: Pi0Model, rec: Record, layers: list[int]) -> dict[str, torch.
     attn_heads = torch.zeros(len(layers), N, dtype=torch.bool)
     depth, depth_heads = None, torch.zeros(len(layers), N, dtype=torch.bool)
     for i, layer in enumerate(layers):
-        place = rec.place_for(layer, "head_out")
-        fields = rec.places[place]
-        out_heads = list(rec.heads[f"{place}.head_out"])
+        where = rec.place_for(layer, "head_out")
+        fields = rec.places[where]
+        out_heads = list(rec.heads[f"{where}.head_out"])
         ho = fields["head_out"][:, :, q0:].float().mean(2)  # [B, n, H]
         if heads_out is None:
             heads_out = torch.zeros(B, len(layers), N, ho.shape[-1])
         heads_out[:, i, out_heads] = ho
         if "pattern" in fields:
-            hs = list(rec.heads[f"{place}.pattern"])
+            hs = list(rec.heads[f"{where}.pattern"])
             image = fields["pattern"][:, :, q0:, layout.images].float()  # [B, n, A, V*P]
             attn[:, i, hs] = image.mean(2)
             argmax[:, i, hs] = image.argmax(-1).to(torch.int16)
             attn_heads[i, hs] = True
         if "depth_pattern" in fields:
-            hs = list(rec.heads[f"{place}.depth_pattern"])
+            hs = list(rec.heads[f"{where}.depth_pattern"])
             dp = fields["depth_pattern"][:, :, q0:].float().mean(2)  # [B, n, Td]
             if depth is None:
                 depth = torch.zeros(B, len(layers), N, dp.shape[-1])
@@ -515,7 +504,7 @@ def _compute_episode(
     processor = frames_processor(frames)
     cfg = model.config
     layers = list(range(cfg.expert.depth))
-    places = [f"expert.{i}.branch" if i in model.guided_layers else f"expert.{i}.attn" for i in layers]
+    places = [place(i, "branch" if i in model.guided_layers else "attn") for i in layers]
     meta = {"episode": episode, "task": frames.source.task(episode), "layers": layers, "places": places}
     parts: dict[str, list[np.ndarray]] = {}
     fixed: dict[str, np.ndarray] = {}

@@ -14,12 +14,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from PIL import Image
 
 from guidedvla.data import annotate
 from guidedvla.data.lerobot import LeRobotV3Dataset
 from guidedvla.errors import UserError
 from guidedvla.observation import GuidanceTargets, Observation
+from guidedvla.processor import resize_frames, to_model_range
 
 DEFAULT_CAMERAS = ("observation.images.front", "observation.images.wrist", "observation.images.extra")
 PRIMARY_DEPTH = "observation.depth"
@@ -39,21 +39,6 @@ def split_episodes(
     return sorted(order[num_val:].tolist()), sorted(order[:num_val].tolist())
 
 
-def resize_frames(frames: np.ndarray, image_size: int, pad: bool = False) -> np.ndarray:
-    """uint8 [T,H,W,3] -> uint8 [T,S,S,3]: antialiased bilinear resize (PIL), stretched or padded with black
-    (openpi `resize_with_pad`); the geometry is `annotate.resize_geometry`, shared with the patch targets."""
-    T, H, W, _ = frames.shape
-    if H == W == image_size:
-        return frames
-    geometry = annotate.resize_geometry(H, W, image_size, pad)
-    h, w = geometry.resized_hw
-    out = np.zeros((T, image_size, image_size, 3), dtype=np.uint8)
-    for t, frame in enumerate(frames):
-        resized = Image.fromarray(frame).resize((w, h), Image.Resampling.BILINEAR)
-        out[t, geometry.offset_y : geometry.offset_y + h, geometry.offset_x : geometry.offset_x + w] = resized
-    return out
-
-
 @dataclasses.dataclass
 class EpisodeArrays:
     """One episode, decoded and annotated for the model."""
@@ -71,6 +56,8 @@ class EpisodeArrays:
 class FrameDataset(torch.utils.data.Dataset):
     """Per frame t of each chosen episode: what the model sees at t and its targets.
 
+    `cameras` are the dataset camera keys filling the model's view slots in order (a key the dataset lacks, or
+    None, is an empty slot); a checkpoint's `processor` (guidedvla.processor) sets them and the normalisation.
     Items are dicts: images [V,3,S,S] float in [-1,1], image_masks [V] (False for a camera the dataset lacks,
     filled with -1 as pi0 does), prompt (the episode's task), state [32], actions [horizon, 32] and
     action_is_pad [horizon] (past the episode end the last action repeats and is marked pad), object_maps /
@@ -93,11 +80,14 @@ class FrameDataset(torch.utils.data.Dataset):
         std_floor: float = annotate.DEFAULT_STD_FLOOR,
         object_targets: bool = True,
         depth: bool = True,
+        processor=None,
     ):
         self.source = LeRobotV3Dataset(root, cache_episodes=1)
         # False: skip the depth column (policy training never reads it; it is 40% of a preloaded dataset)
         self.load_depth = depth
-        self.cameras = list(cameras)
+        # a checkpoint's processor fixes the camera slots and the normalisation (its training data's stats)
+        self.cameras = list(processor.slot_keys if processor is not None else cameras)
+        self.processor = processor
         self.image_size, self.patch_size, self.horizon = image_size, patch_size, horizon
         self.num_skills, self.tau, self.pad = num_skills, tau, pad
         present = [c for c in self.cameras if c in self.source.camera_keys]
@@ -113,10 +103,13 @@ class FrameDataset(torch.utils.data.Dataset):
             )
         if num_skills is not None:
             self.source.require("observation.skill_id")
-        self.state_norm = annotate.Normalizer.from_stats(
-            self.source.stats, "observation.state", std_floor=std_floor
-        )
-        self.action_norm = annotate.Normalizer.from_stats(self.source.stats, "action", std_floor=std_floor)
+        if processor is not None:
+            self.state_norm, self.action_norm = processor.state_norm, processor.action_norm
+        else:
+            self.state_norm = annotate.Normalizer.from_stats(
+                self.source.stats, "observation.state", std_floor=std_floor
+            )
+            self.action_norm = annotate.Normalizer.from_stats(self.source.stats, "action", std_floor=std_floor)
         self.episodes = list(range(self.source.num_episodes)) if episodes is None else list(episodes)
         for e in self.episodes:
             self.source.episode(e)
@@ -129,8 +122,9 @@ class FrameDataset(torch.utils.data.Dataset):
     @classmethod
     def for_model(cls, root: str | Path, config, **kwargs) -> FrameDataset:
         """The dataset as a model with this `Pi0Config` sees it: its camera slots, image and patch size, and
-        action horizon; other FrameDataset arguments pass through."""
-        kwargs.setdefault("cameras", DEFAULT_CAMERAS[: config.num_cameras])
+        action horizon; other FrameDataset arguments (e.g. the checkpoint's `processor`) pass through."""
+        if kwargs.get("processor") is None:
+            kwargs.setdefault("cameras", DEFAULT_CAMERAS[: config.num_cameras])
         return cls(
             root,
             image_size=config.vision.image_size,
@@ -182,7 +176,7 @@ class FrameDataset(torch.utils.data.Dataset):
                     0, 3, 1, 2
                 )
         keys = ["observation.state", "action"]
-        masks = [mask_key(c) if mask_key(c) in source.features else None for c in self.cameras]
+        masks = [mask_key(c) if c is not None and mask_key(c) in source.features else None for c in self.cameras]
         keys += [m for m in masks if m is not None]
         keys += ["observation.skill_id"] if self.num_skills is not None else []
         keys += [PRIMARY_DEPTH] if self.load_depth and PRIMARY_DEPTH in source.features else []
@@ -211,8 +205,7 @@ class FrameDataset(torch.utils.data.Dataset):
         arrays = self.episode_arrays(episode)
         T = len(arrays.state)
         chunk = np.minimum(np.arange(t, t + self.horizon), T - 1)  # past the end: repeat the last action
-        # numpy, not torch: per-item torch ops on a busy 2-core machine cost milliseconds in thread handoffs
-        images = arrays.images[t].astype(np.float32) * np.float32(1 / 127.5) - np.float32(1.0)
+        images = to_model_range(arrays.images[t])
         present = np.array([c in self.source.camera_keys for c in self.cameras])
         images[~present] = -1.0
         object_maps, object_valid = annotate.object_targets(arrays.coverage[t], self.tau, arrays.labelled)
