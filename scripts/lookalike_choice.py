@@ -30,7 +30,7 @@ def closest_approach(policy, processor, env: SuiteEnv, seed: int, replan_every: 
     steps, success = 0, False
     while steps < env.task.max_steps and not success:
         with torch.no_grad():
-            chunk = policy.sample_actions(processor.observation([frame], [env.instruction]))
+            chunk = policy.sample_actions(processor.env_observation([frame], [env.instruction]))
         for action in processor.env_action(chunk)[0, :replan_every]:
             _, success = env.step(action, observe=False)
             steps += 1

@@ -10,11 +10,11 @@ import pytest
 import torch
 
 from guidedvla.cli import main
+from guidedvla.processor import Processor
 from guidedvla.rollout import (
     EvalResult,
     ExpertReplayPolicy,
     RandomChunkPolicy,
-    SuiteProcessor,
     evaluate,
     wilson_interval,
 )
@@ -28,7 +28,7 @@ TASK_PAIR = ["pick-place", "button-press-topdown"]
 
 
 @pytest.fixture(scope="module")
-def processor() -> SuiteProcessor:
+def processor() -> Processor:
     """Stats from render-free expert episodes, as a dataset's meta/stats.json would hold them."""
     states, actions = [], []
     for task in TASK_PAIR:
@@ -41,7 +41,7 @@ def processor() -> SuiteProcessor:
         for key, v in (("observation.state", states), ("action", actions))
     }
     tokenizer = WordTokenizer.from_texts([text for t in TASKS.values() for text in t.instructions])
-    return SuiteProcessor.from_stats(stats, tokenizer)
+    return Processor.from_stats(stats, tokenizer)
 
 
 def test_wilson_interval_matches_hand_computation():
@@ -55,7 +55,7 @@ def test_processor_builds_the_model_observation_and_inverts_action_normalisation
     with SuiteEnv("pick-place", annotations=False) as env:
         frame = env.reset(0)
         instruction = env.instruction
-    obs = processor.observation([frame, frame], [instruction, "open the drawer"])
+    obs = processor.env_observation([frame, frame], [instruction, "open the drawer"])
     assert obs.images.shape == (2, 3, 3, 112, 112)
     assert obs.images.min() >= -1 and obs.images.max() <= 1
     assert obs.image_masks.tolist() == [[True, True, False]] * 2 and (obs.images[:, 2] == -1).all()
@@ -135,6 +135,7 @@ def test_eval_without_a_checkpoint_is_one_sentence(tmp_path, capsys):
 
 @pytest.mark.parametrize("flag", ["--workers", "--replan-every", "--episodes"])
 def test_eval_with_a_count_below_one_is_one_sentence(flag, tmp_path, capsys):
+    (tmp_path / "m.safetensors").touch()  # --ckpt is checked first, while parsing: it must exist
     args = ["eval", "--ckpt", str(tmp_path / "m.safetensors"), "--suite", "mt8", "--out", str(tmp_path / "r")]
     assert main([*args, flag, "0"]) == 2
     err = capsys.readouterr().err.strip()
