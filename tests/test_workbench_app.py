@@ -1,13 +1,20 @@
 """The workbench without a browser: its command line, its safety rules, the worker, the session cache, what-if
 edits and exports, on a real viser server with a real dataset and real checkpoints."""
 
+import asyncio
+import math
+import socket
 import threading
 import time
 
+import msgspec
 import numpy as np
 import pytest
 import torch
 import viser
+from viser import _messages
+from websockets.asyncio.client import connect
+from websockets.exceptions import InvalidStatus
 
 from guidedvla.capture import ScaleHeads
 from guidedvla.errors import UserError
@@ -34,7 +41,7 @@ def open_workbench(inputs, session_dir):
     data, guided, pi0, _ = inputs
     source = DatasetSource(data)
     models = [analysis.load_model(guided, source), analysis.load_model(pi0, source)]
-    server = viser.ViserServer(host="127.0.0.1", port=browser.free_port(), verbose=False)
+    server = app.start_server("127.0.0.1", browser.free_port(), verbose=False)
     return Workbench(server, source, models, Session.open(session_dir, create=True))
 
 
@@ -52,6 +59,95 @@ def test_binds_loopback_by_default_and_warns_when_exposed(capsys):
     assert not app.warn_if_exposed("127.0.0.1") and not app.warn_if_exposed("localhost")
     assert app.warn_if_exposed("0.0.0.0")
     assert "reachable from other machines" in capsys.readouterr().err
+
+
+async def _as_a_page(port: int, messages=(), origin: str | None = None) -> None:
+    """Open the app's websocket as a viser client would (Origin `origin`), register as a client with a camera
+    message, then send `messages`: what a crafted page, or any script that reaches the port, can do."""
+    camera = _messages.ViewerCameraMessage(
+        (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 1.0, 0.01, 100.0, 480, 640, (0.0, 0.0, 0.0), (0.0, 0.0, 1.0)
+    )
+    heard = asyncio.Event()
+
+    async def drain(ws):  # read everything the server sends, so that it never waits on us
+        async for _ in ws:
+            heard.set()
+
+    async with connect(
+        f"ws://127.0.0.1:{port}", origin=origin, subprotocols=[f"viser-v{viser.__version__}"], max_size=None
+    ) as ws:
+        reader = asyncio.create_task(drain(ws))
+        await asyncio.wait_for(heard.wait(), 10)  # the server talks to us: the connection is really open
+        for message in (camera, *messages):
+            await ws.send(msgspec.msgpack.encode(message.as_serializable_dict()))
+            await asyncio.sleep(0.2)
+        reader.cancel()
+
+
+def _origin_verdict(port: int, origin: str | None) -> int:
+    """101 when a client sending `origin` gets a working websocket, else the HTTP status it was refused with."""
+    try:
+        asyncio.run(_as_a_page(port, origin=origin))
+    except InvalidStatus as err:
+        return err.response.status_code
+    return 101
+
+
+def _set(handle, value):
+    """The message a page sends when the user (or a script) sets `handle` to `value` (a button: clicks it)."""
+    return _messages.GuiUpdateMessage(handle._impl.uuid, {"value": value})
+
+
+def _wait_for(condition, timeout: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while not condition() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return condition()
+
+
+def test_websocket_refuses_other_web_pages_and_accepts_the_apps_own():
+    server = app.start_server("127.0.0.1", browser.free_port(), verbose=False)
+    port = server.get_port()
+    try:
+        for foreign in (
+            "http://evil.example",
+            f"http://127.0.0.1:{port + 1}",
+            "null",
+            f"https://evil.example:{port}",
+        ):
+            assert _origin_verdict(port, foreign) == 403, foreign
+        for own in (f"http://127.0.0.1:{port}", f"http://localhost:{port}", f"https://127.0.0.1:{port}"):
+            assert _origin_verdict(port, own) == 101, own
+        assert _origin_verdict(port, None) == 101  # no Origin: not a browser page (browsers always send one)
+    finally:
+        server.stop()
+
+
+def test_allow_origin_admits_the_named_page_and_a_malformed_one_fails_up_front(inputs, capsys):
+    policy = app.OriginPolicy.for_host("127.0.0.1", ["http://Lab-Proxy.example:8443/"])
+    server = app.start_server("127.0.0.1", browser.free_port(), policy, verbose=False)
+    try:
+        assert _origin_verdict(server.get_port(), "http://lab-proxy.example:8443") == 101
+        assert _origin_verdict(server.get_port(), "http://lab-proxy.example:8444") == 403
+    finally:
+        server.stop()
+    data, guided, _, _ = inputs
+    for bad in ("lab-proxy.example", "http://x.example/path", "*"):
+        assert app.main(["--ckpt", str(guided), "--data", str(data), "--allow-origin", bad]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 3 and all(line.startswith("error: --allow-origin ") for line in err)
+
+
+def test_bound_beyond_loopback_the_machine_name_and_the_arrival_address_are_own_origins():
+    policy = app.OriginPolicy.for_host("0.0.0.0")
+    here = ("192.168.7.5", 8080)  # the address and port a LAN browser reached
+    assert policy.allows([f"http://{socket.gethostname()}:8080"], here)
+    assert policy.allows(["http://192.168.7.5:8080"], here)
+    assert not policy.allows(["http://192.168.7.6:8080"], here) and not policy.allows(
+        ["http://evil.example"], here
+    )
+    assert not app.OriginPolicy.for_host("127.0.0.1").allows([f"http://{socket.gethostname()}:8080"], here)
+    assert not policy.allows(["http://192.168.7.5:8080", "http://192.168.7.5:8080"], here)  # two: refused
 
 
 def test_bad_input_is_one_sentence_not_a_traceback(inputs, tmp_path, capsys):
@@ -191,31 +287,99 @@ def test_each_what_if_edit_recomputes_a_different_chunk(workbench):
     original = analysis.sample(handle, episode, [3])
     for control, value in [(panel.clamp, True), (panel.delta, 0.0), (panel.control_off, True)]:
         control.value = value
-        edits = panel.interventions(episode, 3)
+        edits = panel.interventions(episode, 3, panel.controls.values())
         assert len(edits) == 1
         assert np.abs(analysis.sample(handle, episode, [3], edits) - original).max() > 1e-4
         control.value = {True: False, 0.0: 1.0}[value]
-    assert panel.interventions(episode, 3) == []
+    assert panel.interventions(episode, 3, panel.controls.values()) == []
     panel.delta.value = 0.0  # the depth noise has the episode's feature statistics, not the one frame's
-    (mix,) = panel.interventions(episode, 3)
+    (mix,) = panel.interventions(episode, 3, panel.controls.values())
     mean, std = analysis.depth_stats(handle, episode)
     assert torch.allclose(mix.mean, mean) and torch.allclose(mix.std, std) and mix.std.min() > 0
     panel.delta.value = 1.0
 
 
-def test_a_sweep_launched_from_the_page_fills_its_cells_and_curve_once(workbench):
-    panel, calls = workbench.panels["sweep"], []
-
+def _stand_in_rollouts(calls: list):
     def evaluate(model, *, intervene, episodes, **_):  # stands in for closed-loop rollouts
-        calls.append(intervene[0].delta)
+        calls.append((intervene[0].delta, episodes))
         return {"successes": round(episodes * intervene[0].delta), "episodes": episodes}
 
-    panel.evaluate_fn = evaluate
+    return evaluate
+
+
+def test_a_sweep_asking_more_rollouts_than_the_slider_offers_is_refused_and_runs_nothing(workbench):
+    panel, calls, note = workbench.panels["sweep"], [], workbench.panels["status"].note
+    panel.evaluate_fn = _stand_in_rollouts(calls)
+    port = workbench.server.get_port()
+    crafted = {  # each value a message can carry, none of which the page's controls offer
+        "Rollouts per cell = 1000000": _set(panel.episodes, 1_000_000),
+        "Factor = '../../etc'": _set(panel.factor, "../../etc"),
+        "sweep levels 'nan'": _set(panel.levels, "nan"),
+    }
+    try:
+        for expected, message in crafted.items():
+            asyncio.run(_as_a_page(port, [message, _set(panel.launch, True)], f"http://127.0.0.1:{port}"))
+            assert _wait_for(lambda e=expected: e in note.content), note.content
+            assert "nothing was run" in note.content
+            assert workbench.worker.wait_idle(10) and calls == [] and panel.rows == {}
+            panel.episodes.value, panel.factor.value, panel.levels.value = 2, "depth", "0, 0.5, 1"
+        # the same path with values the page offers does launch (the crafted clicks reached the handler)
+        asyncio.run(_as_a_page(port, [_set(panel.levels, "0.5"), _set(panel.launch, True)]))
+        assert _wait_for(lambda: bool(calls)) and workbench.worker.wait_idle(120)
+        assert calls[0][0] == 0.5
+    finally:
+        panel.levels.value = "0, 0.5, 1"
+        workbench.notify("")
+
+
+def test_what_if_values_the_page_could_not_offer_compute_nothing(workbench):
+    panel, note = workbench.panels["whatif"], workbench.panels["status"].note
+    port = workbench.server.get_port()
+    before = panel.result.content
+    try:
+        for handle, value, expected, reset in [
+            (panel.alpha, math.nan, "Object mass α = nan", 1.0),
+            (panel.delta, 7.5, "Depth mix δ = 7.5", 1.0),
+            (panel.zero, "../../etc", "Zero head group = '../../etc'", "none"),
+        ]:
+            asyncio.run(_as_a_page(port, [_set(handle, value), _set(panel.run, True)]))
+            assert _wait_for(lambda e=expected: e in note.content), note.content
+            assert workbench.worker.wait_idle(10) and panel.result.content == before
+            handle.value = reset
+    finally:
+        workbench.notify("")
+
+
+def test_export_names_from_the_browser_stay_inside_the_session(workbench, tmp_path):
+    panel, note = workbench.panels["export"], workbench.panels["status"].note
+    port, recordings = workbench.server.get_port(), workbench.session.root / "recordings"
+    try:
+        for name in ("../../escaped", "sub/../../x", ".hidden", "/tmp/abs"):
+            asyncio.run(_as_a_page(port, [_set(panel.name, name), _set(panel.rrd, True)]))
+            assert _wait_for(lambda: "must be a plain file name" in note.content), note.content
+            workbench.notify("")
+        outside = tmp_path / "victim.rrd"  # a link planted in recordings/ does not lead the export out
+        outside.write_bytes(b"keep")
+        recordings.mkdir(parents=True, exist_ok=True)
+        (recordings / "planted.rrd").symlink_to(outside)
+        asyncio.run(_as_a_page(port, [_set(panel.name, "planted"), _set(panel.rrd, True)]))
+        assert _wait_for(lambda: "is not a name inside" in note.content), note.content
+        assert workbench.worker.wait_idle(10) and outside.read_bytes() == b"keep"
+        assert not list(workbench.session.root.parent.glob("escaped*"))
+    finally:
+        (recordings / "planted.rrd").unlink(missing_ok=True)
+        panel.name.value = ""
+        workbench.notify("")
+
+
+def test_a_sweep_launched_from_the_page_fills_its_cells_and_curve_once(workbench):
+    panel, calls = workbench.panels["sweep"], []
+    panel.evaluate_fn = _stand_in_rollouts(calls)
     panel.levels.value = "0, 1"
     for _ in range(2):  # the second launch reads the finished cells back
-        workbench.worker.submit("sweep", panel._run)
+        workbench.worker.submit("sweep", lambda ticket: panel._run(ticket, panel.config()))
         assert workbench.worker.wait_idle(120)
-    assert calls == [0.0, 1.0], panel.rows
+    assert calls == [(0.0, 2), (1.0, 2)], panel.rows
     assert [panel.rows[level]["success"] for level in (0.0, 1.0)] == [0.0, 1.0]
     assert panel.rows[1.0]["quality"]["metric"] == "depth probe R^2"
     assert len(panel.plot.figure.data[0].x) == 2 and "| 1 | done |" in panel.cells.content

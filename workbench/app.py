@@ -2,26 +2,40 @@
 skill and depth heads of the action decoder do, ask "what if", and compare two checkpoints.
 
     guidedvla-workbench --ckpt model.safetensors --data DATASET [--compare other.safetensors]
-                        [--session DIR] [--host 127.0.0.1] [--port 8080]
+                        [--session DIR] [--host 127.0.0.1] [--port 8080] [--allow-origin URL ...]
     guidedvla-workbench --demo            # the shipped demo checkpoints (demo:pi0 vs demo:guidedvla) and episodes
 
 The app prints its URL and shows the first frame at once; per-episode analysis runs in the background (progress
-in the page) and is cached in the session folder, so reopening an episode is instant.
+in the page) and is cached in the session folder, so reopening an episode is instant. Only the app's own pages
+(and those named by --allow-origin) may open its websocket: another web page open in the same browser cannot
+drive it.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import http
 import ipaddress
 import logging
 import os
+import socket
 import sys
+import threading
 import time
+import urllib.parse
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from guidedvla.errors import UserError
 
+if TYPE_CHECKING:
+    import viser
+
 DEFAULT_SESSION = "runs/workbench"  # runs/ holds analyses (gitignored)
+LOOPBACK_NAMES = ("127.0.0.1", "localhost", "::1")
+log = logging.getLogger("workbench")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -43,6 +57,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)"
     )
     parser.add_argument("--port", type=int, default=8080)
+    parser.add_argument(
+        "--allow-origin",
+        action="append",
+        default=[],
+        metavar="URL",
+        help="another web page origin (scheme://host:port) allowed to open the app's websocket, e.g. a proxy "
+        "in front of it; repeatable. By default only the app's own pages may",
+    )
     parser.add_argument("--demo", action="store_true", help="open the shipped demo checkpoints and episodes")
     return parser
 
@@ -83,12 +105,16 @@ def resolve_inputs(args: argparse.Namespace) -> tuple[Path, Path, Path | None]:
     )
 
 
+def is_loopback(host: str) -> bool:
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return host == "localhost"
+
+
 def warn_if_exposed(host: str) -> bool:
     """True (and a warning on stderr) when `host` lets other machines connect."""
-    try:
-        loopback = ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        loopback = host == "localhost"
+    loopback = is_loopback(host)
     if not loopback:
         print(
             f"warning: the workbench is bound to {host} and reachable from other machines; anyone who can reach "
@@ -98,15 +124,133 @@ def warn_if_exposed(host: str) -> bool:
     return not loopback
 
 
+def parse_origin(text: str) -> tuple[str, str, int] | None:
+    """(scheme, host, port) of an origin such as `http://host:8080`, or None when `text` is not an http(s)
+    origin (a path, query, user name or another scheme makes it none)."""
+    try:
+        parts = urllib.parse.urlsplit(text.strip())
+        port = parts.port
+    except ValueError:
+        return None
+    if (
+        parts.scheme not in ("http", "https")
+        or not parts.hostname
+        or parts.path not in ("", "/")
+        or parts.query
+        or parts.fragment
+        or parts.username is not None
+    ):
+        return None
+    return parts.scheme, parts.hostname.lower(), port or {"http": 80, "https": 443}[parts.scheme]
+
+
+@dataclasses.dataclass(frozen=True)
+class OriginPolicy:
+    """Which web pages may talk to the server: its own (http(s)://HOST:PORT, HOST the bound host, 127.0.0.1,
+    localhost, this machine's name when bound beyond loopback, or the address the connection came in on) and
+    the origins the user allowed with --allow-origin."""
+
+    hosts: frozenset[str]
+    allowed: frozenset[tuple[str, str, int]] = frozenset()
+
+    @classmethod
+    def for_host(cls, host: str, allow: Sequence[str] = ()) -> OriginPolicy:
+        hosts = {host.strip("[]").lower(), *LOOPBACK_NAMES}
+        if not is_loopback(host):
+            hosts.add(socket.gethostname().lower())  # no DNS lookup: getfqdn can hang without a resolver
+        allowed = set()
+        for url in allow:
+            origin = parse_origin(url)
+            if origin is None:
+                raise UserError(
+                    f"--allow-origin {url!r} is not a web origin; give scheme, host and port, "
+                    "e.g. --allow-origin http://lab-proxy.example:8443"
+                )
+            allowed.add(origin)
+        return cls(frozenset(hosts), frozenset(allowed))
+
+    def allows(self, origins: list[str], local: tuple) -> bool:
+        """Whether a request with these Origin headers, arriving on the local (address, port), may proceed."""
+        if not origins:
+            # Browsers send Origin on every websocket handshake, so a page's script always has one; only
+            # non-browser clients (python websockets, curl) omit it, and those can reach the port anyway.
+            return True
+        origin = parse_origin(origins[0]) if len(origins) == 1 else None
+        if origin is None:  # "null" (sandboxed frames, file://), malformed, or several
+            return False
+        # a page at the very address:port this connection arrived on is one this server served
+        arrival = str(local[0]).lower().removeprefix("::ffff:")  # an IPv4 peer on a dual-stack socket
+        own = origin[1] in self.hosts or origin[1] == arrival
+        return origin in self.allowed or (own and origin[2] == local[1])
+
+    def checking(self, process_request: Callable | None) -> Callable:
+        """A websockets `process_request` that refuses (HTTP 403) requests from other origins, then defers to
+        `process_request` (viser's static file server) for the rest."""
+
+        def check(connection, request):
+            origins = request.headers.get_all("Origin")
+            if not self.allows(origins, connection.local_address):
+                log.warning(
+                    "refused a connection from the web page at %s: only the workbench's own pages may drive "
+                    "it (start it with --allow-origin URL to allow another)",
+                    ", ".join(origins),
+                )
+                return connection.respond(
+                    http.HTTPStatus.FORBIDDEN, "this workbench accepts connections only from its own pages\n"
+                )
+            return None if process_request is None else process_request(connection, request)
+
+        return check
+
+
+_SERVE_LOCK = threading.Lock()
+
+
+def start_server(
+    host: str, port: int, policy: OriginPolicy | None = None, **viser_kwargs
+) -> viser.ViserServer:
+    """A started `viser.ViserServer` on host:port (the next free port above it if taken) that refuses websocket
+    and HTTP requests coming from web pages `policy` does not allow (default: all but the app's own): viser
+    1.1.1 checks no Origin, so any page the user visits could otherwise open ws://127.0.0.1:PORT through the
+    user's browser and drive the workbench."""
+    import viser
+    import websockets.asyncio.server as ws_server
+
+    policy = policy or OriginPolicy.for_host(host)
+    original = ws_server.serve
+    installed: list[bool] = []
+
+    class serve_checking_origin(original):  # noqa: N801 (it stands in for `serve`)
+        def __init__(self, handler, *args, process_request=None, **kwargs):
+            super().__init__(handler, *args, process_request=policy.checking(process_request), **kwargs)
+            installed.append(True)
+
+    # viser builds its `websockets.asyncio.server.serve(...)` call inside WebsockServer's server-thread closure
+    # and passes no `origins` or hook of its own, so the one seam is the name it calls, looked up on the
+    # websockets module when that thread starts. ViserServer() returns only after the thread has bound the port,
+    # so the stand-in is in place exactly for this construction (the lock covers servers built side by side).
+    with _SERVE_LOCK:
+        ws_server.serve = serve_checking_origin
+        try:
+            server = viser.ViserServer(host=host, port=port, **viser_kwargs)
+        finally:
+            ws_server.serve = original
+    if not installed:  # fail closed if a viser upgrade starts its websocket some other way
+        server.stop()
+        raise RuntimeError(
+            "viser started its websocket without websockets.asyncio.server.serve: no origin check"
+        )
+    return server
+
+
 def launch(args: argparse.Namespace):
     """Load everything and start serving; returns the `Workbench` (the server runs on its own threads)."""
-    import viser
-
     from sessions import Session
     from workbench.analysis import load_model
     from workbench.source import DatasetSource
     from workbench.state import Workbench
 
+    policy = OriginPolicy.for_host(args.host, args.allow_origin)
     ckpt, data, compare = resolve_inputs(args)
     source = DatasetSource(data)
     models = [load_model(ckpt, source)]
@@ -116,7 +260,7 @@ def launch(args: argparse.Namespace):
             models[1].name += " (compare)"
     session = Session.open(args.session or DEFAULT_SESSION, create=True)
     warn_if_exposed(args.host)
-    server = viser.ViserServer(host=args.host, port=args.port, label="GuidedVLA Workbench", verbose=False)
+    server = start_server(args.host, args.port, policy, label="GuidedVLA Workbench", verbose=False)
     server.gui.configure_theme(control_width="large", show_share_button=False, show_logo=False)
     wb = Workbench(server, source, models, session)
     host = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host

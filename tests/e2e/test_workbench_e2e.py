@@ -4,7 +4,11 @@ compare, export an .rrd that `rerun rrd verify` accepts. Screenshots go to test-
 
 from __future__ import annotations
 
+import contextlib
+import functools
+import http.server
 import shutil
+import threading
 from pathlib import Path
 
 import pytest
@@ -15,6 +19,13 @@ from workbench import export
 
 ARTIFACTS = Path(__file__).resolve().parents[2] / "test-artifacts" / "e2e"
 LENGTH = 12
+OPEN_WEBSOCKET = """async (url) => {  // what any page's script can try: open the app's websocket as viser does
+  const ws = new WebSocket(url, ['viser-v' + VERSION]);
+  return await new Promise(done => {
+    ws.onopen = () => { ws.close(); done('opened'); };
+    ws.onclose = (event) => done('closed before opening, code ' + event.code);
+  });
+}"""
 
 pytestmark = pytest.mark.e2e
 
@@ -115,3 +126,33 @@ def test_researcher_session_in_the_browser(app, tmp_path):
     for grid in (session / "figures").glob("*.png"):
         shutil.copy(grid, ARTIFACTS / grid.name)
     assert external == []
+
+
+@contextlib.contextmanager
+def another_site(folder: Path):
+    """A static web server for `folder` on another port of this machine: a different origin, same host."""
+    handler = functools.partial(http.server.SimpleHTTPRequestHandler, directory=str(folder))
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", browser.free_port()), handler)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        yield f"http://127.0.0.1:{server.server_address[1]}"
+    finally:
+        server.shutdown()
+        thread.join(timeout=5)
+
+
+def test_a_page_from_another_origin_cannot_open_the_websocket(app, tmp_path):
+    import viser
+
+    url, _ = app
+    ws_url = url.replace("http://", "ws://")
+    script = OPEN_WEBSOCKET.replace("VERSION", repr(viser.__version__))
+    (tmp_path / "site").mkdir()
+    (tmp_path / "site" / "index.html").write_text("<html><body>another site</body></html>")
+    with another_site(tmp_path / "site") as site, browser.chromium(tmp_path / "chromium") as page:
+        page.goto(url)  # the app's own page: its script may open the websocket
+        assert page.evaluate(script, ws_url) == "opened"
+        page.goto(site + "/index.html")
+        assert page.evaluate(script, ws_url).startswith("closed before opening")
+    assert f"refused a connection from the web page at {site}" in (ARTIFACTS / "app.log").read_text()

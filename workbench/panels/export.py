@@ -3,7 +3,10 @@ into the session's recordings/ and figures/ folders."""
 
 from __future__ import annotations
 
-from workbench import export
+from pathlib import Path
+
+from guidedvla.errors import UserError
+from workbench import export, inputs
 from workbench.state import resolve_inside
 
 TITLE = "Export"
@@ -21,18 +24,31 @@ class ExportPanel:
             "Save keyframe grid PNGs", hint="one per head group, like the paper's figures"
         )
         self.result = gui.add_markdown("")
-        self.rrd.on_click(lambda _: wb.worker.submit("export-rrd", self._rrd))
-        self.grid.on_click(lambda _: wb.worker.submit("export-grid", self._grid))
+        self.controls = inputs.Controls(name=self.name)
+        self.rrd.on_click(lambda _: inputs.submit_checked(wb, "export-rrd", self._target, self._rrd))
+        self.grid.on_click(lambda _: inputs.submit_checked(wb, "export-grid", self._target, self._grid))
 
-    def _name(self) -> str:
-        """The typed name (a plain name: it must stay inside the session folder) or the default."""
-        name = self.name.value.strip() or f"{self.wb.models[0].name}_episode{self.wb.view.episode:03d}"
-        resolve_inside(self.wb.session.root / "recordings", name)
-        return name
+    def _target(self) -> tuple[int, str]:
+        """(episode on screen, export name): the typed name, checked to be a plain file name, or
+        checkpoint_episodeNNN."""
+        e = self.wb.view.episode
+        name = self.controls.values()["name"].strip() or f"{self.wb.models[0].name}_episode{e:03d}"
+        if name.startswith(".") or "/" in name or "\\" in name:
+            raise UserError(
+                f"export name {name!r} must be a plain file name (no folders, not starting with a dot); "
+                "the files go into the session's recordings/ and figures/ folders"
+            )
+        return e, name
 
-    def _rrd(self, ticket) -> None:
-        wb, e = self.wb, self.wb.view.episode
-        path = wb.session.recording_path(self._name())
+    @staticmethod
+    def _inside(path: Path) -> Path:
+        """`path`, a file the session named from the browser's name, refused unless it stays in its folder
+        (a symbolic link planted there cannot lead the write elsewhere)."""
+        return resolve_inside(path.parent, path.name)
+
+    def _rrd(self, ticket, target: tuple[int, str]) -> None:
+        wb, (e, name) = self.wb, target
+        path = self._inside(wb.session.recording_path(name))
         self.result.content = f"exporting episode {e}…"
 
         def progress(done, total):
@@ -45,12 +61,12 @@ class ExportPanel:
         verdict = "rrd verify: OK" if ok else f"rrd verify FAILED: {text}"
         self.result.content = f"wrote `{path}` ({size:.1f} MB) · {verdict}"
 
-    def _grid(self, ticket) -> None:
-        wb, name = self.wb, self._name()
+    def _grid(self, ticket, target: tuple[int, str]) -> None:
+        wb, (e, name) = self.wb, target
         groups = [g for g in wb.models[0].groups if g != "all"]
         paths = [
             export.keyframe_grid(
-                wb, wb.view.episode, wb.session.figure_path(f"{name}_keyframes_{g}"), group=g
+                wb, e, self._inside(wb.session.figure_path(f"{name}_keyframes_{g}")), group=g
             )
             for g in groups
         ]

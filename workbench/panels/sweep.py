@@ -6,6 +6,7 @@ from __future__ import annotations
 import plotly.graph_objects as go
 
 from guidedvla.errors import UserError
+from workbench import inputs
 
 TITLE = "Sweeps"
 
@@ -34,20 +35,29 @@ class SweepPanel:
         self.launch = gui.add_button("Launch sweep")
         self.cells = gui.add_markdown("")
         self.plot = gui.add_plotly(go.Figure(layout={"title": "success vs factor quality"}), aspect=1.4)
-        self.launch.on_click(lambda _: wb.worker.submit("sweep", self._run))
+        self.controls = inputs.Controls(
+            factor=self.factor, mode=self.mode, levels=self.levels, episodes=self.episodes
+        )
+        self.launch.on_click(lambda _: inputs.submit_checked(wb, "sweep", self.config, self._run))
         self.evaluate_fn = None  # probes' closed-loop rollout by default; tests put a stand-in here
         self.rows: dict[float, dict | str] = {}
 
-    def _run(self, ticket) -> None:
-        from probes.sweep import SweepConfig, run_cell
+    def config(self):
+        """The sweep the page asks for, every value checked against what the controls offer (UserError)."""
+        from probes.sweep import SweepConfig
+
+        values = self.controls.values()
+        return SweepConfig(
+            factor=values["factor"],
+            levels=parse_levels(values["levels"]),
+            mode=values["mode"],
+            episodes=values["episodes"],
+        )
+
+    def _run(self, ticket, config) -> None:
+        from probes.sweep import run_cell
 
         wb = self.wb
-        config = SweepConfig(
-            factor=self.factor.value,
-            levels=parse_levels(self.levels.value),
-            mode=self.mode.value,
-            episodes=int(self.episodes.value),
-        )
         checkpoint, data = str(wb.models[0].path), str(wb.source.root)
         rows = self.rows = {level: "pending" for level in config.levels}
         self._show(config, rows)

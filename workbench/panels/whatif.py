@@ -9,7 +9,7 @@ import torch
 
 from guidedvla.capture import ClampObjectMass, ControlOff, MixDepth, ScaleHeads
 from guidedvla.data import annotate
-from workbench import analysis, lift
+from workbench import analysis, inputs, lift
 
 TITLE = "What if"
 
@@ -35,17 +35,23 @@ class WhatIfPanel:
             hint="f~ = δ f + (1-δ) ε, ε with the episode's feature statistics; 1 leaves the features untouched",
         )
         self.control_off = gui.add_checkbox("Control branch off", False, disabled=not g.enabled)
+        self.controls = inputs.Controls(
+            zero=self.zero, clamp=self.clamp, alpha=self.alpha, delta=self.delta, control_off=self.control_off
+        )
         self.run = gui.add_button("Recompute action chunk")
         self.result = gui.add_markdown("")
         self.plot = gui.add_plotly(go.Figure(), aspect=1.4)
-        self.run.on_click(lambda _: wb.worker.submit("whatif", self._compute, first=True))
+        self.run.on_click(
+            lambda _: inputs.submit_checked(wb, "whatif", self.controls.values, self._compute, first=True)
+        )
 
-    def interventions(self, episode, t: int) -> list:
+    def interventions(self, episode, t: int, values: dict) -> list:
+        """The edits that `values` (the checked `self.controls.values()`) ask for at frame t."""
         handle = self.wb.models[0]
         edits = []
-        if self.zero.value != "none":
-            edits.append(ScaleHeads(heads=self.zero.value, scale=0.0, layers=handle.layers))
-        if self.clamp.value:
+        if values["zero"] != "none":
+            edits.append(ScaleHeads(heads=values["zero"], scale=0.0, layers=handle.layers))
+        if values["clamp"]:
             masks = [episode.masks.get(cam) for cam in handle.cameras]
             coverage, labelled = annotate.views_coverage(
                 [None if m is None else m[t : t + 1] for m in masks], 1, handle.image_size, handle.patch_size
@@ -53,21 +59,21 @@ class WhatIfPanel:
             maps, _ = annotate.object_targets(coverage[0], annotate.DEFAULT_TAU, labelled)
             full = np.zeros((1, handle.model.config.num_cameras, coverage.shape[-1]), np.float32)
             full[0, : len(masks)] = maps
-            edits.append(ClampObjectMass(alpha=float(self.alpha.value), object_maps=torch.from_numpy(full)))
-        if float(self.delta.value) < 1.0 and handle.model.guidance.uses_depth:
+            edits.append(ClampObjectMass(alpha=values["alpha"], object_maps=torch.from_numpy(full)))
+        if values["delta"] < 1.0 and handle.model.guidance.uses_depth:
             key = (id(handle), episode.info.index)
             if self._depth_stats is None or self._depth_stats[0] != key:
                 self._depth_stats = (key, analysis.depth_stats(handle, episode))
             mean, std = self._depth_stats[1]
-            edits.append(MixDepth(delta=float(self.delta.value), mean=mean, std=std))
-        if self.control_off.value:
+            edits.append(MixDepth(delta=values["delta"], mean=mean, std=std))
+        if values["control_off"]:
             edits.append(ControlOff())
         return edits
 
-    def _compute(self, ticket) -> None:
+    def _compute(self, ticket, values: dict) -> None:
         wb = self.wb
         handle, episode, t = wb.models[0], wb.episode(), wb.view.frame
-        edits = self.interventions(episode, t)
+        edits = self.interventions(episode, t, values)
         original = analysis.sample(handle, episode, [t])[0]
         edited = analysis.sample(handle, episode, [t], edits)[0] if edits else original
         if ticket.stale:

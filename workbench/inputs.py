@@ -1,0 +1,101 @@
+"""Values that arrive from the browser, checked on the server before anything uses them.
+
+A viser client sets any control's value with one websocket message, and viser 1.1.1 only casts it to the
+control's type: a slider that stops at 20 takes 1,000,000, a float slider nan, a dropdown any text, a disabled
+checkbox a tick; the same message can rewrite the handle's own min / max / options. So `Controls` snapshots
+what each control declared when its panel built it, and checks the current values against that snapshot.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from typing import Any
+
+import viser
+
+from guidedvla.errors import UserError
+
+TEXT_LIMIT = 200  # characters a text box may hold
+
+
+@dataclasses.dataclass(frozen=True)
+class Declared:
+    """What one control offered the page when it was built."""
+
+    label: str
+    kind: type  # bool, int, float or str
+    low: float | None = None
+    high: float | None = None
+    options: tuple[str, ...] | None = None
+    disabled: bool = False
+    initial: Any = None
+
+    @classmethod
+    def of(cls, handle: viser.GuiInputHandle) -> Declared:
+        kind = type(handle.value)
+        common = {"label": handle.label, "kind": kind, "disabled": handle.disabled, "initial": handle.value}
+        if isinstance(handle, viser.GuiSliderHandle | viser.GuiNumberHandle):
+            return cls(low=handle.min, high=handle.max, **common)
+        if isinstance(handle, viser.GuiDropdownHandle):
+            return cls(options=tuple(handle.options), **common)
+        if isinstance(handle, viser.GuiCheckboxHandle | viser.GuiTextHandle):
+            return cls(**common)
+        raise TypeError(f"no declared range for a {type(handle).__name__}")
+
+    def check(self, value: Any) -> Any:
+        """`value` if the control could have offered it, else UserError naming the control and what it offers."""
+        if self.disabled:
+            if value != self.initial:
+                raise UserError(
+                    f"{self.label} is disabled for this checkpoint; it cannot be set to {value!r}"
+                )
+            return value
+        if self.kind is bool:
+            ok, offers = isinstance(value, bool), "on or off"
+        elif self.kind in (int, float):
+            ok = (
+                isinstance(value, int | float)
+                and not isinstance(value, bool)
+                and math.isfinite(value)
+                and (self.kind is float or value == int(value))
+                and (self.low is None or value >= self.low)
+                and (self.high is None or value <= self.high)
+            )
+            bounds = [f"{word} {b:g}" for word, b in (("from", self.low), ("to", self.high)) if b is not None]
+            offers = " ".join([f"{'whole ' if self.kind is int else ''}numbers", *bounds])
+        elif self.options is not None:
+            ok, offers = value in self.options, "one of " + ", ".join(self.options)
+        else:
+            ok = isinstance(value, str) and len(value) <= TEXT_LIMIT and value.isprintable()
+            offers = f"printable text of at most {TEXT_LIMIT} characters"
+        if not ok:
+            shown = repr(value) if len(repr(value)) <= 40 else repr(value)[:40] + "…"
+            raise UserError(f"{self.label} = {shown} is not a value this page offers ({offers})")
+        return self.kind(value)
+
+
+class Controls:
+    """A panel's input controls by name, with what each declared when built (see the module docstring)."""
+
+    def __init__(self, **handles: viser.GuiInputHandle):
+        self._handles = handles
+        self._declared = {name: Declared.of(h) for name, h in handles.items()}
+
+    def values(self) -> dict[str, Any]:
+        """Every control's current value, checked; UserError names the first one the page could not offer."""
+        return {name: self._declared[name].check(h.value) for name, h in self._handles.items()}
+
+
+def submit_checked(wb, key: str, read: Callable[[], Any], job: Callable[[Any, Any], None], **submit) -> bool:
+    """Run `job(ticket, read())` on the worker. `read` checks the browser's values (raising UserError); a value
+    it refuses is told in the page and nothing is submitted. The job gets the values checked here, not values
+    read again later (a message arriving in between cannot change what runs)."""
+    try:
+        values = read()
+    except UserError as err:
+        wb.notify(f"{err}; nothing was run")
+        return False
+    wb.worker.submit(key, lambda ticket: job(ticket, values), **submit)
+    return True
