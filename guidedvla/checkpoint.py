@@ -26,6 +26,7 @@ from guidedvla.atomic import save_tensors
 from guidedvla.config import GemmaConfig, Pi0Config, SiglipConfig
 from guidedvla.errors import UserError
 from guidedvla.model import Pi0Model
+from guidedvla.observation import require_finite
 
 FORMAT_KEY, CONFIG_KEY = "guidedvla.format", "guidedvla.config"
 PALI = "paligemma_with_expert.paligemma."
@@ -46,19 +47,24 @@ def save_checkpoint(path: str | Path, model: Pi0Model, extras: dict[str, str] | 
     save_tensors(path, state, meta)
 
 
-def _read(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+def read_safetensors(path: Path, what: str = "checkpoint") -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    """(tensors, metadata) of a safetensors file of weights; UserError naming `what` and the file when it is
+    missing, unreadable (truncated, corrupt) or holds a NaN or an infinity (naming the first such tensor)."""
     if not path.exists():
         raise UserError(
-            f"checkpoint {path} does not exist; pass a .safetensors file or a lerobot checkpoint folder"
+            f"{what} {path} does not exist; pass a .safetensors file or a lerobot checkpoint folder"
         )
     try:
         with safe_open(str(path), framework="pt") as f:
             meta = f.metadata() or {}
-        return load_file(str(path)), meta
+        tensors = load_file(str(path))
     except (SafetensorError, OSError, ValueError) as err:
         raise UserError(
-            f"checkpoint {path} is not a readable safetensors file (truncated or corrupt?): {err}"
+            f"{what} {path} is not a readable safetensors file (truncated or corrupt?): {err}"
         ) from None
+    for key, tensor in tensors.items():  # NaN weights would only show up as all-NaN actions
+        require_finite(tensor, f"{what} {path} tensor {key}", "the file is corrupt or from a diverged run")
+    return tensors, meta
 
 
 def _load_into(model: Pi0Model, state: dict[str, torch.Tensor], source: Path) -> Pi0Model:
@@ -185,7 +191,7 @@ def import_pi0(
         if (path / "config.json").exists():
             hints = _lerobot_hints(path / "config.json")
         path = path / "model.safetensors"
-    state, _ = _read(path)
+    state, _ = read_safetensors(path)
     if state and all(k.startswith("model.") for k in state):
         state = {k[len("model.") :]: v for k, v in state.items()}  # lerobot PI0Policy prefix
     # lerobot key fix-up for pi0: time_mlp_* -> action_time_mlp_*
@@ -219,7 +225,7 @@ def load_checkpoint(path: str | Path) -> tuple[Pi0Model, dict[str, str]]:
     path = resolve(path)
     if path.is_dir():
         return import_pi0(path), {}
-    state, meta = _read(path)
+    state, meta = read_safetensors(path)
     if meta.get(FORMAT_KEY) != "1":
         return import_pi0(path), {}
     try:

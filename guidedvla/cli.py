@@ -3,19 +3,148 @@
 
 A subcommand module exposes `register(subparsers) -> None`; the parser it adds sets `func(args) -> int`.
 Errors meant for the user are raised as `UserError` and printed as one sentence, never as a traceback.
+
+Every console script (`guidedvla`, `guidedvla-probe`, `guidedvla-sweep`) builds its parser from `Parser` and
+types its arguments with the types below, so a path or a number is checked once, while parsing, before any
+work starts: `existing_path` and `dataset_path` resolve `demo:NAME` (guidedvla.demo) and check the input is
+there, `output_file` / `output_folder` check the output can be written, and the number types refuse zero,
+negative or non-finite values where they make no sense.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
+import math
+import os
 import sys
+from collections.abc import Callable
 from importlib.metadata import entry_points
+from pathlib import Path
 
+from guidedvla.demo import resolve
 from guidedvla.errors import UserError
 
 
+class Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are a UserError (one line on stderr, exit 2, via `run`) instead of usage
+    text and SystemExit; its subparsers are Parsers too."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        # argparse says "argument --ckpt: ..."; the flag alone reads as the rest of the project's sentences
+        raise UserError(f"{message.removeprefix('argument ')} (see `{self.prog} --help`)")
+
+
+def _argument_type(convert: Callable[[str], object]) -> Callable[[str], object]:
+    """An argparse type from `convert`: a UserError it raises becomes argparse's error for that flag."""
+
+    @functools.wraps(convert)
+    def parse(text: str):
+        try:
+            return convert(text)
+        except UserError as err:
+            raise argparse.ArgumentTypeError(str(err)) from None
+
+    return parse
+
+
+@_argument_type
+def existing_path(text: str) -> str:
+    """A file or folder to read (checkpoint, depth encoder); `demo:NAME` resolves to the shipped asset."""
+    path = resolve(text)
+    if not path.exists():
+        raise UserError(f"{text} does not exist; pass an existing file or folder, or demo:NAME")
+    return str(path)
+
+
+@_argument_type
+def dataset_path(text: str) -> str:
+    """A LeRobot v3 dataset folder to read; `demo:data` resolves to the shipped episodes."""
+    path = resolve(text)
+    if not (path / "meta" / "info.json").is_file():
+        raise UserError(
+            f"{text} is not a LeRobot v3 dataset (no meta/info.json); pass a folder written by "
+            "`guidedvla collect`, or demo:data"
+        )
+    return str(path)
+
+
+def _check_writable(path: Path, folder: bool) -> None:
+    """UserError unless `path` (a file, or a folder when `folder`) can be created or written over."""
+    if path.exists() and path.is_dir() != folder:
+        raise UserError(
+            f"{path} is {'a file' if folder else 'a folder'}; pass a {'folder' if folder else 'file'}"
+        )
+    # writes go through a temp file beside the output, so the folder that holds it must be writable
+    holder = path if folder else path.parent
+    existing = next(p for p in (holder, *holder.parents) if p.exists())
+    if not existing.is_dir():
+        raise UserError(f"{path} cannot be created: {existing} is a file, not a folder")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise UserError(f"{path} cannot be written: {existing} is not writable")
+
+
+@_argument_type
+def output_file(text: str) -> str:
+    """A file to write (created with its folders, or replaced); checked to be writable while parsing."""
+    _check_writable(Path(text), folder=False)
+    return text
+
+
+@_argument_type
+def output_folder(text: str) -> str:
+    """A folder to write into (created, or reused); checked to be writable while parsing."""
+    _check_writable(Path(text), folder=True)
+    return text
+
+
+def _int(text: str, least: int, what: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise UserError(f"{text!r} is not a whole number") from None
+    if value < least:
+        raise UserError(f"{value} is {what}; pass at least {least}")
+    return value
+
+
+@_argument_type
+def positive_int(text: str) -> int:
+    """A whole number of at least 1 (a count, a batch size)."""
+    return _int(text, 1, "not positive")
+
+
+@_argument_type
+def non_negative_int(text: str) -> int:
+    """A whole number of at least 0 (steps that may be skipped, a seed, an index)."""
+    return _int(text, 0, "negative")
+
+
+def _float(text: str) -> float:
+    """A number that is neither NaN nor infinite."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise UserError(f"{text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise UserError(f"{text!r} is not a finite number")
+    return value
+
+
+finite_float = _argument_type(_float)
+
+
+@_argument_type
+def positive_float(text: str) -> float:
+    """A finite number above 0 (a learning rate)."""
+    value = _float(text)
+    if value <= 0:
+        raise UserError(f"{value:g} is not positive; pass a number above 0")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="guidedvla", description=__doc__.splitlines()[0])
+    parser = Parser(prog="guidedvla", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for ep in sorted(entry_points(group="guidedvla.commands"), key=lambda e: e.name):
         try:
@@ -42,13 +171,22 @@ def run(func, args) -> int:
         return 0
 
 
+def dispatch(parser: argparse.ArgumentParser, argv: list[str] | None) -> int:
+    """Parse `argv` and run the chosen command's `func(args)`; bad arguments are one line on stderr, like any
+    UserError the command raises (exit 2)."""
+
+    def command(_) -> int:
+        args = parser.parse_args(argv)
+        if not getattr(args, "func", None):
+            parser.print_help()
+            return 1
+        return args.func(args)
+
+    return run(command, None)
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if not getattr(args, "func", None):
-        parser.print_help()
-        return 1
-    return run(args.func, args)
+    return dispatch(build_parser(), argv)
 
 
 if __name__ == "__main__":

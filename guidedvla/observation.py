@@ -11,6 +11,14 @@ import dataclasses
 
 import torch
 
+from guidedvla.errors import UserError
+
+
+def require_finite(value: torch.Tensor, what: str, fix: str) -> None:
+    """UserError naming `what` (and saying `fix`) when the float tensor `value` holds a NaN or an infinity."""
+    if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+        raise UserError(f"{what} holds NaN or infinite values; {fix}")
+
 
 @dataclasses.dataclass
 class Observation:
@@ -26,6 +34,16 @@ class Observation:
     @property
     def batch_size(self) -> int:
         return self.images.shape[0]
+
+    def check_finite(self) -> None:
+        """UserError naming the first field (images, state) that holds a NaN or an infinity: the model would
+        turn it into an all-NaN action chunk."""
+        for f in dataclasses.fields(self):
+            require_finite(
+                getattr(self, f.name),
+                f"observation.{f.name}",
+                "check the camera frames and robot state fed in",
+            )
 
     def to(self, device: torch.device | str) -> Observation:
         return Observation(**{f.name: getattr(self, f.name).to(device) for f in dataclasses.fields(self)})

@@ -25,19 +25,22 @@ from typing import Any
 
 import numpy as np
 import torch
-from safetensors import safe_open
-from safetensors.torch import load_file
 from tqdm import tqdm
 
-from guidedvla.atomic import save_tensors
-from guidedvla.checkpoint import load_checkpoint, save_checkpoint
+from guidedvla.atomic import atomic_write_json, save_tensors
+from guidedvla.checkpoint import load_checkpoint, read_safetensors, save_checkpoint
 from guidedvla.config import GuidanceConfig, preset
+from guidedvla.demo import resolve
 from guidedvla.errors import UserError
 from guidedvla.losses import LossTerms, training_loss
 from guidedvla.model import Pi0Model
 from guidedvla.model.depth import TinyDepthNet
 
 VARIANTS = ("pi0", "object", "skill", "depth", "all", "mixture")
+# TrainConfig's numbers by what they may be: counts of at least 1, amounts of at least 0, finite rates >= 0
+_COUNTS = ("batch_size", "val_every", "val_batches", "ckpt_every", "log_every")
+_AMOUNTS = ("stage1_steps", "stage2_steps", "warmup_steps", "augment_shift", "seed", "threads")
+_RATES = ("lr", "stage2_lr", "weight_decay", "grad_clip", "stage1_ema")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,6 +81,19 @@ class TrainConfig:
     def __post_init__(self):
         if self.variant not in VARIANTS:
             raise UserError(f"unknown variant {self.variant!r}; choose one of {', '.join(VARIANTS)}")
+        # a config file is input like the command line: a zero batch or a NaN learning rate is refused here,
+        # not found as a crash or a diverged run hours later
+        for names, least in ((_COUNTS, 1), (_AMOUNTS, 0)):
+            for name in names:
+                value = getattr(self, name)
+                if not isinstance(value, int) or isinstance(value, bool) or value < least:
+                    raise UserError(
+                        f"{name}={value!r} in the training config must be a whole number >= {least}"
+                    )
+        for name in _RATES:
+            value = getattr(self, name)
+            if not isinstance(value, int | float) or not math.isfinite(value) or value < 0:
+                raise UserError(f"{name}={value!r} in the training config must be a finite number >= 0")
         if not 0.0 <= self.stage1_ema < 1.0:
             raise UserError(f"stage1_ema={self.stage1_ema} must be in [0, 1); 0 turns the moving average off")
 
@@ -167,8 +183,7 @@ class Batches:
 
 def open_data(data: str | Path, model_cfg, skill_classes: int, seed: int):
     from guidedvla.data.batches import Collate, FrameDataset, split_episodes
-    from guidedvla.data.lerobot import read_tasks
-    from guidedvla.tokenizer import WordTokenizer
+    from guidedvla.processor import build_tokenizer
 
     # the policy never reads the depth column (the depth heads read the frozen encoder's features of the RGB)
     frames = FrameDataset.for_model(
@@ -178,20 +193,16 @@ def open_data(data: str | Path, model_cfg, skill_classes: int, seed: int):
     items = {e: np.array(frames.episode_items(e)) for e in frames.episodes}
     train_items = np.concatenate([items[e] for e in train_eps])
     val_items = np.concatenate([items[e] for e in val_eps]) if val_eps else train_items[:0]
-    tokenizer = WordTokenizer.from_texts(read_tasks(Path(data)))
-    if tokenizer.vocab_size > model_cfg.vocab_size:
-        raise UserError(
-            f"{data} needs a vocabulary of {tokenizer.vocab_size} words; the model has {model_cfg.vocab_size}"
-        )
+    tokenizer = build_tokenizer(frames.source.tasks, model_cfg.vocab_size, f"dataset {frames.source.root}")
     collate = Collate(tokenizer, model_cfg.max_token_len)
     return frames, train_items, val_items, tokenizer, collate, (train_eps, val_eps)
 
 
 def processor_json(frames, tokenizer, model_cfg) -> str:
-    from guidedvla.rollout import SuiteProcessor
+    from guidedvla.processor import Processor, camera_name
 
-    cameras = tuple(c.rsplit(".", 1)[-1] for c in frames.cameras if c in frames.source.camera_keys)
-    return SuiteProcessor(
+    cameras = tuple(camera_name(c) for c in frames.cameras if c in frames.source.camera_keys)
+    return Processor(
         tokenizer=tokenizer,
         state_norm=frames.state_norm,
         action_norm=frames.action_norm,
@@ -263,25 +274,34 @@ def save_state(
 
 
 def load_state(path: Path, model: Pi0Model, opt: torch.optim.Optimizer, ema: Ema | None = None) -> int:
-    tensors = load_file(str(path))
-    with safe_open(str(path), "pt") as f:
-        meta = f.metadata()
-    model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")}, strict=False)
-    saved = {k[4:]: v for k, v in tensors.items() if k.startswith("ema.")}
-    if set(saved) != (set(ema.shadow) if ema is not None else set()):
-        raise UserError(
-            f"{path} was written with a different stage1_ema than this run's; resume with the config it was "
-            "started with, or delete the file to start the stage over"
-        )
+    """Restore what `save_state` wrote; returns its step. A file that does not fit (truncated, corrupt, or
+    written for another model, optimizer or stage1_ema) is a UserError naming it."""
+    tensors, meta = read_safetensors(path, "training state")
+    unfit = UserError(
+        f"training state {path} does not fit this run's model and optimizer (corrupt, or written by another "
+        "configuration); delete it to start the stage over"
+    )
+    params = [p for group in opt.param_groups for p in group["params"]]
+    try:
+        model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")}, strict=False)
+        saved = {k[4:]: v for k, v in tensors.items() if k.startswith("ema.")}
+        if set(saved) != (set(ema.shadow) if ema is not None else set()):
+            raise unfit
+        state: dict[int, dict] = {}
+        for k, v in tensors.items():
+            if k.startswith("opt."):
+                _, idx, name = k.split(".", 2)
+                state.setdefault(int(idx), {})[name] = v
+        # AdamW's moments have their parameter's shape; torch itself would only notice at the first step
+        if any(v.ndim and v.shape != params[i].shape for i, st in state.items() for v in st.values()):
+            raise unfit
+        opt.load_state_dict({"state": state, "param_groups": json.loads(meta["param_groups"])})
+        step = int(meta["step"])
+    except (KeyError, ValueError, IndexError, RuntimeError):
+        raise unfit from None
     if ema is not None:
         ema.shadow = saved
-    state: dict[int, dict] = {}
-    for k, v in tensors.items():
-        if k.startswith("opt."):
-            _, idx, name = k.split(".", 2)
-            state.setdefault(int(idx), {})[name] = v
-    opt.load_state_dict({"state": state, "param_groups": json.loads(meta["param_groups"])})
-    return int(meta["step"])
+    return step
 
 
 class JsonlLog:
@@ -404,19 +424,26 @@ def _freeze_prefix(model: Pi0Model) -> None:
 
 
 def load_depth_encoder(path: str | Path) -> TinyDepthNet:
-    path = Path(path)
+    """The frozen encoder `train_depth_encoder` wrote (`demo:depth`: the shipped one); UserError naming the
+    file when it is missing, corrupt, or holds other weights."""
+    path = resolve(path)
     if not path.exists():
         raise UserError(f"depth encoder {path} does not exist; train one with `guidedvla train-depth`")
-    with safe_open(str(path), "pt") as f:
-        meta = f.metadata() or {}
-    encoder = TinyDepthNet(int(meta.get("feature_dim", 64)), float(meta.get("max_depth", 4.0)))
-    encoder.load_state_dict(load_file(str(path)))
+    state, meta = read_safetensors(path, "depth encoder")
+    try:
+        encoder = TinyDepthNet(int(meta.get("feature_dim", 64)), float(meta.get("max_depth", 4.0)))
+        encoder.load_state_dict(state)
+    except (ValueError, RuntimeError):
+        raise UserError(
+            f"depth encoder {path} does not hold a TinyDepthNet's weights (other tensor names or shapes); "
+            "pass a file written by `guidedvla train-depth`"
+        ) from None
     return encoder.eval()
 
 
 def _plain_checkpoint(path: str | Path, flag: str) -> Pi0Model:
     """The plain pi0 model a run starts from (`--init` for stage 2, `--stage1-init` for stage 1)."""
-    path = Path(path)
+    path = resolve(path)
     if not path.exists():
         raise UserError(f"{flag} {path} does not exist; pass a model written by `guidedvla train`.")
     model, _ = load_checkpoint(path)
@@ -428,6 +455,48 @@ def _plain_checkpoint(path: str | Path, flag: str) -> Pi0Model:
     return model
 
 
+RUN_FILE = "run.json"  # the settings a run folder was started with
+# settings that do not change what a run computes, so a resume may change them
+_RUN_FREE = ("threads",)
+
+
+def run_settings(cfg: TrainConfig, data: Path, init: Path | None) -> dict[str, Any]:
+    """What a run folder's results depend on: the config's fields (less `_RUN_FREE`), the dataset and `init`
+    (absolute paths), as JSON values."""
+    settings = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in _RUN_FREE}
+    settings.update(data=str(data.absolute()), init=None if init is None else str(init.absolute()))
+    return json.loads(json.dumps(settings))
+
+
+def claim_run_folder(out: Path, settings: dict[str, Any]) -> None:
+    """Create `out` and record `settings` in it, or check that an existing run was started with them: a run
+    resumed with other settings would return (or continue) a model that is not what was asked for. A run
+    folder from before `run.json` is checked against its log's first start event (config only)."""
+    path, log = out / RUN_FILE, out / "log.jsonl"
+    if path.exists() or log.exists():
+        try:
+            if path.exists():
+                saved = json.loads(path.read_text())
+            else:
+                saved = {
+                    k: v for k, v in json.loads(log.open().readline())["config"].items() if k not in _RUN_FREE
+                }
+        except (json.JSONDecodeError, KeyError, TypeError):
+            raise UserError(
+                f"{path if path.exists() else log} is unreadable, so {out} cannot be resumed safely; "
+                "pass another --out"
+            ) from None
+        differ = [k for k in saved if saved[k] != settings.get(k)]
+        if differ:
+            changes = "; ".join(f"{k}: {saved[k]!r} there, {settings.get(k)!r} now" for k in differ)
+            raise UserError(
+                f"{out} holds a run started with other settings ({changes}); pass another --out for a new "
+                "run, or the same settings to resume it"
+            )
+    if not path.exists():
+        atomic_write_json(path, settings)
+
+
 def train(
     cfg: TrainConfig,
     data: str | Path,
@@ -435,12 +504,28 @@ def train(
     init: str | Path | None = None,
     progress: bool = True,
 ) -> Path:
-    """The whole recipe into `out`: stage1/ (unless `init` is given), stage2/, and `model.safetensors`."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    """The whole recipe into `out`: stage1/ (unless `init` is given), stage2/, and `model.safetensors`.
+
+    `out` is resumed when it was started with the same settings (`out/run.json`) and refused otherwise;
+    `data`, `init` and the config's checkpoints may be `demo:NAME`."""
+    from guidedvla.sim.tasks import SKILLS
+
+    out, data, init = Path(out), resolve(data), (None if init is None else resolve(init))
+    skill_classes = cfg.skill_num_classes or len(SKILLS)
+    # everything stage 2 needs is checked before stage 1 spends its hours
+    guidance = cfg.guidance_config(skill_classes)
+    if guidance.uses_depth and not cfg.depth_encoder:
+        raise UserError(
+            f"variant {cfg.variant} has depth heads, which read a frozen depth encoder: pass --depth-encoder "
+            "(a file from `guidedvla train-depth`, or demo:depth)"
+        )
+    encoder = load_depth_encoder(cfg.depth_encoder) if guidance.uses_depth else None
+    claim_run_folder(out, run_settings(cfg, data, init))
+    final = out / "model.safetensors"
+    if final.exists():  # a finished run with these settings
+        return final
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    from guidedvla.sim.tasks import SKILLS
 
     stage1 = out / "stage1" / "model.safetensors"
     train_stage1 = init is None and not stage1.exists()
@@ -453,7 +538,6 @@ def train(
     else:
         base = None
     model_cfg = preset(cfg.model) if base is None else base.config
-    skill_classes = cfg.skill_num_classes or len(SKILLS)
     frames, train_items, val_items, tokenizer, collate, (train_eps, val_eps) = open_data(
         data, model_cfg, skill_classes, cfg.seed
     )
@@ -503,11 +587,6 @@ def train(
             progress,
         )
         save_checkpoint(stage1, base, extras)
-    final = out / "model.safetensors"
-    if final.exists():
-        return final
-    guidance = cfg.guidance_config(skill_classes)
-    encoder = load_depth_encoder(cfg.depth_encoder) if (guidance.uses_depth and cfg.depth_encoder) else None
     torch.manual_seed(cfg.seed + 1)
     model = Pi0Model.from_pi0(base, guidance, encoder) if guidance.enabled else base
     if cfg.freeze_prefix_stage2:

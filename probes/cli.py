@@ -7,12 +7,21 @@ printed as one sentence on stderr with exit status 2, never as a traceback.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 
 import torch
 
-from guidedvla.cli import run
+from guidedvla.cli import (
+    Parser,
+    dataset_path,
+    dispatch,
+    existing_path,
+    non_negative_int,
+    output_folder,
+    positive_int,
+)
 from guidedvla.errors import UserError
 from probes.embed import DEFAULT_TSNE
 from probes.extract import ExtractSpec, extract, load_model, open_frames
@@ -48,9 +57,21 @@ def _levels(text: str | None, factor: str) -> tuple[float, ...]:
 
 
 def _spec(args) -> ExtractSpec:
-    return ExtractSpec(step=_step(args.step), seed=args.seed, batch_size=args.batch_size)
+    return ExtractSpec(steps=args.capture_steps, seed=args.seed, batch_size=args.batch_size)
 
 
+def _sets_threads(command):
+    """`command(args)` after `torch.set_num_threads(args.threads)`: every probe command takes --threads."""
+
+    @functools.wraps(command)
+    def threaded(args) -> int:
+        torch.set_num_threads(args.threads)
+        return command(args)
+
+    return threaded
+
+
+@_sets_threads
 def cmd_report(args) -> int:
     from probes.report import build_report
 
@@ -61,6 +82,7 @@ def cmd_report(args) -> int:
         compare=args.compare,
         session_dir=args.session,
         spec=_spec(args),
+        step=_step(args.step),
         episodes=_episodes(args.episodes),
         keyframe_episode=args.keyframe_episode,
         tsne_method=args.tsne,
@@ -76,6 +98,7 @@ def cmd_report(args) -> int:
     return 0
 
 
+@_sets_threads
 def cmd_extract(args) -> int:
     session = Session.open(args.session, create=True)
     model = load_model(session, args.ckpt)
@@ -88,32 +111,49 @@ def cmd_extract(args) -> int:
 
 
 def _common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--ckpt", required=True, help="checkpoint (.safetensors)")
-    p.add_argument("--data", required=True, help="LeRobot v3 dataset with object masks and skill labels")
+    p.add_argument("--ckpt", required=True, type=existing_path, help="checkpoint (.safetensors, demo:NAME)")
+    p.add_argument(
+        "--data",
+        required=True,
+        type=dataset_path,
+        help="LeRobot v3 dataset with object masks and skill labels",
+    )
     p.add_argument("--episodes", help="episodes to use: 0,1,2 or 0..9 (default: all)")
-    p.add_argument("--step", default="first", help="denoising step recorded: first (t=1), mean, or an index")
-    p.add_argument("--seed", type=int, default=0, help="noise seed (per episode and frame)")
-    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--step", default="first", help="denoising step the probes read: first (t=1), mean, or an index")
+    p.add_argument(
+        "--capture-steps",
+        choices=("all", "first"),
+        default="all",
+        help="steps the extraction records: all (the workbench reads the same records) or first (10x cheaper)",
+    )
+    p.add_argument("--seed", type=non_negative_int, default=0, help="noise seed (per episode and frame)")
+    p.add_argument("--batch-size", type=positive_int, default=16)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     _threads(p)
 
 
 def probe_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="guidedvla-probe", description="What the action decoder's heads know."
-    )
+    parser = Parser(prog="guidedvla-probe", description="What the action decoder's heads know.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     rep = sub.add_parser("report", help="write report.html, results.json and figures")
     _common(rep)
-    rep.add_argument("--compare", help="a second checkpoint (e.g. the mixture or pi0) probed the same way")
-    rep.add_argument("--out", required=True, help="output folder")
-    rep.add_argument("--session", help="session folder for the cache and sweeps (default OUT/session)")
-    rep.add_argument("--keyframe-episode", type=int, help="episode of the keyframe grid (default: the first)")
+    rep.add_argument(
+        "--compare",
+        type=existing_path,
+        help="a second checkpoint (e.g. the mixture or pi0) probed the same way",
+    )
+    rep.add_argument("--out", required=True, type=output_folder, help="output folder")
+    rep.add_argument(
+        "--session", type=output_folder, help="session folder for the cache and sweeps (default OUT/session)"
+    )
+    rep.add_argument(
+        "--keyframe-episode", type=non_negative_int, help="episode of the keyframe grid (default: the first)"
+    )
     rep.add_argument("--tsne", default=DEFAULT_TSNE, choices=["opentsne", "sklearn"])
     rep.set_defaults(func=cmd_report)
     ext = sub.add_parser("extract", help="cache the extraction of a checkpoint over a dataset in a session")
     _common(ext)
-    ext.add_argument("--session", required=True)
+    ext.add_argument("--session", required=True, type=output_folder)
     ext.set_defaults(func=cmd_extract)
     return parser
 
@@ -121,32 +161,18 @@ def probe_parser() -> argparse.ArgumentParser:
 def _threads(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--threads",
-        type=int,
+        type=positive_int,
         default=1,
         help="torch threads (default 1: on a shared 2-core machine 2 threads "
         "made extraction 2.5x slower, see benchmarks/bench_probes.py)",
     )
 
 
-def _resolving_data(func):
-    """`--data demo:data` names the shipped demo episodes (guidedvla.demo); resolve it before the command runs."""
-
-    def command(args) -> int:
-        if getattr(args, "data", None):
-            from guidedvla.demo import resolve
-
-            args.data = str(resolve(args.data))
-        return func(args)
-
-    return command
-
-
 def probe_main(argv: list[str] | None = None) -> int:
-    args = probe_parser().parse_args(argv)
-    torch.set_num_threads(args.threads)
-    return run(_resolving_data(args.func), args)
+    return dispatch(probe_parser(), argv)
 
 
+@_sets_threads
 def cmd_sweep(args) -> int:
     config = SweepConfig(
         factor=args.factor,
@@ -181,23 +207,35 @@ def cmd_sweep(args) -> int:
 
 
 def sweep_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="guidedvla-sweep", description="Factor-quality sweeps (paper appendix)."
-    )
+    parser = Parser(prog="guidedvla-sweep", description="Factor-quality sweeps (paper appendix).")
     parser.add_argument("factor", choices=FACTORS)
-    parser.add_argument("--ckpt", required=True)
-    parser.add_argument("--data", required=True, help="dataset to fine-tune on and to measure the quality on")
+    parser.add_argument(
+        "--ckpt", required=True, type=existing_path, help="checkpoint (.safetensors, demo:NAME)"
+    )
+    parser.add_argument(
+        "--data",
+        required=True,
+        type=dataset_path,
+        help="dataset to fine-tune on and to measure the quality on",
+    )
     parser.add_argument("--levels", help="comma-separated levels in [0, 1] (default: the paper's)")
-    parser.add_argument("--episodes", type=int, default=20, help="closed-loop episodes per cell")
-    parser.add_argument("--session", required=True, help="session folder (cells, cache, fine-tuned models)")
+    parser.add_argument("--episodes", type=positive_int, default=20, help="closed-loop episodes per cell")
+    parser.add_argument(
+        "--session",
+        required=True,
+        type=output_folder,
+        help="session folder (cells, cache, fine-tuned models)",
+    )
     parser.add_argument("--mode", choices=["finetune", "inference"], help="default: inference for depth")
     parser.add_argument("--tasks", help="comma-separated suite tasks to roll out (default: the dataset's)")
     parser.add_argument("--condition", default="none", help="perturbation of the rollouts, e.g. layout:2")
-    parser.add_argument("--probe-episodes", type=int, help="dataset episodes used to measure the quality")
-    parser.add_argument("--steps", type=int, default=300, help="fine-tuning steps per cell")
-    parser.add_argument("--batch-size", type=int, default=16)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--workers", type=int, default=2, help="local worker processes (default 2)")
+    parser.add_argument(
+        "--probe-episodes", type=positive_int, help="dataset episodes used to measure the quality"
+    )
+    parser.add_argument("--steps", type=positive_int, default=300, help="fine-tuning steps per cell")
+    parser.add_argument("--batch-size", type=positive_int, default=16)
+    parser.add_argument("--seed", type=non_negative_int, default=0)
+    parser.add_argument("--workers", type=positive_int, default=2, help="local worker processes (default 2)")
     parser.add_argument(
         "--ray", metavar="ADDRESS", help="run cells on this Ray cluster ('local': a local one)"
     )
@@ -208,9 +246,7 @@ def sweep_parser() -> argparse.ArgumentParser:
 
 
 def sweep_main(argv: list[str] | None = None) -> int:
-    args = sweep_parser().parse_args(argv)
-    torch.set_num_threads(args.threads)
-    return run(_resolving_data(args.func), args)
+    return dispatch(sweep_parser(), argv)
 
 
 if __name__ == "__main__":

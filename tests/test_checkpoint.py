@@ -4,7 +4,8 @@ import json
 
 import pytest
 import torch
-from safetensors.torch import save_file
+from safetensors import safe_open
+from safetensors.torch import load_file, save_file
 
 from guidedvla.checkpoint import import_pi0, load_checkpoint, save_checkpoint
 from guidedvla.config import GuidanceConfig
@@ -85,9 +86,6 @@ def test_truncated_checkpoint_gets_one_sentence(tmp_path):
 def test_config_weights_mismatch_names_the_tensor(tmp_path):
     model = guided("all")
     save_checkpoint(tmp_path / "m.safetensors", model)
-    from safetensors import safe_open
-    from safetensors.torch import load_file
-
     state = load_file(tmp_path / "m.safetensors")
     with safe_open(str(tmp_path / "m.safetensors"), "pt") as f:
         meta = f.metadata()
@@ -108,3 +106,16 @@ def test_guidance_config_survives_in_metadata(tmp_path):
     save_checkpoint(tmp_path / "m.safetensors", model)
     loaded, _ = load_checkpoint(tmp_path / "m.safetensors")
     assert loaded.guidance == GuidanceConfig(variant="mixture", fusion="tanh_gate", headwise_gate=False)
+
+
+def test_a_checkpoint_with_a_nan_weight_is_refused_naming_the_file_and_the_tensor(tmp_path):
+    save_checkpoint(tmp_path / "m.safetensors", guided("all"))
+    with safe_open(str(tmp_path / "m.safetensors"), "pt") as f:
+        meta = f.metadata()
+    state = load_file(tmp_path / "m.safetensors")
+    state["action_out_proj.weight"][0, 0] = float("nan")
+    save_file(state, tmp_path / "nan.safetensors", metadata=meta)
+    with pytest.raises(
+        UserError, match=r"nan\.safetensors tensor action_out_proj\.weight holds NaN or infinite"
+    ):
+        load_checkpoint(tmp_path / "nan.safetensors")

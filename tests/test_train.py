@@ -1,22 +1,43 @@
 """The training recipe on real LeRobot v3 files (the lerobot-written fixture): two stages, resume, finetune."""
 
+import dataclasses
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from safetensors.torch import load_file
+from safetensors import safe_open
+from safetensors.torch import load_file, save_file
 
 from guidedvla.checkpoint import load_checkpoint
 from guidedvla.config import GuidanceConfig
 from guidedvla.errors import UserError
-from guidedvla.train import Batches, Ema, finetune, load_train_config, lr_at, random_shift, train
+from guidedvla.model.depth import TinyDepthNet
+from guidedvla.train import (
+    Batches,
+    Ema,
+    finetune,
+    load_train_config,
+    lr_at,
+    random_shift,
+    train,
+)
 
 
 @pytest.fixture(scope="module")
 def data(fixtures_dir):
     return fixtures_dir / "lerobot_v3" / "sample_a"
+
+
+@pytest.fixture(scope="module")
+def depth_encoder(data, tmp_path_factory):
+    """A freshly initialised depth encoder file, as `guidedvla train-depth` writes one: what variants with depth
+    heads read."""
+    path = tmp_path_factory.mktemp("depth") / "depth.safetensors"
+    save_file(TinyDepthNet().state_dict(), path, metadata={"feature_dim": "64", "max_depth": "4.0"})
+    return str(path)
 
 
 def _cfg(**kw):
@@ -38,8 +59,8 @@ def _interrupted_train(monkeypatch, cfg, data, out, stage: int, step: int) -> No
     monkeypatch.setattr(Batches, "__call__", original)
 
 
-def test_two_stage_run_writes_a_guided_checkpoint_with_its_processor(tmp_path, data):
-    path = train(_cfg(variant="all"), data, tmp_path / "run", progress=False)
+def test_two_stage_run_writes_a_guided_checkpoint_with_its_processor(tmp_path, data, depth_encoder):
+    path = train(_cfg(variant="all", depth_encoder=depth_encoder), data, tmp_path / "run", progress=False)
     model, extras = load_checkpoint(path)
     assert model.guidance.variant == "all" and model.guidance.skill_num_classes == 13
     assert json.loads(extras["processor"])["cameras"] == ["front", "wrist"]
@@ -67,13 +88,23 @@ def test_stage1_can_start_from_a_plain_checkpoint_and_refuses_a_guided_one(tmp_p
     first = train(_cfg(variant="skill"), data, tmp_path / "a", progress=False)
     init = tmp_path / "a" / "stage1" / "model.safetensors"
     # at learning rate 0 the warm-started stage 1 must hand back the checkpoint's weights unchanged
-    train(_cfg(stage1_init=str(init), lr=0.0, stage2_steps=0), data, tmp_path / "b", progress=False)
+    train(
+        _cfg(variant="pi0", stage1_init=str(init), lr=0.0, stage2_steps=0),
+        data,
+        tmp_path / "b",
+        progress=False,
+    )
     a, b = load_file(init), load_file(tmp_path / "b" / "stage1" / "model.safetensors")
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     with pytest.raises(UserError, match="is a guided \\(skill\\) model; start from a plain pi0 checkpoint"):
-        train(_cfg(stage1_init=str(first)), data, tmp_path / "c", progress=False)
+        train(_cfg(variant="pi0", stage1_init=str(first)), data, tmp_path / "c", progress=False)
     with pytest.raises(UserError, match="--stage1-init .*missing.safetensors does not exist"):
-        train(_cfg(stage1_init=str(tmp_path / "missing.safetensors")), data, tmp_path / "d", progress=False)
+        train(
+            _cfg(variant="pi0", stage1_init=str(tmp_path / "missing.safetensors")),
+            data,
+            tmp_path / "d",
+            progress=False,
+        )
 
 
 def test_ema_averages_with_a_ramped_decay_and_swaps_weights_in_and_out():
@@ -96,14 +127,14 @@ def test_ema_averages_with_a_ramped_decay_and_swaps_weights_in_and_out():
 
 
 def test_stage1_ema_saves_the_average_and_resumes_it(tmp_path, data, monkeypatch):
-    cfg = _cfg(stage1_ema=0.9, stage2_steps=0, stage1_steps=6, ckpt_every=2)
+    cfg = _cfg(variant="pi0", stage1_ema=0.9, stage2_steps=0, stage1_steps=6, ckpt_every=2)
     straight = train(cfg, data, tmp_path / "a", progress=False)
-    plain = train(_cfg(stage2_steps=0, stage1_steps=6), data, tmp_path / "p", progress=False)
+    plain = train(_cfg(variant="pi0", stage2_steps=0, stage1_steps=6), data, tmp_path / "p", progress=False)
     a, p = load_file(straight), load_file(plain)
     assert any(not torch.equal(a[k], p[k]) for k in a)  # the average is not the last step's weights
     _interrupted_train(monkeypatch, cfg, data, tmp_path / "b", stage=1, step=3)
-    with pytest.raises(UserError, match="was written with a different stage1_ema than this run's"):
-        train(_cfg(stage1_ema=0.0, stage2_steps=0, stage1_steps=6, ckpt_every=2), data, tmp_path / "b")
+    with pytest.raises(UserError, match="started with other settings \\(stage1_ema: 0.9 there, 0.0 now\\)"):
+        train(dataclasses.replace(cfg, stage1_ema=0.0), data, tmp_path / "b")
     with pytest.raises(UserError, match="stage1_ema=1.0 must be in \\[0, 1\\)"):
         _cfg(stage1_ema=1.0)
     resumed = load_file(train(cfg, data, tmp_path / "b", progress=False))
@@ -112,15 +143,16 @@ def test_stage1_ema_saves_the_average_and_resumes_it(tmp_path, data, monkeypatch
 
 def test_sample_seed_changes_the_batches_but_not_the_validation_split(tmp_path, data):
     runs = [
-        train(_cfg(stage2_steps=0, sample_seed=s), data, tmp_path / str(s), progress=False) for s in (None, 7)
+        train(_cfg(variant="pi0", stage2_steps=0, sample_seed=s), data, tmp_path / str(s), progress=False)
+        for s in (None, 7)
     ]
     (a, ea), (b, eb) = (load_checkpoint(r) for r in runs)
     assert json.loads(ea["train"])["val_episodes"] == json.loads(eb["train"])["val_episodes"]
     assert any(not torch.equal(v, b.state_dict()[k]) for k, v in a.state_dict().items())
 
 
-def test_finetune_with_the_clamped_mass_loss(tmp_path, data):
-    path = train(_cfg(variant="all"), data, tmp_path / "run", progress=False)
+def test_finetune_with_the_clamped_mass_loss(tmp_path, data, depth_encoder):
+    path = train(_cfg(variant="all", depth_encoder=depth_encoder), data, tmp_path / "run", progress=False)
     model, _ = load_checkpoint(path)
     clamped = GuidanceConfig(**{**model.guidance.to_dict(), "object_loss": "clamped", "object_alpha": 0.5})
     tuned = finetune(model, data, guidance=clamped, steps=2, batch_size=2, out=tmp_path / "ft")
@@ -157,3 +189,63 @@ def test_shifted_batches_are_deterministic_and_only_change_the_images(data):
     assert torch.equal(b.observation.images, c.observation.images)
     assert not torch.equal(a.observation.images, b.observation.images)
     assert torch.equal(a.actions, b.actions) and torch.equal(a.observation.state, b.observation.state)
+
+
+def test_a_run_folder_resumes_only_with_the_settings_it_was_started_with(tmp_path, data):
+    out, cfg = tmp_path / "run", _cfg(variant="object", stage1_steps=2, stage2_steps=2)
+    path = train(cfg, data, out, progress=False)
+    before, log_lines = path.read_bytes(), len((out / "log.jsonl").read_text().splitlines())
+    with pytest.raises(UserError, match=r"other settings \(variant: 'object' there, 'skill' now\)"):
+        train(dataclasses.replace(cfg, variant="skill"), data, out, progress=False)
+    with pytest.raises(UserError, match=r"stage2_steps: 2 there, 6 now\); pass another --out"):
+        train(dataclasses.replace(cfg, stage2_steps=6), data, out, progress=False)
+    # the same settings (threads may differ: they change no result) resume: the finished model, not retrained
+    assert train(dataclasses.replace(cfg, threads=2), data, out, progress=False) == path
+    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()[log_lines:]]
+    assert path.read_bytes() == before and not [r for r in log if "stage" in r]
+
+
+def test_a_run_folder_from_before_run_json_is_checked_against_its_logged_config(tmp_path, data):
+    out = tmp_path / "run"
+    train(_cfg(variant="pi0", stage1_steps=1, stage2_steps=0), data, out, progress=False)
+    (out / "run.json").unlink()  # as a run started before the settings were recorded left it
+    with pytest.raises(UserError, match="variant: 'pi0' there, 'object' now"):
+        train(_cfg(variant="object", stage1_steps=1, stage2_steps=0), data, out, progress=False)
+
+
+@pytest.mark.parametrize("variant", ["depth", "all", "mixture"])
+def test_depth_variants_without_a_depth_encoder_are_refused_before_anything_runs(tmp_path, data, variant):
+    with pytest.raises(UserError, match=f"variant {variant} has depth heads.*pass --depth-encoder"):
+        train(_cfg(variant=variant), data, tmp_path / "run", progress=False)
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_corrupt_depth_encoder_is_one_sentence_naming_the_file(tmp_path, data, depth_encoder):
+    raw = Path(depth_encoder).read_bytes()
+    (tmp_path / "cut.safetensors").write_bytes(raw[: len(raw) // 2])
+    save_file({"encoder.weight": torch.zeros(3)}, tmp_path / "other.safetensors")
+    for name, says in [
+        ("cut", "is not a readable safetensors file"),
+        ("other", "does not hold a TinyDepthNet"),
+    ]:
+        with pytest.raises(UserError, match=f"depth encoder .*{name}.safetensors {says}"):
+            train(_cfg(depth_encoder=str(tmp_path / f"{name}.safetensors")), data, tmp_path / name)
+        assert not (tmp_path / name).exists()  # refused before the run folder was made
+
+
+def test_a_corrupt_training_state_is_one_sentence_naming_the_file(tmp_path, data, monkeypatch):
+    cfg = _cfg(variant="pi0", stage2_steps=0)
+    _interrupted_train(monkeypatch, cfg, data, tmp_path / "run", stage=1, step=3)
+    state = tmp_path / "run" / "stage1" / "state.safetensors"
+    raw = state.read_bytes()
+    state.write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(UserError, match=r"training state .*state\.safetensors is not a readable safetensors"):
+        train(cfg, data, tmp_path / "run", progress=False)
+    state.write_bytes(raw)
+    with safe_open(str(state), "pt") as f:
+        meta = f.metadata()
+    tensors = load_file(state)
+    tensors["opt.0.exp_avg"] = torch.zeros(3)  # a moment of the wrong shape: torch would fail a step later
+    save_file(tensors, state, metadata=meta)
+    with pytest.raises(UserError, match=r"training state .*state\.safetensors does not fit this run"):
+        train(cfg, data, tmp_path / "run", progress=False)

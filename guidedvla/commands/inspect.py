@@ -8,22 +8,29 @@ import json
 import torch
 
 from guidedvla.capture import Capture, Record
+from guidedvla.cli import dataset_path, existing_path, non_negative_int
 from guidedvla.config import GuidanceConfig, Pi0Config, preset
 from guidedvla.errors import UserError
-from guidedvla.observation import Observation
+from guidedvla.observation import Observation, require_finite
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("inspect", help="run one forward with a capture and print where each head attends")
-    p.add_argument("--ckpt", help="checkpoint (.safetensors, lerobot folder); default: a random model")
+    p.add_argument(
+        "--ckpt",
+        type=existing_path,
+        help="checkpoint (.safetensors, lerobot folder, demo:NAME); default: a random model",
+    )
     p.add_argument("--preset", default="tiny", help="model size when no --ckpt is given (default: tiny)")
     p.add_argument("--variant", default="all", help="guidance variant of the random model (default: all)")
     p.add_argument(
-        "--data", help="a LeRobot v3 dataset (e.g. demo:data): inspect a real frame instead of noise"
+        "--data",
+        type=dataset_path,
+        help="a LeRobot v3 dataset (e.g. demo:data): inspect a real frame instead of noise",
     )
-    p.add_argument("--episode", type=int, default=0)
-    p.add_argument("--frame", type=int, default=0)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--episode", type=non_negative_int, default=0)
+    p.add_argument("--frame", type=non_negative_int, default=0)
+    p.add_argument("--seed", type=non_negative_int, default=0)
     p.set_defaults(func=run)
 
 
@@ -151,6 +158,7 @@ def run(args: argparse.Namespace) -> int:
         obs, what = random_observation(model.config, args.seed), "a random observation"
     capture = Capture(heads="all", path="auto")
     actions, trace = model.sample_actions(obs, capture=capture)
+    require_finite(actions, f"the action chunk {source} sampled", "its weights overflow on this input")
     record = trace.first
     print(
         f"{source} on {what}: guided layers {list(model.guided_layers) or 'none'}, first denoising step (t=1)"

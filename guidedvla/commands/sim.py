@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import argparse
 
+from guidedvla.cli import output_folder
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("sim", help="the built-in Meta-World suite: preview perturbations")
@@ -14,7 +16,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     tasks.set_defaults(func=run_tasks)
     prev = sim_sub.add_parser("preview", help="write one picture grid per perturbation knob")
-    prev.add_argument("--out", required=True, help="folder for <knob>.png grids")
+    prev.add_argument("--out", required=True, type=output_folder, help="folder for <knob>.png grids")
     prev.add_argument("--task", default="pick-place", help="suite task to show (default pick-place)")
     prev.add_argument("--seeds", default="0,1", help="comma-separated seeds, one column pair each")
     prev.add_argument("--knobs", help="comma-separated knobs (default: all)")

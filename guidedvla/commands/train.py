@@ -5,6 +5,17 @@ from __future__ import annotations
 import argparse
 import json
 
+from guidedvla.cli import (
+    dataset_path,
+    existing_path,
+    finite_float,
+    non_negative_int,
+    output_file,
+    output_folder,
+    positive_float,
+    positive_int,
+)
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -13,45 +24,66 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--config", default="demo", help="a preset (smoke, demo) or a JSON file of TrainConfig fields"
     )
-    p.add_argument("--data", required=True, help="LeRobot v3 dataset folder (from `guidedvla collect`)")
-    p.add_argument("--out", required=True, help="run folder (resumed if it exists)")
-    p.add_argument("--init", help="start stage 2 from this checkpoint instead of training stage 1")
+    p.add_argument(
+        "--data",
+        required=True,
+        type=dataset_path,
+        help="LeRobot v3 dataset folder (from `guidedvla collect`)",
+    )
+    p.add_argument(
+        "--out",
+        required=True,
+        type=output_folder,
+        help="run folder (resumed if it exists and was started with the same settings)",
+    )
+    p.add_argument(
+        "--init", type=existing_path, help="start stage 2 from this checkpoint instead of training stage 1"
+    )
     p.add_argument(
         "--stage1-init",
+        type=existing_path,
         help="start stage 1 from this plain checkpoint's weights (e.g. to continue on a grown dataset)",
     )
     p.add_argument("--variant", help="stage-2 guidance variant: pi0, object, skill, depth, all, mixture")
-    p.add_argument("--stage1-steps", type=int)
-    p.add_argument("--stage2-steps", type=int)
-    p.add_argument("--batch-size", type=int)
-    p.add_argument("--lr", type=float, help="stage 1 peak learning rate")
+    p.add_argument("--stage1-steps", type=non_negative_int)
+    p.add_argument("--stage2-steps", type=non_negative_int)
+    p.add_argument("--batch-size", type=positive_int)
+    p.add_argument("--lr", type=positive_float, help="stage 1 peak learning rate")
     p.add_argument(
         "--stage1-ema",
-        type=float,
+        type=finite_float,
         help="stage 1 saves an exponential moving average of its weights with this decay (e.g. 0.999; 0: off)",
     )
     p.add_argument(
-        "--augment-shift", type=int, help="stage 1: random image shifts of up to this many pixels (0: off)"
+        "--augment-shift",
+        type=non_negative_int,
+        help="stage 1: random image shifts of up to this many pixels (0: off)",
     )
     p.add_argument(
-        "--depth-encoder", help="frozen depth encoder (.safetensors) for variants with depth heads"
+        "--depth-encoder",
+        type=existing_path,
+        help="frozen depth encoder (.safetensors, demo:depth); the depth, all and mixture variants need one",
     )
     p.add_argument("--bf16", action="store_true", default=None, help="bf16 autocast (mixed precision)")
-    p.add_argument("--threads", type=int, help="torch threads (1 is faster on a busy 2-core machine)")
-    p.add_argument("--seed", type=int)
+    p.add_argument(
+        "--threads", type=positive_int, help="torch threads (1 is faster on a busy 2-core machine)"
+    )
+    p.add_argument("--seed", type=non_negative_int)
     p.add_argument(
         "--sample-seed",
-        type=int,
+        type=non_negative_int,
         help="seed of the batches and noise only (default: --seed, which also fixes the validation split)",
     )
     p.set_defaults(func=run_train)
 
     d = sub.add_parser("train-depth", help="train the small depth encoder the depth heads read (then frozen)")
-    d.add_argument("--data", required=True)
-    d.add_argument("--out", required=True, help="output .safetensors")
-    d.add_argument("--steps", type=int, default=2000)
-    d.add_argument("--batch-size", type=int, default=32)
-    d.add_argument("--seed", type=int, default=0)
+    d.add_argument(
+        "--data", required=True, type=dataset_path, help="LeRobot v3 dataset with observation.depth"
+    )
+    d.add_argument("--out", required=True, type=output_file, help="output .safetensors")
+    d.add_argument("--steps", type=positive_int, default=2000)
+    d.add_argument("--batch-size", type=positive_int, default=32)
+    d.add_argument("--seed", type=non_negative_int, default=0)
     d.set_defaults(func=run_depth)
 
 

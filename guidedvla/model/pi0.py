@@ -430,6 +430,7 @@ class Pi0Model(nn.Module):
     ) -> torch.Tensor | tuple[torch.Tensor, Trace]:
         """Euler from t=1 (noise) to t=0 in `num_steps` steps with t_k = float32(1 + k*dt); the prefix K/V are
         computed once. With `capture`, returns (actions, Trace) with one Record per captured step."""
+        obs.check_finite()
         cfg = self.config
         num_steps = num_steps or cfg.num_steps
         B = obs.batch_size

@@ -246,7 +246,13 @@ SUITES: dict[str, tuple[str, ...]] = {
 
 
 def resolve_tasks(suite: str | None = None, tasks: str | list[str] | None = None) -> list[TaskSpec]:
-    """Tasks named by a suite (`mt8`, ...) and/or a comma-separated list; `-v3` suffixes are accepted."""
+    """Tasks named by a suite (`mt8`, ...) or by a comma-separated list (`-v3` suffixes accepted), not both: a
+    suite with a task list has no single obvious meaning (union or intersection), so the pair is refused."""
+    if suite and tasks:
+        raise UserError(
+            f"--suite {suite} and --tasks {tasks if isinstance(tasks, str) else ','.join(tasks)} both choose "
+            "tasks; pass --suite alone for all of its tasks or --tasks alone for just those"
+        )
     names: list[str] = []
     if suite:
         if suite not in SUITES:
