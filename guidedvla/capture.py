@@ -1,6 +1,7 @@
 """The seam every probe, sweep and workbench panel uses: captures (what to record) and interventions (what to edit).
 
-Places have canonical names, the same in the model, probes, session cache, UI and report:
+Places have canonical names, the same in the model, probes, session cache, UI and report, built by `place` and
+read back by `parse_place` (nowhere else):
 
     expert.{l}.attn     the pretrained (main) attention of expert layer l
     expert.{l}.branch   the factor branch of a guided layer l (GuidedVLA's specified heads live here)
@@ -27,7 +28,30 @@ from typing import Literal
 import torch
 
 HeadSel = str | Sequence[int]
-Path = Literal["auto", "attn", "branch"]
+LayerKind = Literal["attn", "branch"]
+Path = Literal["auto", "attn", "branch"]  # "auto": the branch in guided layers, the main attention elsewhere
+LAYER_KINDS: tuple[LayerKind, ...] = ("attn", "branch")
+SKILL = "skill"  # the skill head's place: one per model, not per layer
+
+
+# --- place names -----------------------------------------------------------------------------------------------
+
+
+def place(layer: int, kind: LayerKind) -> str:
+    """The canonical name of an expert layer's place: place(3, "branch") == "expert.3.branch"."""
+    if kind not in LAYER_KINDS:
+        raise ValueError(f"unknown place kind {kind!r}; expected one of {LAYER_KINDS}")
+    return f"expert.{int(layer)}.{kind}"
+
+
+def parse_place(name: str) -> tuple[int | None, str]:
+    """(layer, kind) of a place name: "expert.3.branch" -> (3, "branch"), "skill" -> (None, "skill")."""
+    if name == SKILL:
+        return None, SKILL
+    parts = name.split(".")
+    if len(parts) == 3 and parts[0] == "expert" and parts[1].isdigit() and parts[2] in LAYER_KINDS:
+        return int(parts[1]), parts[2]
+    raise ValueError(f"{name!r} is not a place name (expert.<layer>.attn, expert.<layer>.branch or {SKILL})")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,7 +74,7 @@ class Capture:
     skill: bool = True
     steps: str | Sequence[int] = "first"
 
-    def wants_step(self, k: int, num_steps: int) -> bool:
+    def wants_step(self, k: int) -> bool:
         if self.steps == "first":
             return k == 0
         if self.steps == "all":
@@ -119,7 +143,6 @@ class KeyLayout:
     tokens_per_view: int
     num_language: int
     action_horizon: int
-    num_depth_tokens: int = 0
 
     @property
     def prefix_len(self) -> int:
@@ -174,10 +197,6 @@ class KeyLayout:
             return self.actions.start + int(name[6:])
         raise KeyError(f"unknown key name {name!r}")
 
-    @staticmethod
-    def query_name(i: int) -> str:
-        return "state" if i == 0 else f"action{i - 1}"
-
 
 @dataclasses.dataclass
 class Record:
@@ -203,18 +222,18 @@ class Record:
     def names(self) -> list[str]:
         return [f"{p}.{f}" for p, fs in self.places.items() for f in fs]
 
-    def layers(self, field: str = "pattern", path: str = "auto") -> list[int]:
+    def layers(self, field: str = "pattern", path: Path = "auto") -> list[int]:
         found = set()
-        for place, fields in self.places.items():
-            parts = place.split(".")
-            if parts[0] == "expert" and field in fields and (path == "auto" or parts[2] == path):
-                found.add(int(parts[1]))
+        for name, fields in self.places.items():
+            layer, kind = parse_place(name)
+            if layer is not None and field in fields and path in ("auto", kind):
+                found.add(layer)
         return sorted(found)
 
-    def place_for(self, layer: int, field: str, path: str = "auto") -> str:
-        candidates = ["branch", "attn"] if path == "auto" else [path]
-        for p in candidates:
-            name = f"expert.{layer}.{p}"
+    def place_for(self, layer: int, field: str, path: Path = "auto") -> str:
+        kinds: tuple[LayerKind, ...] = ("branch", "attn") if path == "auto" else (path,)
+        for kind in kinds:
+            name = place(layer, kind)
             if field in self.places.get(name, {}):
                 return name
         raise KeyError(
@@ -222,7 +241,7 @@ class Record:
         )
 
     def stack(
-        self, field: str = "pattern", path: str = "auto"
+        self, field: str = "pattern", path: Path = "auto"
     ) -> tuple[torch.Tensor, list[int], tuple[int, ...]]:
         """[layer, batch, head, query, key] over the recorded layers, with the layer and head indices."""
         layers = self.layers(field, path)

@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 HEAD_GROUPS = ("object", "skill", "depth", "free")
 Variant = Literal["pi0", "object", "skill", "depth", "all", "mixture"]
 Fusion = Literal["zero_linear", "tanh_gate", "add"]
+ObjectLoss = Literal["nll", "clamped", "gaussian_kl"]
+OBJECT_LOSSES: tuple[str, ...] = get_args(ObjectLoss)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -103,10 +105,6 @@ class Pi0Config:
     def prefix_len(self) -> int:
         return self.num_cameras * self.tokens_per_view + self.max_token_len
 
-    @property
-    def suffix_len(self) -> int:
-        return 1 + self.action_horizon
-
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
@@ -136,7 +134,9 @@ class GuidanceConfig:
     guided_layers: None -> third quartile of expert layers.
     fusion: how the factor branch joins the pretrained attention: "zero_linear" (ControlNet zero-init linear,
       the paper's), "tanh_gate" (scalar tanh gate, zero-init) or "add" (direct sum, the ablation without a gate).
-    object_loss: "nll" (paper eq. grounding_loss) or "clamped" (smooth-L1 to target mass alpha, beta=0.05).
+    object_loss: "nll" (paper eq. grounding_loss), "clamped" (smooth-L1 to target mass alpha, beta=0.05) or
+      "gaussian_kl" (the paper's rejected alternative: KL to a 2D Gaussian of std object_sigma patches at each
+      view's mask centroid; the paper does not give its std).
     skill_control_gamma: if set, adds the soft-accuracy control loss (target gamma, beta=0.02) with weight
       skill_control_weight (paper appendix, factor-quality ablation).
     """
@@ -151,8 +151,9 @@ class GuidanceConfig:
     skill_weight: float = 0.001
     fusion: Fusion = "zero_linear"
     headwise_gate: bool = True
-    object_loss: Literal["nll", "clamped"] = "nll"
+    object_loss: ObjectLoss = "nll"
     object_alpha: float = 1.0
+    object_sigma: float = 1.0
     object_eps: float = 1e-6
     skill_control_gamma: float | None = None
     skill_control_weight: float = 1.0
@@ -163,6 +164,10 @@ class GuidanceConfig:
         sets = [set(self.object_heads), set(self.depth_heads), set(self.skill_heads)]
         if self.variant != "mixture" and any(a & b for i, a in enumerate(sets) for b in sets[i + 1 :]):
             raise ValueError("object, depth and skill head sets must be disjoint")
+        if self.object_loss not in OBJECT_LOSSES:
+            raise ValueError(f"unknown object_loss {self.object_loss!r}; expected one of {OBJECT_LOSSES}")
+        if not self.object_sigma > 0:
+            raise ValueError(f"object_sigma must be > 0 (patches), got {self.object_sigma}")
         if self.guided_layers is not None:
             object.__setattr__(self, "guided_layers", tuple(self.guided_layers))
         for f in ("object_heads", "depth_heads", "skill_heads"):

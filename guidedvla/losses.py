@@ -1,4 +1,5 @@
-"""GuidedVLA's losses: object grounding, skill KL, and the factor-control losses of the factor-quality ablation.
+"""GuidedVLA's losses: object grounding (or its ablations: clamped mass, Gaussian-prior KL), skill KL, and the
+soft-accuracy control loss of the factor-quality ablation; `GuidanceConfig` selects among them.
 
 Total loss = L_FM + lambda_obj * L_object + lambda_skill * L_skill (paper eq. total_loss); the depth head has no
 loss (it is a structural constraint). Axes: B batch, n heads, Q suffix queries (row 0 state), S joint keys,
@@ -8,6 +9,7 @@ V cameras, P patches per camera, K skill classes.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import torch
 import torch.nn.functional as F
@@ -154,6 +156,12 @@ def guidance_loss(
         if guidance.object_loss == "clamped":
             per_layer = [
                 object_clamped_loss(out.object_probs[i], keys, layout, guidance.object_alpha) for i in layers
+            ]
+        elif guidance.object_loss == "gaussian_kl":
+            grid = math.isqrt(layout.tokens_per_view)
+            prior = gaussian_prior(targets.object_maps, targets.object_valid, grid, guidance.object_sigma)
+            per_layer = [
+                object_gaussian_kl(out.object_probs[i], prior, layout, guidance.object_eps) for i in layers
             ]
         else:
             per_layer = [

@@ -4,7 +4,17 @@ import pytest
 import torch
 
 from guidedvla import reference
-from guidedvla.capture import Capture, ClampObjectMass, ControlOff, KeyLayout, MixDepth, ScaleHeads
+from guidedvla.capture import (
+    SKILL,
+    Capture,
+    ClampObjectMass,
+    ControlOff,
+    KeyLayout,
+    MixDepth,
+    ScaleHeads,
+    parse_place,
+    place,
+)
 from guidedvla.model import Pi0Model
 from tests.helpers import MINI, guided, perturb_weights, random_observation
 
@@ -67,7 +77,7 @@ def test_depth_heads_attend_only_depth_tokens():
     depth, _, heads = record.stack("depth_pattern")
     assert heads == (4, 5) and depth.shape[-1] == model.guidance.depth_grid**2
     torch.testing.assert_close(depth.sum(-1), torch.ones(depth.shape[:-1]))
-    assert "pattern" not in record.places["expert.4.branch"]  # no joint-key attention to record
+    assert "pattern" not in record.places[place(4, "branch")]  # no joint-key attention to record
 
 
 def test_key_layout_names_round_trip():
@@ -166,5 +176,18 @@ def test_skill_distribution_is_recorded():
     model = guided("skill")
     perturb_weights(model)
     _, trace = model.sample_actions(random_observation(), noise=_noise(), capture=Capture(heads="skill"))
-    logits = trace.first.get("skill", "logits")
+    logits = trace.first.get(SKILL, "logits")
     assert logits.shape == (2, model.guidance.skill_num_classes)
+
+
+def test_place_names_are_built_and_parsed_by_one_helper_and_match_what_the_model_records():
+    assert place(3, "attn") == "expert.3.attn" and place(3, "branch") == "expert.3.branch"
+    assert parse_place("expert.3.branch") == (3, "branch") and parse_place(SKILL) == (None, "skill")
+    for bad in ("expert.3.mlp", "expert.x.attn", "blocks.3.attn", "expert.3"):
+        with pytest.raises(ValueError, match="place name"):
+            parse_place(bad)
+    with pytest.raises(ValueError, match="place kind"):
+        place(3, "mlp")
+    model = guided("all")
+    _, trace = model.sample_actions(random_observation(), noise=_noise(), capture=Capture(layers=[0, 4]))
+    assert set(trace.first.places) == {place(0, "attn"), place(4, "branch"), SKILL}

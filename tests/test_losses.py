@@ -2,11 +2,14 @@
 
 import math
 
+import pytest
 import torch
 
 from guidedvla.capture import KeyLayout
+from guidedvla.config import GuidanceConfig
 from guidedvla.losses import (
     gaussian_prior,
+    guidance_loss,
     object_clamped_loss,
     object_gaussian_kl,
     object_grounding_loss,
@@ -17,6 +20,7 @@ from guidedvla.losses import (
     soft_accuracy,
     training_loss,
 )
+from guidedvla.model import ForwardOutput
 from guidedvla.observation import GuidanceTargets
 from tests.helpers import guided, random_observation
 
@@ -125,3 +129,36 @@ def test_training_loss_adds_the_weighted_guidance_terms_and_trains_the_branch():
     assert branch.q_proj.weight.grad.abs().sum() > 0  # object loss reaches the branch queries
     assert model.skill_head.weight.grad.abs().sum() > 0
     assert model.expert_layers[4].self_attn.zero_conv.weight.grad.abs().sum() > 0
+
+
+def test_gaussian_kl_object_loss_is_selected_by_the_guidance_config():
+    maps = torch.zeros(1, 2, 4)
+    maps[0, 0, 3] = 1
+    valid = torch.tensor([[True, True]])
+    prior = gaussian_prior(maps, valid, grid=2, sigma=0.5)
+    out = ForwardOutput(
+        v_t=torch.zeros(1, 2, 32),
+        suffix_out=torch.zeros(1, 3, 8),
+        loss=None,
+        object_probs={0: _probs([{k: float(prior.reshape(-1)[k]) for k in range(8)}])},
+        skill_logits=None,
+        record=None,
+    )
+    targets = GuidanceTargets(object_maps=maps, object_valid=valid)
+    fm = torch.tensor(0.0)
+    kl = GuidanceConfig(variant="object", object_loss="gaussian_kl", object_sigma=0.5)
+    nll = GuidanceConfig(variant="object")
+    # attention equal to the prior: zero KL; the paper's NLL is -log(mass on the one object patch)
+    torch.testing.assert_close(
+        guidance_loss(out, targets, kl, LAYOUT, fm).object, torch.tensor(0.0), atol=1e-6, rtol=0
+    )
+    torch.testing.assert_close(
+        guidance_loss(out, targets, nll, LAYOUT, fm).object, -torch.log(prior[0, 0, 3]), atol=1e-6, rtol=0
+    )
+
+
+def test_guidance_config_refuses_an_unknown_object_loss_and_a_non_positive_sigma():
+    with pytest.raises(ValueError, match="object_loss"):
+        GuidanceConfig(object_loss="gaussian")
+    with pytest.raises(ValueError, match="object_sigma"):
+        GuidanceConfig(object_loss="gaussian_kl", object_sigma=0.0)

@@ -1,5 +1,6 @@
 """The pi0 core: reference parity, openpi key names, and GuidedVLA's zero-init guarantee."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -44,6 +45,23 @@ def test_reproduces_the_reference_pi0(fixtures_dir, attn_impl):
     # loss, velocities and actions: within 16 float32 ulps of their largest magnitude
     for name in ("loss", "sampled_actions", "v_train", "suffix_out_train"):
         assert diffs[name] <= 16 * F32_EPS * float(io[name].abs().max()), (name, diffs[name])
+
+
+def test_eager_attention_with_several_kv_heads_matches_sdpa():
+    """GQA with 2 kv heads for 8 query heads: the eager path broadcasts k like the fused one."""
+    kv2 = dataclasses.replace(
+        MINI,
+        lm=dataclasses.replace(MINI.lm, num_kv_heads=2),
+        expert=dataclasses.replace(MINI.expert, num_kv_heads=2),
+    )
+    torch.manual_seed(0)
+    model = Pi0Model.from_pi0(Pi0Model(kv2), GuidanceConfig(variant="all")).eval()
+    perturb_weights(model)
+    obs = random_observation(kv2)
+    noise = torch.randn(2, kv2.action_horizon, 32, generator=torch.Generator().manual_seed(9))
+    fused = model.sample_actions(obs, noise=noise)
+    model.attn_impl = "eager"
+    torch.testing.assert_close(model.sample_actions(obs, noise=noise), fused, atol=1e-5, rtol=1e-5)
 
 
 def test_reference_check_is_not_tied_to_one_fixture(tmp_path):

@@ -7,7 +7,7 @@ import json
 
 import torch
 
-from guidedvla.capture import Capture, Record
+from guidedvla.capture import SKILL, Capture, Record, parse_place
 from guidedvla.cli import dataset_path, existing_path, non_negative_int
 from guidedvla.config import GuidanceConfig, Pi0Config, preset
 from guidedvla.errors import UserError
@@ -92,9 +92,9 @@ def head_table(model, record: Record) -> list[dict]:
     }
     rows = []
     for place, fields in record.places.items():
-        if not place.startswith("expert."):
+        layer, path = parse_place(place)
+        if layer is None:
             continue
-        layer, path = int(place.split(".")[1]), place.split(".")[2]
         if "pattern" in fields:
             probs = fields["pattern"][0, :, 1:].mean(1)  # [head, key] over action queries
             for i, h in enumerate(record.heads[f"{place}.pattern"]):
@@ -168,8 +168,8 @@ def run(args: argparse.Namespace) -> int:
     )
     print("entropy normalised to 1 = uniform over the keys a head can reach):")
     print(format_table(head_table(model, record)))
-    if "skill" in record.places:
-        probs = torch.softmax(record.get("skill", "logits")[0], -1)
+    if SKILL in record.places:
+        probs = torch.softmax(record.get(SKILL, "logits")[0], -1)
         names = json.loads(extras.get("skills", "[]"))
         if len(names) != len(probs):  # no (or another) vocabulary stored: class indices
             names = [str(k) for k in range(len(probs))]

@@ -130,7 +130,9 @@ def expand_kv(x: torch.Tensor, num_heads: int) -> torch.Tensor:
 def eager_probs(q: torch.Tensor, k: torch.Tensor, mask: torch.Tensor | None, scale: float) -> torch.Tensor:
     """Attention probabilities as the reference computes them: (q k^T) * scale + mask, softmax in float32.
 
-    q [B, n, T, H]; k [B, 1 or n, S, H]; mask additive [B, 1, T, S] or None -> [B, n, T, S]."""
+    q [B, n, T, H]; k [B, G, S, H] (G = 1 broadcasts as it is); mask additive [B, 1, T, S] or None -> [B, n, T, S]."""
+    if k.shape[1] != 1:
+        k = expand_kv(k, q.shape[1])
     logits = torch.matmul(q, k.transpose(-1, -2)) * scale
     if mask is not None:
         logits = logits + mask
@@ -150,9 +152,9 @@ def lm_prefix_forward(
     mask: torch.Tensor,
     positions: torch.Tensor,
     eager: bool = False,
-) -> tuple[torch.Tensor, list[tuple[torch.Tensor, torch.Tensor]]]:
+) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """Run the PaliGemma LM over the prefix alone (it never attends to the suffix, so this equals the joint
-    layer's prefix half). Returns the normed prefix output and the post-RoPE K/V of every layer, [B, G, P, H]."""
+    layer's prefix half). Returns the post-RoPE K/V of every layer, [B, G, P, H]: all the suffix reads."""
     rope = rope_tables(positions, cfg.head_dim, cfg.rope_theta)
     scale = cfg.head_dim**-0.5
     cache = []
@@ -166,7 +168,7 @@ def lm_prefix_forward(
         x = x + layer.self_attn.out(heads)
         x = x + layer.mlp(layer.post_attention_layernorm(x))
         cache.append((k, v))
-    return lm.norm(x), cache
+    return cache
 
 
 def embed_scale(width: int, dtype: torch.dtype) -> torch.Tensor:

@@ -9,77 +9,19 @@ model made from a pi0 model starts with pi0's exact outputs. Names follow the pu
   skill heads   attend the joint keys; their outputs, pooled, feed the linear skill classifier;
   depth heads   attend only keys/values projected from the frozen depth encoder's tokens;
   free heads    attend the joint keys, unsupervised.
-In the "mixture" control every head gets every factor: all heads attend [joint keys | depth keys].
+In the "mixture" control every head gets every factor: all heads attend [joint keys | depth keys]. The attention
+itself is computed in `guidedvla.model.attention`; this module holds the branch's weights, gate and fusion.
 
-Axes: B batch, N heads, Q suffix queries, S joint keys, Td depth tokens, H head dim, D expert width.
+Axes: B batch, N heads, Q suffix queries, D expert width.
 """
 
 from __future__ import annotations
-
-import copy
 
 import torch
 from torch import nn
 
 from guidedvla.config import Fusion, GemmaConfig
-from guidedvla.model.gemma import GemmaAttention, eager_probs, expand_kv, sdpa
-from guidedvla.model.tap import Site
-
-
-def attend(
-    q: torch.Tensor,
-    k: torch.Tensor,
-    v: torch.Tensor,
-    mask: torch.Tensor | None,
-    scale: float,
-    site: Site | None,
-    heads: tuple[int, ...],
-    eager: bool = False,
-    field: str = "pattern",
-    split_at: int | None = None,
-) -> torch.Tensor:
-    """Attention of queries q [B, n, Q, H] (global head indices `heads`) over k/v [B, G, S, H].
-
-    All heads run fused (SDPA) unless `eager`; heads a site needs probabilities for are recomputed eagerly
-    beside it, and only heads whose probabilities were edited take the eager output. With `split_at`, the key
-    axis is [joint | depth] and the probabilities are recorded as `pattern` and `depth_pattern`."""
-    n = q.shape[1]
-    if eager:
-        probs = eager_probs(q, k, mask, scale)
-        if site is not None:
-            _edit_and_record(site, probs, heads, mask, field, split_at)
-        return torch.matmul(probs, expand_kv(v, n))
-    out = sdpa(q, k, v, mask, scale)
-    if site is None:
-        return out
-    joint, depth = field == "pattern" or split_at is not None, field != "pattern" or split_at is not None
-    need = site.prob_heads(heads, joint=joint, depth=depth)
-    if not need:
-        return out
-    rows = [heads.index(h) for h in need]
-    kk = k if k.shape[1] == 1 else expand_kv(k, n)[:, rows]
-    vv = v if v.shape[1] == 1 else expand_kv(v, n)[:, rows]
-    probs = eager_probs(q[:, rows], kk, mask, scale)
-    if _edit_and_record(site, probs, tuple(need), mask, field, split_at):
-        index = torch.tensor(rows)
-        out = out.index_copy(1, index, torch.matmul(probs, vv))
-    return out
-
-
-def _edit_and_record(site: Site, probs, prob_heads, mask, field: str, split_at: int | None) -> bool:
-    """Apply probability edits (clamps, joint keys only) in place, then record. Returns whether probs changed."""
-    if split_at is None:
-        changed = site.edit_probs(probs, prob_heads, mask) if field == "pattern" else False
-        site.put_pattern(probs, prob_heads, field)
-        return changed
-    joint_mask = None if mask is None else mask[..., :split_at]
-    joint = probs[..., :split_at]
-    changed = site.edit_probs(joint, prob_heads, joint_mask)
-    if changed:
-        probs[..., :split_at] = joint
-    site.put_pattern(probs[..., :split_at], prob_heads, "pattern")
-    site.put_pattern(probs[..., split_at:], prob_heads, "depth_pattern")
-    return changed
+from guidedvla.model.gemma import GemmaAttention
 
 
 class ControlAttention(nn.Module):
@@ -89,7 +31,6 @@ class ControlAttention(nn.Module):
         super().__init__()
         self.origin = origin
         self.fusion, self.headwise_gate = fusion, headwise_gate
-        self.num_heads = cfg.num_heads
         self.object_branch = GemmaAttention(cfg, extra_q=cfg.num_heads if headwise_gate else 0)
         with torch.no_grad():
             # the branch starts as a copy of the pretrained attention; gate logits start at 0
@@ -119,7 +60,3 @@ class ControlAttention(nn.Module):
         if self.fusion == "tanh_gate":
             return main + torch.tanh(self.fusion_gate) * branch
         return main + branch
-
-
-def make_guided(attn: nn.Module, cfg: GemmaConfig, fusion: Fusion, headwise_gate: bool) -> ControlAttention:
-    return ControlAttention(copy.deepcopy(attn), cfg, fusion, headwise_gate)

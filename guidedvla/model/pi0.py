@@ -19,19 +19,19 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from guidedvla.capture import Capture, Intervention, KeyLayout, MixDepth, Record, Trace
+from guidedvla.capture import SKILL, Capture, Intervention, KeyLayout, MixDepth, Record, Trace
 from guidedvla.config import GuidanceConfig, Pi0Config
+from guidedvla.model.attention import attend, attend_depth_heads_apart, attend_joint_and_depth
 from guidedvla.model.depth import DepthBranch, TinyDepthNet, mix_with_noise
 from guidedvla.model.gemma import (
     MASK_VALUE,
     GemmaForCausalLM,
     GemmaModel,
     embed_scale,
-    expand_kv,
     lm_prefix_forward,
     rope_tables,
 )
-from guidedvla.model.guidance import ControlAttention, attend
+from guidedvla.model.guidance import ControlAttention
 from guidedvla.model.siglip import SiglipVisionTower
 from guidedvla.model.tap import Tap
 from guidedvla.observation import Observation
@@ -204,8 +204,7 @@ class Pi0Model(nn.Module):
 
     def key_layout(self) -> KeyLayout:
         cfg = self.config
-        td = self.guidance.depth_grid**2 if self.guidance.uses_depth else 0
-        return KeyLayout(cfg.num_cameras, cfg.tokens_per_view, cfg.max_token_len, cfg.action_horizon, td)
+        return KeyLayout(cfg.num_cameras, cfg.tokens_per_view, cfg.max_token_len, cfg.action_horizon)
 
     # --- prefix --------------------------------------------------------------------------------------------
 
@@ -237,7 +236,7 @@ class Pi0Model(nn.Module):
         """Prefix K/V of every layer (computed once per observation) and the depth heads' K/V."""
         embs, pad = self.embed_prefix(obs)
         positions = torch.cumsum(pad.long(), dim=1) - 1
-        _, kv = lm_prefix_forward(
+        kv = lm_prefix_forward(
             self.paligemma_with_expert.paligemma.model.language_model,
             self.config.lm,
             embs,
@@ -296,9 +295,11 @@ class Pi0Model(nn.Module):
     def _expert_attention(
         self, layer_idx, layer, h, cache: PrefixCache, mask, rope, tap: Tap
     ) -> torch.Tensor:
+        """One expert layer's attention over [prefix | suffix] keys: the pretrained heads, plus in a guided layer
+        the factor branch fused onto them."""
         cfg = self.config.expert
-        N, scale, eager = cfg.num_heads, cfg.head_dim**-0.5, self.attn_impl == "eager"
-        all_heads = tuple(range(N))
+        scale, eager = cfg.head_dim**-0.5, self.attn_impl == "eager"
+        all_heads = tuple(range(cfg.num_heads))
         k_pre, v_pre = cache.kv[layer_idx]
         attn = layer.self_attn
         guided = isinstance(attn, ControlAttention)
@@ -319,33 +320,17 @@ class Pi0Model(nn.Module):
         bq, bk, bv, gate_logits = branch.qkv(h, rope)
         bk, bv = torch.cat([k_pre, bk], 2), torch.cat([v_pre, bv], 2)
         bsite = tap.site(layer_idx, "branch")
-        g = self.guided_layers.index(layer_idx)
         if cache.depth_kv is None:
             bheads = attend(bq, bk, bv, mask, scale, bsite, all_heads, eager)
-        elif self.guidance.variant == "mixture":
-            kd, vd = cache.depth_kv[g]
-            S = bk.shape[2]
-            keys, values = torch.cat([expand_kv(bk, N), kd], 2), torch.cat([expand_kv(bv, N), vd], 2)
-            full_mask = torch.cat([mask, torch.zeros(*mask.shape[:3], kd.shape[2])], -1)
-            bheads = attend(bq, keys, values, full_mask, scale, bsite, all_heads, eager, split_at=S)
         else:
-            kd, vd = cache.depth_kv[g]
-            dh = self.guidance.heads("depth", N)
-            jh = tuple(i for i in all_heads if i not in dh)
-            joint = attend(bq[:, list(jh)], bk, bv, mask, scale, bsite, jh, eager)
-            depth = attend(
-                bq[:, list(dh)],
-                kd[:, list(dh)],
-                vd[:, list(dh)],
-                None,
-                scale,
-                bsite,
-                dh,
-                eager,
-                field="depth_pattern",
-            )
-            order = torch.tensor([(jh + dh).index(i) for i in all_heads])
-            bheads = torch.cat([joint, depth], 1)[:, order]
+            depth_kv = cache.depth_kv[self.guided_layers.index(layer_idx)]
+            if self.guidance.variant == "mixture":
+                bheads = attend_joint_and_depth(bq, bk, bv, depth_kv, mask, scale, bsite, eager)
+            else:
+                depth_heads = self.guidance.heads("depth", cfg.num_heads)
+                bheads = attend_depth_heads_apart(
+                    bq, bk, bv, depth_kv, mask, scale, bsite, depth_heads, eager
+                )
         if bsite is not None:
             bheads = bsite.finish_heads(bheads)
         return attn.fuse(out, branch.out(attn.gate_heads(bheads, gate_logits)))
@@ -402,10 +387,8 @@ class Pi0Model(nn.Module):
         v_t = self.action_out_proj(suffix_out[:, -self.config.action_horizon :].float())
         skill_logits = self._skill_logits(tap)
         if tap.record is not None and skill_logits is not None:
-            tap.record.put("skill", "logits", skill_logits.detach())
-        object_probs = {
-            int(name.split(".")[1]): s.loss_probs for name, s in tap.sites.items() if s.loss_probs is not None
-        }
+            tap.record.put(SKILL, "logits", skill_logits.detach())
+        object_probs = {s.layer: s.loss_probs for s in tap.sites.values() if s.loss_probs is not None}
         return ForwardOutput(
             v_t=v_t,
             suffix_out=suffix_out,
@@ -442,7 +425,7 @@ class Pi0Model(nn.Module):
         records = []
         for k in range(num_steps):
             time = torch.tensor(1.0 + k * dt, dtype=torch.float32).expand(B)
-            record = capture is not None and capture.wants_step(k, num_steps)
+            record = capture is not None and capture.wants_step(k)
             v, rec = self.denoise_step(obs.state, cache, x, time, capture if record else None, intervene)
             if rec is not None:
                 rec.time = float(time[0])
@@ -461,5 +444,5 @@ class Pi0Model(nn.Module):
         if tap.record is not None:
             logits = self._skill_logits(tap)
             if logits is not None:
-                tap.record.put("skill", "logits", logits)
+                tap.record.put(SKILL, "logits", logits)
         return v, tap.record

@@ -16,9 +16,12 @@ from guidedvla.capture import (
     HeadSel,
     Intervention,
     KeyLayout,
+    LayerKind,
     MixDepth,
+    Path,
     Record,
     ScaleHeads,
+    place,
 )
 from guidedvla.config import GuidanceConfig
 from guidedvla.model.gemma import MASK_VALUE
@@ -40,17 +43,18 @@ def _layers_match(layers: Sequence[int] | None, layer: int, default: Sequence[in
     return layer in (default if layers is None else tuple(layers))
 
 
-def _path_match(path: str, place_path: str, guided: bool) -> bool:
+def _path_match(path: Path, kind: LayerKind, guided: bool) -> bool:
     if path == "auto":
-        return place_path == ("branch" if guided else "attn")
-    return path == place_path
+        return kind == ("branch" if guided else "attn")
+    return path == kind
 
 
 @dataclasses.dataclass
 class Site:
-    """What one place (expert.{l}.attn or expert.{l}.branch) must do in this forward."""
+    """What one place (expert layer `layer`'s main attention or factor branch) must do in this forward."""
 
-    name: str
+    layer: int
+    kind: LayerKind
     layout: KeyLayout
     record: Record | None
     capture_heads: tuple[int, ...] = ()
@@ -63,6 +67,10 @@ class Site:
     skill_heads: tuple[int, ...] = ()  # heads whose outputs feed the skill classifier
     loss_probs: torch.Tensor | None = None
     skill_feature: torch.Tensor | None = None
+
+    @property
+    def name(self) -> str:
+        return place(self.layer, self.kind)
 
     def prob_heads(self, allowed: Sequence[int], joint: bool = True, depth: bool = False) -> tuple[int, ...]:
         """Heads (among `allowed`) whose probabilities must be computed over joint keys and/or depth keys."""
@@ -184,17 +192,17 @@ class Tap:
             if not isinstance(i, ScaleHeads | ClampObjectMass | MixDepth | ControlOff):
                 raise TypeError(f"unknown intervention {i!r}")
 
-    def site(self, layer: int, path: str) -> Site | None:
+    def site(self, layer: int, kind: LayerKind) -> Site | None:
+        """The Site of expert layer `layer`'s `kind` place, or None when it has nothing to do."""
         if self._plain:
             return None
         guided = layer in self.guided_layers
-        name = f"expert.{layer}.{path}"
-        s = Site(name=name, layout=self.layout, record=self.record)
+        s = Site(layer=layer, kind=kind, layout=self.layout, record=self.record)
         c = self.capture
         if (
             c is not None
             and _layers_match(c.layers, layer, self._default_layers)
-            and _path_match(c.path, path, guided)
+            and _path_match(c.path, kind, guided)
         ):
             heads = resolve_heads(c.heads, self.guidance, self.num_heads)
             s.capture_heads = heads
@@ -202,18 +210,18 @@ class Tap:
             s.head_out_heads = heads if c.head_outputs else ()
         for i in self.interventions:
             if isinstance(i, ScaleHeads | ClampObjectMass) and not (
-                _layers_match(i.layers, layer, self._default_layers) and _path_match(i.path, path, guided)
+                _layers_match(i.layers, layer, self._default_layers) and _path_match(i.path, kind, guided)
             ):
                 continue
             if isinstance(i, ScaleHeads):
                 s.scales.append((resolve_heads(i.heads, self.guidance, self.num_heads), float(i.scale)))
             elif isinstance(i, ClampObjectMass):
                 s.clamps.append((resolve_heads(i.heads, self.guidance, self.num_heads), i))
-        if guided and path == "branch":
+        if guided and kind == "branch":
             s.loss_heads = self._loss_object_heads
             s.skill_heads = self._loss_skill_heads
         active = (s.record_patterns or s.record_depth) and s.capture_heads
         if not (active or s.head_out_heads or s.clamps or s.scales or s.loss_heads or s.skill_heads):
             return None
-        self.sites[name] = s
+        self.sites[s.name] = s
         return s
