@@ -176,18 +176,18 @@ def test_demo_opens_the_shipped_guidedvla_and_pi0_checkpoints_on_the_demo_episod
 
 
 def test_a_checkpoint_with_a_training_processor_is_read_with_its_own_stats(inputs, tmp_path):
-    from guidedvla import rollout
     from guidedvla.checkpoint import load_checkpoint, save_checkpoint
+    from guidedvla.processor import Processor
+    from guidedvla.tokenizer import WordTokenizer
 
     data, guided, _, _ = inputs
     model, extras = load_checkpoint(guided)
     stats = {k: {"mean": np.full(4, 0.5), "std": np.full(4, 2.0)} for k in ("observation.state", "action")}
-    processor = rollout.SuiteProcessor.from_stats(
-        stats, analysis.WordTokenizer.from_json(extras["tokenizer"])
-    )
+    processor = Processor.from_stats(stats, WordTokenizer.from_json(extras["tokenizer"]))
     save_checkpoint(tmp_path / "trained.safetensors", model, {"processor": processor.to_json()})
     handle = analysis.load_model(tmp_path / "trained.safetensors", DatasetSource(data))
-    np.testing.assert_array_equal(handle.action_norm.std, 2.0)
+    np.testing.assert_array_equal(handle.processor.action_norm.std, 2.0)
+    np.testing.assert_array_equal(handle.frames.action_norm.std, 2.0)  # the records are made with these
     assert handle.cameras == ["front", "wrist"]
 
 
@@ -243,12 +243,16 @@ def test_a_cancelled_job_stops_and_waiting_ones_are_dropped():
 def test_episode_records_have_the_documented_axes(workbench):
     rec, handle = workbench.record(0, 0), workbench.models[0]
     cfg = handle.model.config
-    L, N = len(handle.layers), cfg.expert.num_heads
-    assert rec["image_attn"].shape == (LENGTH, cfg.num_steps, L, N, cfg.num_cameras, cfg.tokens_per_view)
-    assert rec["depth_attn"].shape == (LENGTH, cfg.num_steps, L, 2, handle.model.guidance.depth_grid**2)
-    assert rec["actions"].shape == (LENGTH, cfg.action_horizon, 4)  # un-normalised to the dataset's 4 dims
-    np.testing.assert_allclose(rec["depth_attn"].astype(np.float32).sum(-1), 1.0, rtol=3e-3)  # float16
-    assert np.all(rec["image_attn"][:, :, :, [4, 5]] == 0)  # depth heads attend the depth tokens only
+    K, L, N = cfg.num_steps, cfg.expert.depth, cfg.expert.num_heads
+    assert rec.attn.shape == (LENGTH, K, L, N, cfg.num_cameras, cfg.tokens_per_view)
+    assert rec.depth_attn.shape == (LENGTH, K, L, N, handle.model.guidance.depth_grid**2)
+    assert rec.actions.shape == (LENGTH, cfg.action_horizon, 4)  # un-normalised to the dataset's 4 dims
+    guided_rows = list(handle.model.guided_layers)
+    depth = rec.depth_attn[:, :, guided_rows][:, :, :, [4, 5]].astype(np.float32)
+    np.testing.assert_allclose(depth.sum(-1), 1.0, rtol=3e-3)  # float16
+    assert np.all(
+        rec.attn[:, :, guided_rows][:, :, :, [4, 5]] == 0
+    )  # depth heads attend the depth tokens only
 
 
 def test_reopening_an_episode_reads_the_session_and_computes_nothing(inputs, workbench):
@@ -256,7 +260,7 @@ def test_reopening_an_episode_reads_the_session_and_computes_nothing(inputs, wor
     try:
         assert again.record_complete(0, 0) and again.record_complete(1, 0)
         assert not again.worker.busy()
-        np.testing.assert_array_equal(again.record(0, 0)["actions"], workbench.record(0, 0)["actions"])
+        np.testing.assert_array_equal(again.record(0, 0).actions, workbench.record(0, 0).actions)
     finally:
         again.close()
         again.server.stop()
@@ -265,36 +269,37 @@ def test_reopening_an_episode_reads_the_session_and_computes_nothing(inputs, wor
 def test_scrubbing_renders_each_frame_once_then_serves_it_from_the_cache(workbench):
     for t in range(LENGTH):
         workbench.set_frame(t)
-    misses = workbench.render_stats["misses"]
+    misses = workbench.renderer.stats["misses"]
     started = time.perf_counter()
     for t in range(LENGTH):
         workbench.set_frame(t)
-    assert workbench.render_stats["misses"] == misses
+    assert workbench.renderer.stats["misses"] == misses
     assert (time.perf_counter() - started) / LENGTH < 0.1
 
 
 def test_zeroing_the_object_heads_changes_the_action_chunk(workbench):
-    handle, episode = workbench.models[0], workbench.episode(0)
-    original = analysis.sample(handle, episode, [2])
-    np.testing.assert_allclose(original, workbench.record(0, 0)["actions"][2:3], atol=1e-5)
-    edited = analysis.sample(handle, episode, [2], [ScaleHeads(heads="object", scale=0.0)])
+    handle = workbench.models[0]
+    original = analysis.sample(handle, 0, [2])
+    # the record sampled the frame in a batch of 6: only float32 rounding differs from a batch of 1
+    np.testing.assert_allclose(original, workbench.record(0, 0).actions[2:3], rtol=1e-3, atol=1e-5)
+    edited = analysis.sample(handle, 0, [2], [ScaleHeads(heads="object", scale=0.0)])
     assert np.abs(edited - original).max() > 1e-4
 
 
 def test_each_what_if_edit_recomputes_a_different_chunk(workbench):
     panel, episode = workbench.panels["whatif"], workbench.episode(0)
     handle = workbench.models[0]
-    original = analysis.sample(handle, episode, [3])
+    original = analysis.sample(handle, 0, [3])
     for control, value in [(panel.clamp, True), (panel.delta, 0.0), (panel.control_off, True)]:
         control.value = value
         edits = panel.interventions(episode, 3, panel.controls.values())
         assert len(edits) == 1
-        assert np.abs(analysis.sample(handle, episode, [3], edits) - original).max() > 1e-4
+        assert np.abs(analysis.sample(handle, 0, [3], edits) - original).max() > 1e-4
         control.value = {True: False, 0.0: 1.0}[value]
     assert panel.interventions(episode, 3, panel.controls.values()) == []
     panel.delta.value = 0.0  # the depth noise has the episode's feature statistics, not the one frame's
     (mix,) = panel.interventions(episode, 3, panel.controls.values())
-    mean, std = analysis.depth_stats(handle, episode)
+    mean, std = analysis.depth_stats(handle, 0)
     assert torch.allclose(mix.mean, mean) and torch.allclose(mix.std, std) and mix.std.min() > 0
     panel.delta.value = 1.0
 
@@ -394,3 +399,43 @@ def test_export_writes_an_rrd_that_rerun_verifies_and_a_keyframe_grid(workbench,
 
     width, height = Image.open(grid).size
     assert width == 150 + 3 * 224 and height == 22 + 4 * 224  # 2 checkpoints x 2 cameras, 224 px tiles
+
+
+def test_the_workbench_shows_the_report_object_mass_and_reads_its_records_without_a_forward_pass(
+    inputs, tmp_path, monkeypatch
+):
+    from probes import extract
+    from probes.grounding import frame_masses, probe_layers
+    from probes.report import build_report
+    from workbench.analysis import frame_object_mass
+
+    data, guided, pi0, _ = inputs
+    out, session = tmp_path / "report", tmp_path / "s"
+    results = build_report(guided, data, out, compare=pi0, session_dir=session, progress=False)
+    forwards = []
+    monkeypatch.setattr(extract, "run_batch", lambda *args, **kwargs: forwards.append(args))
+    wb = open_workbench(inputs, session)
+    try:
+        assert wb.worker.wait_idle(60)
+        assert forwards == [] and not wb.worker.busy()
+        handle, masses = wb.models[0], []
+        for e in range(2):
+            wb.ensure_records(e)  # from the session: no job is queued
+            assert wb.record_complete(0, e) and wb.record_complete(1, e) and not wb.worker.busy()
+            for t in range(LENGTH):
+                by_view = frame_object_mass(wb.record(0, e), handle, t, step=0)
+                if by_view is not None:
+                    masses.append(by_view.sum())
+        # the report's object-head mass is the mean of what the workbench shows frame by frame
+        assert np.mean(masses) == pytest.approx(
+            results["models"]["A"]["grounding"]["object"]["mass"], abs=1e-6
+        )
+        step = wb.record(0, 1).at("first")
+        m, _, valid = frame_masses(step)
+        rows = list(probe_layers(handle.model.guidance, handle.model.config.expert.depth))
+        t = int(np.flatnonzero(valid)[0])
+        shown = frame_object_mass(wb.record(0, 1), handle, t, step=0).sum()
+        assert shown == pytest.approx(float(m[t, rows][:, [0, 1]].mean()), abs=1e-6)
+    finally:
+        wb.close()
+        wb.server.stop()

@@ -14,8 +14,8 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 from guidedvla.atomic import atomic_path, move_into_place, temp_path_for
-from guidedvla.data import annotate
-from workbench import lift, measures, overlay
+from workbench import lift, overlay
+from workbench.analysis import frame_object_mass, skill_probs
 
 POINT_STRIDE = 2  # every other pixel in each direction: a quarter of the points keeps the .rrd small
 
@@ -80,7 +80,7 @@ def export_rrd(wb, e: int, path: Path, progress=None) -> Path:
         for v, cam in enumerate(cams):
             rgb = episode.cameras[cam][t]
             stream.log(f"cameras/{cam}/rgb", rr.Image(rgb).compress(jpeg_quality=90))
-            heat = wb.heat(0, v, frame_view) if rec is not None and t < len(rec["actions"]) else None
+            heat = wb.renderer.heat(0, v, frame_view)
             if heat is not None:
                 heat01 = overlay.normalise(heat, view.normalise)
                 colours = overlay.colormap_lut(view.colormap)[(heat01 * 255).astype(np.uint8)]
@@ -92,15 +92,9 @@ def export_rrd(wb, e: int, path: Path, progress=None) -> Path:
                     f"cameras/{cam}/mask",
                     rr.SegmentationImage(episode.masks[cam][t], opacity=0.35, draw_order=2.0),
                 )
-                if heat is not None and rec is not None:
-                    coverage = annotate.patch_coverage(
-                        episode.masks[cam][t], handle.image_size, handle.patch_size
-                    )
-                    step = min(view.step, rec["image_attn"].shape[1] - 1)
-                    attn = rec["image_attn"][t, step].mean(0)[list(handle.heads("object")), v].mean(0)
-                    mass = measures.object_mass(attn, coverage)
-                    if mass is not None:
-                        stream.log(f"metrics/object_mass/{cam}", rr.Scalars(mass))
+                mass = frame_object_mass(rec, handle, t, view.step) if heat is not None else None
+                if mass is not None:  # the paper's m of the object heads, the part on this camera
+                    stream.log(f"metrics/object_mass/{cam}", rr.Scalars(float(mass[v])))
         if camera is not None:
             depth = episode.depth[t]
             stream.log("depth/front", rr.DepthImage(depth, meter=1.0))  # 2D only: the 3D cloud is RGB
@@ -109,13 +103,13 @@ def export_rrd(wb, e: int, path: Path, progress=None) -> Path:
             stream.log("world/cloud", rr.Points3D(points, colors=colours, radii=0.003))
         hand = episode.state[:, :3]
         strips, colours = [hand[t : t + A + 1]], [(40, 200, 80)]
-        if rec is not None and t < len(rec["actions"]):
-            strips.append(lift.chunk_trajectory(hand[t], rec["actions"][t]))
+        if rec is not None and t < rec.num_frames and rec.actions is not None:
+            strips.append(lift.chunk_trajectory(hand[t], rec.actions[t]))
             colours.append((255, 140, 0))
             for d, name in enumerate(dims):
-                stream.log(f"actions/predicted/{name}", rr.Scalars(float(rec["actions"][t, 0, d])))
-            if "skill_probs" in rec:
-                probs = rec["skill_probs"][t, -1]
+                stream.log(f"actions/predicted/{name}", rr.Scalars(float(rec.actions[t, 0, d])))
+            if rec.skill_logits is not None:
+                probs = skill_probs(rec)[t]
                 stream.log("metrics/skill/confidence", rr.Scalars(float(probs.max())))
                 stream.log("metrics/skill/predicted", rr.Scalars(float(probs.argmax())))
         for d, name in enumerate(dims):
@@ -166,7 +160,7 @@ def keyframe_grid(wb, e: int, path: Path, columns: int = 6, group: str | None = 
     for m, handle in enumerate(wb.models):
         for v, cam in enumerate(handle.cameras):
             views = [dataclasses.replace(base, frame=int(t)) for t in frames]
-            rows.append((f"{handle.name} · {cam}", [wb.frame_image(m, v, view) for view in views]))
+            rows.append((f"{handle.name} · {cam}", [wb.renderer.frame_image(m, v, view) for view in views]))
     tile = rows[0][1][0].shape[0]
     label_w, head_h = 150, 22
     canvas = Image.new("RGB", (label_w + columns * tile, head_h + len(rows) * tile), "white")

@@ -5,10 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import plotly.graph_objects as go
-import torch
 
 from guidedvla.capture import ClampObjectMass, ControlOff, MixDepth, ScaleHeads
-from guidedvla.data import annotate
 from workbench import analysis, inputs, lift
 
 TITLE = "What if"
@@ -52,18 +50,14 @@ class WhatIfPanel:
         if values["zero"] != "none":
             edits.append(ScaleHeads(heads=values["zero"], scale=0.0, layers=handle.layers))
         if values["clamp"]:
-            masks = [episode.masks.get(cam) for cam in handle.cameras]
-            coverage, labelled = annotate.views_coverage(
-                [None if m is None else m[t : t + 1] for m in masks], 1, handle.image_size, handle.patch_size
-            )
-            maps, _ = annotate.object_targets(coverage[0], annotate.DEFAULT_TAU, labelled)
-            full = np.zeros((1, handle.model.config.num_cameras, coverage.shape[-1]), np.float32)
-            full[0, : len(masks)] = maps
-            edits.append(ClampObjectMass(alpha=values["alpha"], object_maps=torch.from_numpy(full)))
+            # the frame's object targets as the model reads them (valid views only, as the extraction clamps)
+            item = handle.frames[handle.frames.episode_items(episode.info.index).start + t]
+            maps = item["object_maps"] * item["object_valid"][:, None]
+            edits.append(ClampObjectMass(alpha=values["alpha"], object_maps=maps[None]))
         if values["delta"] < 1.0 and handle.model.guidance.uses_depth:
             key = (id(handle), episode.info.index)
             if self._depth_stats is None or self._depth_stats[0] != key:
-                self._depth_stats = (key, analysis.depth_stats(handle, episode))
+                self._depth_stats = (key, analysis.depth_stats(handle, episode.info.index))
             mean, std = self._depth_stats[1]
             edits.append(MixDepth(delta=values["delta"], mean=mean, std=std))
         if values["control_off"]:
@@ -74,8 +68,9 @@ class WhatIfPanel:
         wb = self.wb
         handle, episode, t = wb.models[0], wb.episode(), wb.view.frame
         edits = self.interventions(episode, t, values)
-        original = analysis.sample(handle, episode, [t])[0]
-        edited = analysis.sample(handle, episode, [t], edits)[0] if edits else original
+        e = episode.info.index
+        original = analysis.sample(handle, e, [t])[0]
+        edited = analysis.sample(handle, e, [t], edits)[0] if edits else original
         if ticket.stale:
             return
         change = np.linalg.norm(edited - original, axis=-1)
@@ -87,7 +82,7 @@ class WhatIfPanel:
             f"mean |Δa| per step **{change.mean():.4f}**, max {change.max():.4f} (dataset action units)  \n"
             f"end of chunk moves **{100 * np.linalg.norm(end_shift):.2f} cm**"
         )
-        wb.panels["scene"].show_whatif(lift.chunk_trajectory(start, edited) if edits else None)
+        wb.show_whatif(lift.chunk_trajectory(start, edited) if edits else None)
         fig = go.Figure()
         dims = ["dx", "dy", "dz", "grip"][: original.shape[1]]
         for d, name in enumerate(dims):
