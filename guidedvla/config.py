@@ -1,8 +1,8 @@
 """Configuration: model sizes (presets `tiny` ... `pi0`) and GuidedVLA guidance (layers, head sets, weights, variant).
 
-Frozen dataclasses validated in `__post_init__`; everything derivable (tokens per view, prefix length, guided
-layers) is derived, not stored twice. Sizes follow openpi `models/gemma.py: get_config` and the So400m/14 SigLIP
-tower (notes/pi0-reference.md §1).
+Frozen dataclasses validated in `__post_init__`; everything derivable (tokens per view, guided layers) is derived,
+not stored twice. Sizes follow openpi `models/gemma.py: get_config` and the So400m/14 SigLIP tower
+(notes/pi0-reference.md §1).
 """
 
 from __future__ import annotations
@@ -100,10 +100,6 @@ class Pi0Config:
     @property
     def tokens_per_view(self) -> int:
         return self.vision.tokens_per_view
-
-    @property
-    def prefix_len(self) -> int:
-        return self.num_cameras * self.tokens_per_view + self.max_token_len
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

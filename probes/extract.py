@@ -39,7 +39,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from guidedvla.capture import Capture, ClampObjectMass, Intervention, MixDepth, Record, place
+from guidedvla.capture import SKILL, Capture, ClampObjectMass, Intervention, MixDepth, Record, place
 from guidedvla.checkpoint import load_checkpoint, save_checkpoint
 from guidedvla.data.batches import Collate, FrameDataset, TrainingBatch, mask_key
 from guidedvla.demo import resolve
@@ -366,8 +366,8 @@ def _reduce(model: Pi0Model, rec: Record, layers: list[int]) -> dict[str, torch.
     }
     if depth is not None:
         out |= {"depth_attn": depth, "depth_heads": depth_heads}
-    if "skill" in rec.places:
-        out["skill_logits"] = rec.get("skill", "logits").float()
+    if SKILL in rec.places:
+        out["skill_logits"] = rec.get(SKILL, "logits").float()
     return out
 
 

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from guidedvla.capture import parse_place
 from guidedvla.demo import resolve
 from guidedvla.errors import UserError
 from guidedvla.model import Pi0Model
@@ -67,7 +68,7 @@ def head_heatmaps(records: Sequence[StepRecord], table: dict, label: str, out: P
     for ax, (k, title) in zip(axes, (("mass", "mass inside mask m"), ("hit", "argmax-hit")), strict=True):
         im = ax.imshow(grids[k], vmin=0, vmax=1, cmap="viridis", aspect="auto")
         ax.set(title=f"{label}: {title}", xlabel="head", ylabel="layer", xticks=range(N), yticks=range(L))
-        ax.set_yticklabels([p.replace("expert.", "") for p in records[0].places], fontsize=7)
+        ax.set_yticklabels(["{}.{}".format(*parse_place(p)) for p in records[0].places], fontsize=7)
         fig.colorbar(im, ax=ax, fraction=0.046)
     return _save(fig, out, f"{label}_heads")
 

@@ -3,26 +3,18 @@ token grid per guided layer, and the DepthKVProjector (RMSNorm, per-guided-layer
 keys/values that the depth heads attend to exclusively (paper eq. depth head, appendix Alg. depth_kv_and_attn;
 the paper uses a frozen Depth Anything 3 small and 4 x (B, 16, 1024) tokens).
 
-Any module with `feature_dim` and `features(images [B, 3, H, W] in [-1, 1]) -> [B, C, h, w]` can serve as the
-encoder (`DepthEncoder` protocol). `TinyDepthNet` is the built-in CPU-sized one; its training on the suite
+Any `nn.Module` with `feature_dim` and `features(images [B, 3, H, W] in [-1, 1]) -> [B, C, h, w]` can serve as
+the encoder. `TinyDepthNet` is the built-in CPU-sized one; its training on the suite
 (RGB -> metric depth) belongs to the training recipe, after which it is frozen and shipped.
 """
 
 from __future__ import annotations
-
-from typing import Protocol
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from guidedvla.model.gemma import RMSNorm
-
-
-class DepthEncoder(Protocol):
-    feature_dim: int
-
-    def features(self, images: torch.Tensor) -> torch.Tensor: ...
 
 
 def _conv(cin: int, cout: int, stride: int) -> nn.Sequential:
