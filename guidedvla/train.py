@@ -468,33 +468,31 @@ def run_settings(cfg: TrainConfig, data: Path, init: Path | None) -> dict[str, A
     return json.loads(json.dumps(settings))
 
 
-def claim_run_folder(out: Path, settings: dict[str, Any]) -> None:
-    """Create `out` and record `settings` in it, or check that an existing run was started with them: a run
-    resumed with other settings would return (or continue) a model that is not what was asked for. A run
-    folder from before `run.json` is checked against its log's first start event (config only)."""
+def check_run_folder(out: Path, settings: dict[str, Any]) -> None:
+    """UserError unless `out` is new or holds a run started with `settings`: a run resumed with other settings
+    would return (or continue) a model that is not what was asked for. A run folder from before `run.json` is
+    checked against its log's first start event (config only)."""
     path, log = out / RUN_FILE, out / "log.jsonl"
-    if path.exists() or log.exists():
-        try:
-            if path.exists():
-                saved = json.loads(path.read_text())
-            else:
-                saved = {
-                    k: v for k, v in json.loads(log.open().readline())["config"].items() if k not in _RUN_FREE
-                }
-        except (json.JSONDecodeError, KeyError, TypeError):
-            raise UserError(
-                f"{path if path.exists() else log} is unreadable, so {out} cannot be resumed safely; "
-                "pass another --out"
-            ) from None
-        differ = [k for k in saved if saved[k] != settings.get(k)]
-        if differ:
-            changes = "; ".join(f"{k}: {saved[k]!r} there, {settings.get(k)!r} now" for k in differ)
-            raise UserError(
-                f"{out} holds a run started with other settings ({changes}); pass another --out for a new "
-                "run, or the same settings to resume it"
-            )
-    if not path.exists():
-        atomic_write_json(path, settings)
+    if not (path.exists() or log.exists()):
+        return
+    try:
+        if path.exists():
+            saved = json.loads(path.read_text())
+        else:  # a run folder from before run.json: its first line is the start event with the config
+            with log.open() as f:
+                saved = {k: v for k, v in json.loads(f.readline())["config"].items() if k not in _RUN_FREE}
+    except (json.JSONDecodeError, KeyError, TypeError):
+        raise UserError(
+            f"{path if path.exists() else log} is unreadable, so {out} cannot be resumed safely; "
+            "pass another --out"
+        ) from None
+    differ = [k for k in saved if saved[k] != settings.get(k)]
+    if differ:
+        changes = "; ".join(f"{k}: {saved[k]!r} there, {settings.get(k)!r} now" for k in differ)
+        raise UserError(
+            f"{out} holds a run started with other settings ({changes}); pass another --out for a new run, "
+            "or the same settings to resume it"
+        )
 
 
 def train(
@@ -520,7 +518,8 @@ def train(
             "(a file from `guidedvla train-depth`, or demo:depth)"
         )
     encoder = load_depth_encoder(cfg.depth_encoder) if guidance.uses_depth else None
-    claim_run_folder(out, run_settings(cfg, data, init))
+    settings = run_settings(cfg, data, init)
+    check_run_folder(out, settings)
     final = out / "model.safetensors"
     if final.exists():  # a finished run with these settings
         return final
@@ -560,6 +559,8 @@ def train(
             }
         ),
     }
+    # recorded once the inputs have opened, so a start that failed on them does not claim the folder
+    atomic_write_json(out / RUN_FILE, settings)
     log.write(
         {
             "event": "start",

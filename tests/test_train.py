@@ -11,7 +11,7 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 
-from guidedvla.checkpoint import load_checkpoint
+from guidedvla.checkpoint import load_checkpoint, save_checkpoint
 from guidedvla.config import GuidanceConfig
 from guidedvla.errors import UserError
 from guidedvla.model.depth import TinyDepthNet
@@ -24,6 +24,7 @@ from guidedvla.train import (
     random_shift,
     train,
 )
+from tests.helpers import guided
 
 
 @pytest.fixture(scope="module")
@@ -211,6 +212,14 @@ def test_a_run_folder_from_before_run_json_is_checked_against_its_logged_config(
     (out / "run.json").unlink()  # as a run started before the settings were recorded left it
     with pytest.raises(UserError, match="variant: 'pi0' there, 'object' now"):
         train(_cfg(variant="object", stage1_steps=1, stage2_steps=0), data, out, progress=False)
+
+
+def test_a_start_refused_on_its_inputs_does_not_claim_the_run_folder(tmp_path, data):
+    save_checkpoint(tmp_path / "guided.safetensors", guided("skill"))
+    with pytest.raises(UserError, match="is a guided \\(skill\\) model"):
+        train(_cfg(variant="pi0", stage1_init=str(tmp_path / "guided.safetensors")), data, tmp_path / "run")
+    train(_cfg(variant="pi0", stage1_steps=1, stage2_steps=0), data, tmp_path / "run", progress=False)
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["stage1_init"] is None
 
 
 @pytest.mark.parametrize("variant", ["depth", "all", "mixture"])
