@@ -37,7 +37,8 @@ class ReplayPanel:
         if e is None:
             self.wb.notify(f"ignored episode {label!r}: not in the list")
             return
-        self.wb.select_episode(e)
+        if e != self.wb.view.episode:  # the dropdown also follows the view (on_frame): no second reset
+            self.wb.select_episode(e)
 
     def step(self, delta: int) -> None:
         T = self.wb.episodes[self.wb.view.episode].length
