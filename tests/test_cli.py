@@ -31,3 +31,10 @@ def test_inspect_reads_a_real_dataset_frame(tmp_path, capsys, fixtures_dir):
     assert "episode 0 frame 3" in capsys.readouterr().out
     assert main(["inspect", "--ckpt", str(tmp_path / "m.safetensors"), "--data", data, "--episode", "9"]) == 2
     assert "--episode 9 --frame 0 is not in" in capsys.readouterr().err
+
+
+def test_readme_inspect_reads_a_demo_frame_through_the_checkpoints_processor(capsys):
+    """README tour: `guidedvla inspect --ckpt demo:guidedvla --data demo:data --frame 20`."""
+    assert main(["inspect", "--ckpt", "demo:guidedvla", "--data", "demo:data", "--frame", "20"]) == 0
+    out = capsys.readouterr().out
+    assert "episode 0 frame 20" in out and "skill head distribution" in out

@@ -35,25 +35,22 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def dataset_observation(model, extras: dict, root: str, episode: int, frame: int) -> tuple[Observation, str]:
-    """One frame of a dataset as the model sees it, tokenised with the checkpoint's own tokenizer."""
+    """One frame of a dataset as the model sees it: through the checkpoint's processor (its camera slots,
+    tokenizer and training statistics; `guidedvla.processor.processor_for`)."""
     from guidedvla.data.batches import Collate, FrameDataset
-    from guidedvla.tokenizer import WordTokenizer
+    from guidedvla.data.lerobot import LeRobotV3Dataset
+    from guidedvla.processor import processor_for
 
     cfg = model.config
-    frames = FrameDataset.for_model(root, cfg, object_targets=False)
+    processor = processor_for(cfg, extras, LeRobotV3Dataset(root, cache_episodes=1))
+    frames = FrameDataset.for_model(root, cfg, processor=processor, object_targets=False)
     items = frames.episode_items(episode) if 0 <= episode < frames.source.num_episodes else None
     if items is None or not 0 <= frame < len(items):
         raise UserError(
             f"--episode {episode} --frame {frame} is not in {root}; it has {frames.source.num_episodes} episodes"
         )
-    if "processor" in extras:
-        from guidedvla.rollout import SuiteProcessor
-
-        tokenizer = SuiteProcessor.from_json(extras["processor"]).tokenizer
-    else:
-        tokenizer = WordTokenizer.from_texts(list(frames.source.tasks))
     item = frames[items[frame]]
-    batch = Collate(tokenizer, cfg.max_token_len)([item])
+    batch = Collate(processor.tokenizer, cfg.max_token_len)([item])
     return batch.observation, f"episode {episode} frame {frame}: {item['prompt']!r}"
 
 
