@@ -120,6 +120,15 @@ def non_negative_int(text: str) -> int:
     return _int(text, 0, "negative")
 
 
+@_argument_type
+def port_number(text: str) -> int:
+    """A TCP port, 0 to 65535 (0: any free one)."""
+    value = _int(text, 0, "negative")
+    if value > 65535:
+        raise UserError(f"{value} is not a TCP port; pass 0 to 65535")
+    return value
+
+
 def _float(text: str) -> float:
     """A number that is neither NaN nor infinite."""
     try:

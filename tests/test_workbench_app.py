@@ -55,7 +55,7 @@ def workbench(inputs):
 
 
 def test_binds_loopback_by_default_and_warns_when_exposed(capsys):
-    assert app.build_parser().parse_args(["--ckpt", "x"]).host == "127.0.0.1"
+    assert app.build_parser().parse_args(["--demo"]).host == "127.0.0.1"
     assert not app.warn_if_exposed("127.0.0.1") and not app.warn_if_exposed("localhost")
     assert app.warn_if_exposed("0.0.0.0")
     assert "reachable from other machines" in capsys.readouterr().err
@@ -439,3 +439,15 @@ def test_the_workbench_shows_the_report_object_mass_and_reads_its_records_withou
     finally:
         wb.close()
         wb.server.stop()
+
+
+def test_workbench_arguments_are_checked_by_the_shared_types_before_anything_loads(tmp_path, capsys):
+    (tmp_path / "file").write_text("")
+    for argv, flag in (
+        (["--demo", "--port", "70000"], "--port"),
+        (["--demo", "--session", str(tmp_path / "file" / "s")], "--session"),
+        (["--ckpt", "demo:nothing", "--data", "demo:data"], "--ckpt"),
+    ):
+        assert app.main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith(f"error: {flag}: "), err

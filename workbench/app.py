@@ -28,6 +28,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from guidedvla import demo
+from guidedvla.cli import Parser, dataset_path, existing_path, output_folder, port_number, run
 from guidedvla.errors import UserError
 
 if TYPE_CHECKING:
@@ -39,7 +41,7 @@ log = logging.getLogger("workbench")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="guidedvla-workbench",
         description="Open a checkpoint and a dataset of episodes in the browser: replay with per-head attention "
         "overlays, 3D, skill probe, t-SNE, what-if edits, comparison of two checkpoints, sweeps, rerun export.",
@@ -47,16 +49,22 @@ def build_parser() -> argparse.ArgumentParser:
         "--compare run/pi0.safetensors\n  guidedvla-workbench --demo",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument("--ckpt", help="checkpoint (.safetensors file, lerobot folder, or demo:NAME)")
-    parser.add_argument("--data", help="LeRobot v3 dataset folder (what `guidedvla collect` writes)")
-    parser.add_argument("--compare", help="a second checkpoint to show side by side")
     parser.add_argument(
-        "--session", help=f"session folder for caches and exports (default ./{DEFAULT_SESSION})"
+        "--ckpt", type=existing_path, help="checkpoint (.safetensors file, lerobot folder, or demo:NAME)"
+    )
+    parser.add_argument(
+        "--data", type=dataset_path, help="LeRobot v3 dataset folder (what `guidedvla collect` writes)"
+    )
+    parser.add_argument("--compare", type=existing_path, help="a second checkpoint to show side by side")
+    parser.add_argument(
+        "--session",
+        type=output_folder,
+        help=f"session folder for caches and exports (default ./{DEFAULT_SESSION})",
     )
     parser.add_argument(
         "--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)"
     )
-    parser.add_argument("--port", type=int, default=8080)
+    parser.add_argument("--port", type=port_number, default=8080, help="port to bind (0: any free one)")
     parser.add_argument(
         "--allow-origin",
         action="append",
@@ -69,40 +77,19 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _resolve_demo(name: str) -> Path:
-    try:
-        from guidedvla import demo
-    except ImportError:
-        raise UserError(
-            f"{name} needs the demo assets (guidedvla.demo), which this installation lacks; "
-            "pass --ckpt PATH --data DIR instead"
-        ) from None
-    return Path(demo.resolve(name))
-
-
 def resolve_inputs(args: argparse.Namespace) -> tuple[Path, Path, Path | None]:
-    """(checkpoint, dataset, compare checkpoint) from the arguments, demo names resolved, existence checked."""
+    """(checkpoint, dataset, compare checkpoint): the arguments as parsed (their types resolved `demo:NAME` and
+    checked the paths), or with --demo the shipped assets for the ones not given."""
     ckpt, data, compare = args.ckpt, args.data, args.compare
     if args.demo:
-        ckpt = ckpt or "demo:guidedvla"
-        compare = compare or "demo:pi0"
-        data = data or "demo:data"
+        ckpt = ckpt or demo.resolve("demo:guidedvla")
+        compare = compare or demo.resolve("demo:pi0")
+        data = data or demo.resolve("demo:data")
     if not ckpt:
         raise UserError("no checkpoint given: pass --ckpt PATH (a .safetensors file) or --demo")
     if not data:
         raise UserError("no dataset given: pass --data DIR (a LeRobot v3 dataset folder) or --demo")
-
-    def path(value: str, what: str) -> Path:
-        p = _resolve_demo(value) if value.startswith("demo:") else Path(value).expanduser()
-        if not p.exists():
-            raise UserError(f"{what} {p} does not exist; check the path")
-        return p
-
-    return (
-        path(ckpt, "checkpoint"),
-        path(data, "dataset"),
-        path(compare, "checkpoint") if compare else None,
-    )
+    return Path(ckpt), Path(data), Path(compare) if compare else None
 
 
 def is_loopback(host: str) -> bool:
@@ -269,15 +256,21 @@ def launch(args: argparse.Namespace):
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    try:
-        started = time.perf_counter()
-        wb = launch(args)
-    except UserError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
+    """Parse, open the inputs and serve until interrupted; bad input is one line on stderr (exit 2)."""
+    started = time.perf_counter()
+    opened: list = []
+
+    def start(_) -> int:
+        args = build_parser().parse_args(argv)
+        logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        opened.append(launch(args))
+        return 0
+
+    code = run(start, None)
+    if code:
+        return code
+    wb = opened[0]
     print(f"GuidedVLA Workbench: {wb.url}  (ready in {time.perf_counter() - started:.1f} s)", flush=True)
     try:
         while True:

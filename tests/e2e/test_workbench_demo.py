@@ -1,5 +1,6 @@
 """`guidedvla-workbench --demo` in real headless Chromium: the shipped checkpoints (demo:guidedvla vs demo:pi0)
-and episodes open, the analysis of the first episode finishes, and scrubbing changes the overlaid frame."""
+and episodes open, the analysis of the first episode finishes, scrubbing changes the overlaid frame, and the
+panels that read every episode (the linear skill probe, t-SNE) run on the shipped 2-camera model's 3 slots."""
 
 from __future__ import annotations
 
@@ -34,3 +35,12 @@ def test_demo_opens_and_scrubs(tmp_path):
         page.wait_for_function("(s) => document.querySelector(`img[src='${s}']`) === null", arg=before)
         assert browser.image_src(page, "front · guidedvla") != before
         page.screenshot(path=ARTIFACTS / "demo_scrubbed.png")
+
+        browser.click_tab(page, "Skill")
+        browser.click_button(page, "Run linear skill probe")
+        browser.wait_text(page, "linear skill probe done", timeout=240)
+        assert "paper f-bar" in page.inner_text("body")
+        browser.click_tab(page, "t-SNE")
+        browser.click_button(page, "Compute t-SNE of head outputs")
+        browser.wait_text(page, "points: one per head", timeout=180)
+        page.screenshot(path=ARTIFACTS / "demo_tsne.png")
