@@ -31,6 +31,7 @@ from tqdm import tqdm
 
 from guidedvla.atomic import atomic_write_json
 from guidedvla.data.annotate import MODEL_DIM
+from guidedvla.demo import resolve
 from guidedvla.errors import UserError
 from guidedvla.observation import Observation
 from guidedvla.processor import PROCESSOR_KEY, Processor
@@ -434,7 +435,7 @@ def load_policy(ckpt: str | Path):
     checkpoint's `processor` extra (written at training time with `Processor.to_json()`)."""
     from guidedvla.checkpoint import load_checkpoint
 
-    path = Path(ckpt)
+    path = resolve(ckpt)
     if not path.exists():
         raise UserError(f"--ckpt {path} does not exist; pass a checkpoint written by `guidedvla train`.")
     model, extras = load_checkpoint(path)

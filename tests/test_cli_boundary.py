@@ -43,11 +43,15 @@ def test_train_from_demo_names_builds_the_instruction_vocabulary_of_demo_data(tm
     assert saved["init"] == str(resolve("demo:pi0")) and saved["depth_encoder"] == str(resolve("demo:depth"))
 
 
-def test_stage1_init_accepts_a_demo_checkpoint(tmp_path):
+def test_stage1_init_accepts_a_demo_checkpoint_and_a_finished_run_says_so(tmp_path, capsys):
     out = tmp_path / "run"
     args = ["train", "--config", "smoke", "--data", "demo:data", "--out", str(out), "--variant", "pi0"]
-    assert main([*args, "--stage1-init", "demo:pi0", "--stage1-steps", "1", "--stage2-steps", "0"]) == 0
+    args += ["--stage1-init", "demo:pi0", "--stage1-steps", "1", "--stage2-steps", "0"]
+    assert main(args) == 0
     assert json.loads((out / "run.json").read_text())["stage1_init"] == str(resolve("demo:pi0"))
+    assert "wrote" in capsys.readouterr().out
+    assert main(args) == 0  # the same settings again: nothing is trained, and the message does not say "wrote"
+    assert "already trained with these settings" in capsys.readouterr().out
 
 
 BAD_NUMBERS = [
@@ -66,6 +70,8 @@ BAD_NUMBERS = [
         "--seed",
     ),
     (["inspect", "--ckpt", "demo:pi0", "--frame", "-2"], "--frame"),
+    (["collect", "--tasks", "drawer-open", "--out", "{tmp}/c", "--episodes", "0"], "--episodes"),
+    (["collect", "--tasks", "drawer-open", "--out", "{tmp}/c", "--episodes", "1", "--workers", "0"], "--workers"),
 ]
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 from guidedvla.cli import (
     dataset_path,
@@ -106,8 +107,9 @@ def run_train(args: argparse.Namespace) -> int:
         threads=args.threads,
         seed=args.seed,
     )
+    finished = (Path(args.out) / "model.safetensors").exists()  # train() checks the settings match
     path = train(cfg, args.data, args.out, init=args.init)
-    print(f"wrote {path}")
+    print(f"{path} was already trained with these settings; nothing to do" if finished else f"wrote {path}")
     return 0
 
 
