@@ -451,3 +451,25 @@ def test_workbench_arguments_are_checked_by_the_shared_types_before_anything_loa
         assert app.main(argv) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith(f"error: {flag}: "), err
+
+
+def test_replay_scene_and_heads_values_the_page_could_not_offer_are_told_and_not_used(workbench):
+    replay, scene, heads = (workbench.panels[k] for k in ("replay", "scene", "heads"))
+    note, port = workbench.panels["status"].note, workbench.server.get_port()
+    try:
+        # the playback thread reads the speed: a crafted one is told once and reset, and playback survives
+        asyncio.run(_as_a_page(port, [_set(replay.speed, "abc")]))
+        assert _wait_for(lambda: "Speed = 'abc'" in note.content), note.content
+        assert _wait_for(lambda: replay.speed.value == "1x") and replay._thread.is_alive()
+        workbench.notify("")
+        asyncio.run(_as_a_page(port, [_set(scene.size, 5.0)]))
+        assert _wait_for(lambda: "Point size = 5.0" in note.content), note.content
+        assert all(cloud.point_size <= 0.02 for cloud in scene._clouds)
+        workbench.notify("")
+        group = workbench.view.group
+        asyncio.run(_as_a_page(port, [_set(heads.group, "../../etc")]))
+        assert _wait_for(lambda: "not one of the values this page offers" in note.content), note.content
+        assert workbench.view.group == group and "../../etc" not in heads.head.options
+    finally:
+        replay.speed.value, scene.size.value, heads.group.value = "1x", 0.006, workbench.view.group
+        workbench.notify("")

@@ -87,6 +87,18 @@ class Controls:
         """Every control's current value, checked; UserError names the first one the page could not offer."""
         return {name: self._declared[name].check(h.value) for name, h in self._handles.items()}
 
+    def value(self, name: str) -> Any:
+        """One control's current value, checked (UserError as in `values`)."""
+        return self._declared[name].check(self._handles[name].value)
+
+    def read(self, wb, name: str, fallback: Any) -> Any:
+        """One control's checked value, or (told in the page) `fallback` when the page could not offer it."""
+        try:
+            return self.value(name)
+        except UserError as err:
+            wb.notify(f"{err}; using {fallback!r}")
+            return fallback
+
 
 def submit_checked(wb, key: str, read: Callable[[], Any], job: Callable[[Any, Any], None], **submit) -> bool:
     """Run `job(ticket, read())` on the worker. `read` checks the browser's values (raising UserError); a value

@@ -33,9 +33,12 @@ class HeadsPanel:
         self.legend = gui.add_markdown("")
 
         def on_group(_):
-            self.head.options = self._head_options(wb, self.group.value)
+            group = self.group.value
+            wb.update_view(group=group, head="mean")  # refuses (with a note) a group the page did not offer
+            if wb.view.group != group:
+                return
+            self.head.options = self._head_options(wb, group)
             self.head.value = "mean"
-            wb.update_view(group=self.group.value, head="mean")
             self._legend(wb)
 
         self.group.on_update(on_group)

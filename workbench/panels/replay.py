@@ -5,6 +5,8 @@ from __future__ import annotations
 import threading
 import time
 
+from workbench import inputs
+
 TITLE = "Replay"
 SPEEDS = ("0.25x", "0.5x", "1x", "2x")
 
@@ -24,6 +26,7 @@ class ReplayPanel:
             self.playing = gui.add_checkbox("Playing", False)
             self.playing.on_update(lambda _: wb.update_view(playing=bool(self.playing.value)))
             self.speed = gui.add_dropdown("Speed", SPEEDS, initial_value="1x")
+            self.controls = inputs.Controls(speed=self.speed)
             self.step_buttons = gui.add_button_group("Step", ("◀ prev", "next ▶"))
         self.episode.on_update(lambda _: self._pick(self.episode.value))
         self.frame.on_update(lambda _: wb.set_frame(int(self.frame.value)))
@@ -66,7 +69,10 @@ class ReplayPanel:
 
     def _play(self) -> None:
         while not self._stop.is_set():
-            speed = float(self.speed.value.rstrip("x"))
+            text = self.controls.read(self.wb, "speed", "1x")
+            if text != self.speed.value:  # a value the page never offered: told once, and reset
+                self.speed.value = text
+            speed = float(text.rstrip("x"))
             fps = min(
                 30.0, self.wb.source.fps * speed / 4
             )  # suite episodes run at 80 Hz: a quarter is watchable

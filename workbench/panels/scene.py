@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from workbench import lift, overlay
+from workbench import inputs, lift, overlay
 
 TITLE = "3D"
 REST_S = 0.3
@@ -36,6 +36,7 @@ class ScenePanel:
         self.live = gui.add_checkbox("Live 3D", True, hint="show the frame's point cloud with the timeline")
         self.colour = gui.add_dropdown("Colour points by", ("rgb", "attention"), initial_value="rgb")
         self.size = gui.add_slider("Point size", min=0.002, max=0.02, step=0.001, initial_value=0.006)
+        self.controls = inputs.Controls(size=self.size, colour=self.colour)
         self.legend = gui.add_markdown(
             "trajectories: <span style='color:#28c850'>expert</span> · "
             "<span style='color:#ff8c00'>predicted</span> · <span style='color:#3c78ff'>compared</span> · "
@@ -115,7 +116,7 @@ class ScenePanel:
                             f"/episode/t{t}/cloud",
                             points=points,
                             colors=rgb[t].reshape(-1, 3)[pixels],
-                            point_size=float(self.size.value),
+                            point_size=self.controls.read(wb, "size", 0.006),
                         )
                     )
                     self._pixels.append(pixels)
@@ -189,7 +190,7 @@ class ScenePanel:
             t, cloud, pixels = self._shown, self._clouds[self._shown], self._pixels[self._shown]
             episode = wb.episode()
             colours = episode.cameras[wb.models[0].cameras[0]][t].reshape(-1, 3)[pixels]
-            if self.colour.value == "attention":
+            if self.controls.read(wb, "colour", "rgb") == "attention":
                 heat = wb.renderer.heat(0, 0, wb.view)
                 if heat is not None:
                     lut = overlay.colormap_lut(wb.view.colormap)
@@ -197,9 +198,10 @@ class ScenePanel:
             cloud.colors = colours
 
     def _resize(self) -> None:
+        size = self.controls.read(self.wb, "size", 0.006)
         with self._lock:
             for cloud in self._clouds:
-                cloud.point_size = float(self.size.value)
+                cloud.point_size = size
 
     def _follow(self, wb) -> None:
         """Follow the timeline: after it rests for REST_S, or every PLAY_PERIOD_S while playing."""
