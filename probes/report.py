@@ -1,9 +1,10 @@
 """Scripted probe report: `guidedvla-probe report --ckpt A [--compare B] --data DIR --out DIR`.
 
-Writes into OUT: `results.json` (keys in probes/RESULTS.md), one PNG per figure, and `report.html`, which embeds
-the PNGs (base64) and needs nothing else to open. Extractions are cached in a session (OUT/session unless given),
-so a second report over the same checkpoints and dataset only redraws; sweep curves are drawn for every sweep
-the session holds.
+Writes into OUT: `results.json` (keys in the README's "Probe reports" section), one PNG per figure, and
+`report.html`, which embeds the PNGs (base64) and needs nothing else to open. Extractions are cached in a
+session (OUT/session unless given), so a second report over the same checkpoints and dataset only redraws, and
+the workbench opened on that session reads the same records; sweep curves are drawn for every sweep the session
+holds.
 """
 
 from __future__ import annotations

@@ -338,3 +338,20 @@ def test_decoupling_embeds_every_guided_head_output(model, records):
     assert result["tsne"].shape == (120, 2) and result["pca"].shape == (120, 2)
     assert set(result["groups"]) == {"object", "skill", "depth", "free"}
     assert 0 <= result["knn_accuracy"] <= 1 and len(result["pca_explained"]) == 2
+
+
+def test_readme_one_record_snippet_runs_on_the_demo_assets(tmp_path):
+    """README, "The one record": the lines as printed there."""
+    from probes.extract import load_model
+    from probes.grounding import frame_masses
+
+    session = Session.open(tmp_path / "sess", create=True)
+    model = load_model(session, "demo:guidedvla")
+    assert load_model(session, "demo:guidedvla") is model  # one model object per checkpoint per process
+    frames = open_frames("demo:data", model)
+    record = extract_episode(model, frames, 0, session)
+    T, K = record.num_frames, model.config.num_steps
+    assert record.attn.shape[:2] == (T, K) and record.actions.shape == (T, model.config.action_horizon, 4)
+    m, hit, valid = frame_masses(record.at("first"))
+    assert m.shape == (T, model.config.expert.depth, model.config.expert.num_heads) and valid.any()
+    assert np.all((m >= 0) & (m <= 1 + 1e-3))

@@ -34,8 +34,10 @@ def setup(tmp_path_factory):
 
 
 def documented_keys() -> tuple[set[str], set[str]]:
-    """Keys named in the first column of probes/RESULTS.md's tables: (top level, per model)."""
-    top, per_model = (REPO / "probes" / "RESULTS.md").read_text().split("Per model")
+    """Keys named in the first column of the README's results.json tables: (top level, per model)."""
+    readme = (REPO / "README.md").read_text()
+    section = readme[readme.index("## Probe reports: `results.json`") :].split("\n## ")[0]
+    top, per_model = section.split("Per model")
     return tuple(set(re.findall(r"^\| `([a-z_.AB]+)`", t, flags=re.M)) for t in (top, per_model))
 
 
