@@ -2,11 +2,11 @@
 
 import subprocess
 import sys
-from pathlib import Path
 
 from guidedvla.rollout import EvalResult
+from tests.fixture_paths import REPO
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "paired_compare.py"
+SCRIPT = REPO / "scripts" / "paired_compare.py"
 
 
 def _write(path, outcomes, seed0=0, task="push", replan_every=5):

@@ -6,7 +6,6 @@ import json
 import re
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
@@ -14,10 +13,9 @@ from guidedvla.checkpoint import save_checkpoint
 from probes.cli import probe_main, sweep_main
 from probes.report import build_report
 from sessions import Session
+from tests.fixture_paths import REPO
 from tests.helpers import guided, perturb_weights
-from tests.test_probes import write_dataset
-
-REPO = Path(__file__).resolve().parents[1]
+from tests.probes.test_probes import write_dataset
 
 
 @pytest.fixture(scope="module")

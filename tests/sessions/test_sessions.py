@@ -30,8 +30,7 @@ from sessions import (
     load_tensors,
     save_tensors,
 )
-
-REPO = Path(__file__).resolve().parents[1]
+from tests.fixture_paths import REPO
 
 
 def make_checkpoint(path: Path, seed: int = 0) -> Path:

@@ -2,11 +2,11 @@
 
 import subprocess
 import sys
-from pathlib import Path
 
 from guidedvla.rollout import EvalResult
+from tests.fixture_paths import REPO
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "results_table.py"
+SCRIPT = REPO / "scripts" / "results_table.py"
 
 
 def _write(path, ckpt, episodes, replan_every=5):

@@ -348,7 +348,7 @@ def test_killed_process_mid_episode_leaves_a_readable_dataset(tmp_path):
         f"""
         import os, sys
         sys.path.insert(0, {str(Path(__file__).parent)!r})
-        from test_lerobot_v3 import FEATURES, make_frames
+        from test_lerobot import FEATURES, make_frames
         from guidedvla.data.lerobot import writer as lerobot_writer
         writer = lerobot_writer.LeRobotV3Writer.open_or_create({str(root)!r}, fps=10, features=FEATURES)
         real_encode, calls = lerobot_writer._encode_video, []

@@ -5,13 +5,11 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
 from guidedvla.rollout import EvalResult
-
-REPO = Path(__file__).resolve().parents[1]
+from tests.fixture_paths import REPO
 
 
 def _result(config: dict) -> EvalResult:

@@ -2,9 +2,10 @@
 
 import importlib.util
 import re
-from pathlib import Path
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "lookalike_choice.py"
+from tests.fixture_paths import REPO
+
+SCRIPT = REPO / "scripts" / "lookalike_choice.py"
 
 
 def test_one_episode_reports_the_closest_approach_to_every_puck(capsys):

@@ -7,7 +7,6 @@ import os
 import subprocess
 import sys
 import textwrap
-from pathlib import Path
 
 import pytest
 import torch
@@ -16,10 +15,10 @@ from guidedvla.checkpoint import save_checkpoint
 from guidedvla.errors import UserError
 from probes.sweep import SweepConfig, control_heads, run_sweep, wilson
 from sessions import Session
+from tests.fixture_paths import REPO
 from tests.helpers import guided, perturb_weights, random_observation
-from tests.test_probes import write_dataset
+from tests.probes.test_probes import write_dataset
 
-REPO = Path(__file__).resolve().parents[1]
 CALLS = {"finetune": 0, "evaluate": 0}
 
 
@@ -82,7 +81,7 @@ def test_interrupted_cell_resumes_to_the_result_of_a_straight_run_and_done_cells
     )
     script = f"""
         from probes.sweep import SweepConfig, run_sweep
-        from tests.test_probes_sweep import fake_finetune, killed_evaluate
+        from tests.probes.test_sweep import fake_finetune, killed_evaluate
         config = SweepConfig("object", levels=(0.5,), episodes=4, finetune_steps=3)
         run_sweep(config, {str(ckpt)!r}, {str(data)!r}, {str(root / "resumed")!r}, workers=0,
                   finetune_fn=fake_finetune, evaluate_fn=killed_evaluate)
