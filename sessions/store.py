@@ -382,13 +382,6 @@ class Session:
         """Path of `figures/NAME` (.png added unless it ends in .png/.svg/.pdf/.jpg)."""
         return self._artifact_path(FIGURES_DIR, name, ".png", (".png", ".svg", ".pdf", ".jpg", ".jpeg"))
 
-    def write_figure(self, name: str, figure: Any, **savefig_kwargs: Any) -> Path:
-        """Save a matplotlib figure atomically into figures/; returns the path."""
-        path = self.figure_path(name)
-        with atomic_path(path) as tmp:
-            figure.savefig(tmp, format=path.suffix[1:], **savefig_kwargs)
-        return path
-
     def recording_path(self, name: str) -> Path:
         """Path of `recordings/NAME.rrd` (folder made)."""
         return self._artifact_path(RECORDINGS_DIR, name, ".rrd", (".rrd",))

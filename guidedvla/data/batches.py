@@ -2,14 +2,14 @@
 
 Each episode is decoded and annotated once (videos resized to the model size, state/actions normalised,
 patch coverage and soft skill labels computed for every step) and kept in a bounded LRU cache; `preload()`
-fills it for the whole dataset, and `EpisodeBlockSampler` shuffles in a way the cache can keep up with.
+fills it for the whole dataset (training draws its own seeded batches: `guidedvla.train`).
 """
 
 from __future__ import annotations
 
 import collections
 import dataclasses
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -227,27 +227,6 @@ class FrameDataset(torch.utils.data.Dataset):
         if arrays.skill_soft is not None:
             item["skill_soft"] = torch.from_numpy(arrays.skill_soft[t])
         return item
-
-
-class EpisodeBlockSampler(torch.utils.data.Sampler[int]):
-    """Shuffles episodes into blocks of `episodes_per_block` and the frames within each block, so that a
-    per-episode cache of that many episodes decodes each episode once per epoch."""
-
-    def __init__(self, dataset: FrameDataset, episodes_per_block: int = 8, seed: int = 0):
-        self.dataset, self.episodes_per_block, self.seed, self.epoch = dataset, episodes_per_block, seed, 0
-
-    def __len__(self) -> int:
-        return len(self.dataset)
-
-    def __iter__(self) -> Iterator[int]:
-        rng = np.random.default_rng((self.seed, self.epoch))
-        self.epoch += 1
-        episodes = rng.permutation(self.dataset.episodes).tolist()
-        for b in range(0, len(episodes), self.episodes_per_block):
-            block = [
-                i for e in episodes[b : b + self.episodes_per_block] for i in self.dataset.episode_items(e)
-            ]
-            yield from rng.permutation(block).tolist()
 
 
 @dataclasses.dataclass

@@ -33,7 +33,6 @@ from guidedvla.sim.tasks import N_TRAIN_PARAPHRASES, PUCK_COLOURS, TASKS, TaskSp
 IMAGE_SIZE = 112  # tiny model: patch 14 -> 8x8 patches per view, no resize
 CAMERAS: tuple[str, ...] = ("front", "wrist")
 STATE_DIM = 4  # hand xyz + gripper opening; never object positions
-ACTION_DIM = 4  # Meta-World: dx, dy, dz, grip
 FPS = 80  # Meta-World control rate: timestep 2.5 ms x frame_skip 5
 
 # front camera: (lookat, distance m, azimuth deg, elevation deg); MuJoCo free-camera convention

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from guidedvla.data.batches import Collate, EpisodeBlockSampler, FrameDataset, split_episodes
+from guidedvla.data.batches import Collate, FrameDataset, split_episodes
 from guidedvla.errors import UserError
 from guidedvla.observation import GuidanceTargets, Observation
 from guidedvla.tokenizer import WordTokenizer
@@ -95,7 +95,7 @@ def test_collate_returns_the_model_dataclasses(frames):
     loader = torch.utils.data.DataLoader(
         frames,
         batch_size=4,
-        sampler=EpisodeBlockSampler(frames, 1, seed=0),
+        sampler=range(4),  # the first frames of episode 0
         collate_fn=Collate(tokenizer, 16),
     )
     batch = next(iter(loader))
@@ -105,16 +105,7 @@ def test_collate_returns_the_model_dataclasses(frames):
     assert batch.actions.shape == (4, 10, 32) and batch.action_is_pad.shape == (4, 10)
     assert batch.targets.object_maps.shape == (4, 3, 64) and batch.targets.skill_soft.shape == (4, 13)
     assert batch.depth.shape == (4, 96, 96) and len(batch.prompts) == 4
-    assert len(set(batch.episode_index.tolist())) == 1  # a block of one episode
-
-
-def test_block_sampler_visits_every_frame_once_per_epoch(frames):
-    sampler = EpisodeBlockSampler(frames, episodes_per_block=1, seed=3)
-    order = list(sampler)
-    assert sorted(order) == list(range(56)) and order != list(range(56))
-    episodes = [frames.locate(i)[0] for i in order]
-    assert episodes == sorted(episodes) or episodes == sorted(episodes, reverse=True)  # one episode at a time
-    assert list(sampler) != order  # a new shuffle each epoch
+    assert batch.episode_index.tolist() == [0] * 4 and batch.frame_index.tolist() == [0, 1, 2, 3]
 
 
 def test_split_by_episode_is_seeded_disjoint_and_93_to_7():
@@ -154,7 +145,6 @@ def test_dataloader_workers_decode_after_the_parent_has_decoded(frames):
     loader = torch.utils.data.DataLoader(
         fresh,
         batch_size=8,
-        sampler=EpisodeBlockSampler(fresh, 1),
         collate_fn=Collate(WordTokenizer.from_texts(fresh.source.tasks), 16),
         num_workers=1,
         multiprocessing_context="fork",
