@@ -192,6 +192,13 @@ def processor_for(config, extras: Mapping[str, str], dataset) -> Processor:
             raise UserError(
                 f"the checkpoint reads cameras {list(processor.cameras)}; dataset {dataset.root} lacks {missing}"
             )
+        if len(processor.cameras) > config.num_cameras:
+            raise UserError(
+                f"the checkpoint's processor feeds {len(processor.cameras)} cameras to a model with "
+                f"{config.num_cameras} camera slots; the checkpoint is inconsistent, re-save it"
+            )
+        # the model's slots and prompt length, whatever the processor was saved with
+        processor.num_views, processor.max_token_len = config.num_cameras, config.max_token_len
         processor.image_size = config.vision.image_size
         return processor
     if TOKENIZER_KEY in extras:

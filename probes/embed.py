@@ -31,7 +31,7 @@ def head_points(
     `max_points` points (the same for every model given the same records and seed)."""
     if not records:
         raise UserError("no episodes were extracted; pass a dataset with at least one episode")
-    layers = probe_layers(guidance, len(records[0].layers))
+    layers = probe_layers(guidance, records[0].num_layers)
     rows = [records[0].layers.index(layer) for layer in layers]
     out = np.concatenate([r.head_out[:, rows] for r in records])  # [F, Lg, N, H]
     F, Lg, N, H = out.shape

@@ -50,7 +50,7 @@ from guidedvla.processor import Processor, processor_for
 from sessions import Session, check_no_nan
 
 NAMESPACE = "episode-record"
-SCHEMA = 1  # bump when EpisodeRecord's arrays change
+SCHEMA = 2  # bump when EpisodeRecord's arrays change (2: num_layers, layer subsets)
 SKILL_KEY = "observation.skill_id"
 
 
@@ -61,6 +61,8 @@ class ExtractSpec:
     steps: "all" records every Euler step of `sample_actions` and the sampled action chunk (what the workbench
       shows and the report reads by default); "first" runs only the first velocity evaluation v(x_1 = noise,
       t = 1) against the cached prefix (K = 1, no actions: num_steps times cheaper, for large scans).
+    layers: the expert layers recorded (None: every layer, what the report's per-layer ranking needs; the
+      workbench records the guided layers only, and reads a record of every layer where the session has one).
     num_steps: Euler steps of `sample_actions` (None: the model's).
     seed: noise of frame (episode e, frame t) is drawn from a generator seeded by (seed, e, t), so a record
       does not depend on batching or on which frames were extracted before.
@@ -72,6 +74,7 @@ class ExtractSpec:
     """
 
     steps: str = "all"
+    layers: tuple[int, ...] | None = None
     num_steps: int | None = None
     seed: int = 0
     batch_size: int = 8
@@ -86,6 +89,10 @@ class ExtractSpec:
             raise UserError(f"batch size {self.batch_size} must be at least 1")
         if self.num_steps is not None and self.num_steps < 1:
             raise UserError(f"num_steps {self.num_steps} must be at least 1")
+        if self.layers is not None:
+            object.__setattr__(self, "layers", tuple(sorted({int(layer) for layer in self.layers})))
+            if not self.layers:
+                raise UserError("an extraction records at least one expert layer; pass layers=None for all")
 
     def key(self) -> dict[str, Any]:
         """The part of the cache key (batch size is left out: records do not depend on it)."""
@@ -99,6 +106,7 @@ class StepRecord:
     episode: int
     task: str
     step: str | int  # "first", "mean" or a step index
+    num_layers: int  # the model's expert layers (the record may hold a subset of them: `layers`)
     layers: list[int]  # [L] expert layer indices
     places: list[str]  # [L] canonical place of each layer's record
     attn: np.ndarray  # [T, L, N, V, P] float16: attention over image patches, mean over action queries
@@ -131,7 +139,8 @@ class EpisodeRecord:
 
     episode: int
     task: str
-    layers: list[int]  # [L]
+    num_layers: int  # the model's expert layers
+    layers: list[int]  # [L] the recorded ones
     places: list[str]  # [L]
     attn: np.ndarray  # [T, K, L, N, V, P] float16
     attn_heads: np.ndarray  # [L, N] bool
@@ -202,9 +211,10 @@ class EpisodeRecord:
         return cls(
             episode=int(meta["episode"]),
             task=meta["task"],
+            num_layers=int(meta["num_layers"]),
             layers=list(meta["layers"]),
             places=list(meta["places"]),
-            **{k: arrays.get(k) for k in names - {"episode", "task", "layers", "places"}},
+            **{k: arrays.get(k) for k in names - {"episode", "task", "num_layers", "layers", "places"}},
         )
 
 
@@ -290,10 +300,9 @@ def open_frames(root: str | Path, model: Pi0Model) -> FrameDataset:
         num_skills = model.guidance.skill_num_classes if model.guidance.uses_skill else None
         num_skills = num_skills or len(skill_names(source.root) or ()) or model.guidance.skill_num_classes
     has_masks = any(k is not None and mask_key(k) in source.features for k in processor.slot_keys)
-    frames = FrameDataset.for_model(
+    return FrameDataset.for_model(
         source.root, cfg, processor=processor, num_skills=num_skills, object_targets=has_masks
     )
-    return frames
 
 
 def frames_processor(frames: FrameDataset) -> Processor:
@@ -303,9 +312,10 @@ def frames_processor(frames: FrameDataset) -> Processor:
     return frames.processor
 
 
-def collate(frames: FrameDataset, items: Sequence[int], max_token_len: int) -> TrainingBatch:
+def collate(frames: FrameDataset, items: Sequence[int]) -> TrainingBatch:
     """The model inputs and targets of some FrameDataset items, tokenised with the processor's tokenizer."""
-    return Collate(frames_processor(frames).tokenizer, max_token_len)([frames[int(i)] for i in items])
+    processor = frames_processor(frames)
+    return Collate(processor.tokenizer, processor.max_token_len)([frames[int(i)] for i in items])
 
 
 # --- the batched pass ------------------------------------------------------------------------------------------
@@ -371,6 +381,15 @@ def _reduce(model: Pi0Model, rec: Record, layers: list[int]) -> dict[str, torch.
     return out
 
 
+def recorded_layers(model: Pi0Model, spec: ExtractSpec) -> list[int]:
+    """The expert layers `spec` records on `model` (UserError for a layer the model does not have)."""
+    depth = model.config.expert.depth
+    layers = list(range(depth)) if spec.layers is None else list(spec.layers)
+    if not all(0 <= layer < depth for layer in layers):
+        raise UserError(f"extraction layers {layers} are not all among the model's expert layers 0..{depth - 1}")
+    return layers
+
+
 def interventions(
     spec: ExtractSpec, object_maps: torch.Tensor | None = None
 ) -> list[Intervention]:
@@ -397,7 +416,7 @@ def run_batch(
     [B, K, L, N, A], head_out [B, K, L, N, H], where the model has them depth_attn [B, K, L, N, Td] and
     skill_logits [B, K, C]; the per-layer head masks attn_heads / depth_heads [L, N]; and with steps="all" the
     sampled chunk `actions` [B, A, 32] (normalised)."""
-    layers = list(range(model.config.expert.depth))
+    layers = recorded_layers(model, spec)
     intervene = interventions(spec, object_maps)
     capture = Capture(layers=layers, heads="all", path="auto", head_outputs=True, steps=spec.steps)
     out: dict[str, torch.Tensor] = {}
@@ -442,7 +461,7 @@ def depth_feature_stats(
     items = items[np.unique(np.linspace(0, len(items) - 1, min(max_frames, len(items))).astype(int))]
     feats = torch.cat(
         [
-            model.depth_features(collate(frames, items[b : b + 64], model.config.max_token_len).observation)
+            model.depth_features(collate(frames, items[b : b + 64]).observation)
             for b in range(0, len(items), 64)
         ]
     )
@@ -468,7 +487,7 @@ def sample(
     """The action chunks [B, A, D] (dataset units) of some frames of an episode, sampled with the frames' own
     noise (the extraction's, so a "what if" differs from the record only by `intervene`)."""
     items = frames.episode_items(episode)
-    batch = collate(frames, [items.start + int(t) for t in frame_indices], model.config.max_token_len)
+    batch = collate(frames, [items.start + int(t) for t in frame_indices])
     noise = batch_noise(model, seed, episode, frame_indices)
     actions = model.sample_actions(batch.observation, noise=noise, intervene=list(intervene))
     return frames_processor(frames).env_action(actions)
@@ -503,9 +522,15 @@ def _compute_episode(
     start, stop = items.start, items.stop
     processor = frames_processor(frames)
     cfg = model.config
-    layers = list(range(cfg.expert.depth))
+    layers = recorded_layers(model, spec)
     places = [place(i, "branch" if i in model.guided_layers else "attn") for i in layers]
-    meta = {"episode": episode, "task": frames.source.task(episode), "layers": layers, "places": places}
+    meta = {
+        "episode": episode,
+        "task": frames.source.task(episode),
+        "num_layers": cfg.expert.depth,
+        "layers": layers,
+        "places": places,
+    }
     parts: dict[str, list[np.ndarray]] = {}
     fixed: dict[str, np.ndarray] = {}
     skill_id = None
@@ -521,7 +546,7 @@ def _compute_episode(
 
     batches = range(start, stop, spec.batch_size)
     for b0 in tqdm(batches, desc=f"episode {episode}", disable=not progress, leave=False, unit="batch"):
-        batch = collate(frames, range(b0, min(b0 + spec.batch_size, stop)), cfg.max_token_len)
+        batch = collate(frames, range(b0, min(b0 + spec.batch_size, stop)))
         noise = batch_noise(model, spec.seed, episode, batch.frame_index.tolist())
         maps = batch.targets.object_maps * batch.targets.object_valid[..., None]
         out = run_batch(model, batch.observation, noise, spec, maps)
@@ -564,10 +589,15 @@ def _cache(model: Pi0Model, frames: FrameDataset, episode: int, session: Session
 def cached_episode(
     model: Pi0Model, frames: FrameDataset, episode: int, session: Session, spec: ExtractSpec | None = None
 ) -> EpisodeRecord | None:
-    """The episode's record if `session` holds it already (no forward pass), else None."""
+    """The episode's record if `session` holds it already (no forward pass), else None. For a spec of some
+    layers, a record of every layer under the same spec serves too (`EpisodeRecord.layers` says which)."""
+    spec = spec or ExtractSpec()
     _check_episode(frames, episode)
-    record = _cache(model, frames, episode, session, spec or ExtractSpec()).load()
-    return None if record is None else EpisodeRecord.from_tensors(record.tensors, record.meta)
+    for candidate in dict.fromkeys([spec, dataclasses.replace(spec, layers=None)]):
+        record = _cache(model, frames, episode, session, candidate).load()
+        if record is not None:
+            return EpisodeRecord.from_tensors(record.tensors, record.meta)
+    return None
 
 
 def extract_episode(
@@ -580,20 +610,19 @@ def extract_episode(
     progress: bool = False,
     on_batch: OnBatch | None = None,
 ) -> EpisodeRecord | None:
-    """The `EpisodeRecord` of one episode under `model`, computed once and cached in `session`. `on_batch`
-    sees the partial record after each batch; when it returns False the extraction stops, nothing is saved and
-    None is returned.
+    """The `EpisodeRecord` of one episode under `model`, computed once and cached in `session` (or read back:
+    `cached_episode`). `on_batch` sees the partial record after each batch; when it returns False the
+    extraction stops, nothing is saved and None is returned.
 
     Raises UserError for an episode out of range or a computation that produced NaNs."""
     spec = spec or ExtractSpec()
-    _check_episode(frames, episode)
-    entry = _cache(model, frames, episode, session, spec)
-    record = entry.load()
-    if record is None:
-        computed = _compute_episode(model, frames, episode, spec, progress, on_batch)
-        if computed is None:
-            return None
-        record = entry.save(*computed)
+    cached = cached_episode(model, frames, episode, session, spec)
+    if cached is not None:
+        return cached
+    computed = _compute_episode(model, frames, episode, spec, progress, on_batch)
+    if computed is None:
+        return None
+    record = _cache(model, frames, episode, session, spec).save(*computed)
     return EpisodeRecord.from_tensors(record.tensors, record.meta)
 
 

@@ -124,7 +124,7 @@ def grounding(records: Sequence[StepRecord], guidance: GuidanceConfig) -> dict:
                 "hit": float(hit[:, i, hs].mean()),
             }
         )
-    layers = probe_layers(guidance, len(first.layers))
+    layers = probe_layers(guidance, first.num_layers)
     rows = [first.layers.index(layer) for layer in layers]
     per_group = []
     for name in GROUPS:

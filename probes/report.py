@@ -111,7 +111,7 @@ def keyframe_grid(
     start = frames.episode_items(record.episode).start
     g = model.guidance
     N = record.attn_heads.shape[1]
-    layers = probe_layers(g, len(record.layers))
+    layers = probe_layers(g, record.num_layers)
     rows_idx = [record.layers.index(layer) for layer in layers]
     obj_heads = [h for h in g.object_heads if record.attn_heads[rows_idx, h].all()]
     depth_heads = (
@@ -170,7 +170,7 @@ def predicted_skills(
     others = [r for r in records if r.episode != episode]
     if not others:
         raise UserError("the skill timeline of a model without a skill head needs at least 2 episodes")
-    layers = probe_layers(model.guidance, len(rec.layers))
+    layers = probe_layers(model.guidance, rec.num_layers)
     heads = [
         h
         for h in range(rec.head_out.shape[2])

@@ -200,7 +200,7 @@ def skill_probes(
     groups = np.concatenate([np.full(r.num_frames, r.episode) for r in records])
     N = records[0].head_out.shape[2]
     names = head_groups(guidance, N)
-    guided = probe_layers(guidance, len(records[0].layers))
+    guided = probe_layers(guidance, records[0].num_layers)
     sets = [("paper f-bar", None, "skill", list(guided))]
     for layer in records[0].layers if layers is None else layers:
         sets += [(f"layer {layer} / {g}", layer, g, [layer]) for g in GROUPS if g in names]

@@ -146,7 +146,7 @@ def depth_probe(
 
     if any(r.depth_target is None for r in records):
         raise UserError("the dataset has no depth (observation.depth), so depth quality cannot be measured")
-    layers = probe_layers(guidance, len(records[0].layers))
+    layers = probe_layers(guidance, records[0].num_layers)
     rows = [records[0].layers.index(layer) for layer in layers]
     if heads is None:
         heads = guidance.heads("depth", records[0].head_out.shape[2])
@@ -195,7 +195,7 @@ def measure(
         head = skill_head(records)
         groups = np.concatenate([np.full(r.num_frames, r.episode) for r in records])
         soft = np.concatenate([r.skill_soft for r in records])
-        layers = probe_layers(model.guidance, len(records[0].layers))
+        layers = probe_layers(model.guidance, records[0].num_layers)
         fbar = skill_features(records, layers, model.guidance.heads("skill", model.config.expert.num_heads))
         probe = linear_kl_probe(fbar, soft, groups, seed=config.seed)
         return {

@@ -23,8 +23,6 @@ from probes import extract
 from probes.grounding import head_groups, object_mass_by_view, probe_layers
 from workbench.source import DatasetSource
 
-SPEC = extract.ExtractSpec()  # the workbench reads the report's default records (every denoising step)
-
 
 @dataclasses.dataclass
 class ModelHandle:
@@ -49,6 +47,12 @@ class ModelHandle:
         """The layers a group summary is taken over: the guided layers (for a plain pi0 the same third quartile,
         so two models compare on the same layers)."""
         return probe_layers(self.model.guidance, self.model.config.expert.depth)
+
+    @property
+    def spec(self) -> extract.ExtractSpec:
+        """What the workbench records: every denoising step of the guided layers (the report's default spec but
+        for the layers; a session the report filled with every layer serves it, `extract.cached_episode`)."""
+        return extract.ExtractSpec(layers=self.layers)
 
     @property
     def image_size(self) -> int:
@@ -98,7 +102,7 @@ def sample(
     handle: ModelHandle, episode: int, frames: Sequence[int], intervene: Sequence[Intervention] = ()
 ) -> np.ndarray:
     """The action chunks [B, A, D] (dataset units) sampled with the record's noise, under `intervene`."""
-    return extract.sample(handle.model, handle.frames, episode, frames, intervene, seed=SPEC.seed)
+    return extract.sample(handle.model, handle.frames, episode, frames, intervene, seed=handle.spec.seed)
 
 
 def depth_feature_shape(handle: ModelHandle) -> tuple[int, int] | None:

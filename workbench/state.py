@@ -22,7 +22,7 @@ from guidedvla.errors import UserError
 from probes import extract
 from probes.extract import EpisodeRecord, StepRecord
 from sessions import Session
-from workbench import analysis, overlay
+from workbench import overlay
 from workbench.analysis import ModelHandle
 from workbench.render import Renderer
 from workbench.source import DatasetSource, Episode
@@ -127,7 +127,7 @@ class Workbench:
         for m, handle in enumerate(self.models):
             if self.record_complete(m, e):
                 continue
-            cached = extract.cached_episode(handle.model, handle.frames, e, self.session, analysis.SPEC)
+            cached = extract.cached_episode(handle.model, handle.frames, e, self.session, handle.spec)
             if cached is not None:
                 with self.lock:
                     self._records[(m, e)] = cached
@@ -150,7 +150,7 @@ class Workbench:
 
         handle = self.models[m]
         record = extract.extract_episode(
-            handle.model, handle.frames, e, self.session, analysis.SPEC, on_batch=on_batch
+            handle.model, handle.frames, e, self.session, handle.spec, on_batch=on_batch
         )
         if record is not None:
             with self.lock:
@@ -169,7 +169,7 @@ class Workbench:
         for e in range(len(self.episodes)):
             if progress is not None:
                 progress(e, len(self.episodes))
-            out.append(extract.extract_episode(handle.model, handle.frames, e, self.session, analysis.SPEC))
+            out.append(extract.extract_episode(handle.model, handle.frames, e, self.session, handle.spec))
         return [r.at("first") for r in out]
 
     def progress(self, e: int | None = None) -> list[tuple[int, int]]:

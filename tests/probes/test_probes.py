@@ -106,6 +106,7 @@ def synthetic_record(
         episode=episode,
         task="synthetic",
         step="first",
+        num_layers=1,
         layers=[0],
         places=["expert.0.attn"],
         attn=attn.astype(np.float16),
@@ -196,7 +197,7 @@ def test_extracted_mass_equals_the_loss_definition(model, data, records):
     """m from the reduced record == guidedvla.losses.object_mass on the full captured pattern."""
     frames = open_frames(data, model)
     mass_rec = grounding(records[:1], model.guidance)
-    batch = extract_mod.collate(frames, range(8), model.config.max_token_len)
+    batch = extract_mod.collate(frames, range(8))
     noise = torch.stack([extract_mod.frame_noise(0, 0, t, 10, 32) for t in range(8)])
     cache = model.encode_prefix(batch.observation)
     _, rec = model.denoise_step(
@@ -355,3 +356,18 @@ def test_readme_one_record_snippet_runs_on_the_demo_assets(tmp_path):
     m, hit, valid = frame_masses(record.at("first"))
     assert m.shape == (T, model.config.expert.depth, model.config.expert.num_heads) and valid.any()
     assert np.all((m >= 0) & (m <= 1 + 1e-3))
+
+
+def test_a_record_of_some_layers_is_served_by_a_record_of_every_layer(model, data, session, monkeypatch):
+    frames = open_frames(data, model)
+    with pytest.raises(UserError, match="not all among the model's expert layers"):
+        extract_episode(model, frames, 0, session, ExtractSpec(layers=(99,)))
+    some = extract_episode(model, frames, 0, session, ExtractSpec(layers=(5, 4)))
+    assert some.layers == [4, 5] and some.num_layers == model.config.expert.depth and some.attn.shape[2] == 2
+    full = extract_episode(model, frames, 0, session)  # every layer: the same numbers at layers 4 and 5
+    np.testing.assert_array_equal(some.attn, full.attn[:, :, [4, 5]])
+    np.testing.assert_array_equal(some.head_out, full.head_out[:, :, [4, 5]])
+    every = extract_episode(model, frames, 1, session)
+    monkeypatch.setattr(extract_mod, "run_batch", lambda *a, **k: pytest.fail("recomputed"))
+    served = extract_episode(model, frames, 1, session, ExtractSpec(layers=(4, 5)))
+    assert served.layers == every.layers and np.array_equal(served.attn, every.attn)

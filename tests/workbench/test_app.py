@@ -243,11 +243,12 @@ def test_a_cancelled_job_stops_and_waiting_ones_are_dropped():
 def test_episode_records_have_the_documented_axes(workbench):
     rec, handle = workbench.record(0, 0), workbench.models[0]
     cfg = handle.model.config
-    K, L, N = cfg.num_steps, cfg.expert.depth, cfg.expert.num_heads
+    K, L, N = cfg.num_steps, len(handle.layers), cfg.expert.num_heads  # the workbench records the guided layers
     assert rec.attn.shape == (LENGTH, K, L, N, cfg.num_cameras, cfg.tokens_per_view)
     assert rec.depth_attn.shape == (LENGTH, K, L, N, handle.model.guidance.depth_grid**2)
     assert rec.actions.shape == (LENGTH, cfg.action_horizon, 4)  # un-normalised to the dataset's 4 dims
-    guided_rows = list(handle.model.guided_layers)
+    assert rec.layers == list(handle.layers) == list(handle.model.guided_layers) and rec.num_layers == cfg.expert.depth
+    guided_rows = [rec.layers.index(layer) for layer in handle.model.guided_layers]
     depth = rec.depth_attn[:, :, guided_rows][:, :, :, [4, 5]].astype(np.float32)
     np.testing.assert_allclose(depth.sum(-1), 1.0, rtol=3e-3)  # float16
     assert np.all(
