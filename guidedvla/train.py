@@ -699,8 +699,7 @@ def train_depth_encoder(
 
     def batch(items, rng):
         idx = rng.choice(items, size=batch_size)
-        got = [frames[int(i)] for i in idx]
-        return torch.stack([g["images"][0] for g in got]), torch.stack([g["depth"] for g in got])
+        return depth_pairs([frames[int(i)] for i in idx])
 
     net = TinyDepthNet()
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
@@ -730,14 +729,24 @@ def train_depth_encoder(
     return metrics
 
 
+def depth_pairs(items: list[dict]) -> tuple[torch.Tensor, torch.Tensor]:
+    """(front RGB [B, 3, S, S], its depth [B, S, S] in metres) of FrameDataset items: the depth map, stored at
+    the camera's own resolution, resampled (nearest, so no depth is made up at edges) onto the model image."""
+    rgb = torch.stack([item["images"][0] for item in items])
+    depth = torch.stack([item["depth"] for item in items])
+    if depth.shape[-2:] != rgb.shape[-2:]:
+        depth = torch.nn.functional.interpolate(depth[:, None], size=rgb.shape[-2:], mode="nearest")[:, 0]
+    return rgb, depth
+
+
 @torch.no_grad()
 def depth_errors(net: TinyDepthNet, frames, items: np.ndarray, max_items: int = 512) -> dict[str, float]:
     items = items[:: max(1, len(items) // max_items)]
     pred, true = [], []
     for start in range(0, len(items), 64):
-        got = [frames[int(i)] for i in items[start : start + 64]]
-        pred.append(net(torch.stack([g["images"][0] for g in got])))
-        true.append(torch.stack([g["depth"] for g in got]))
+        rgb, depth = depth_pairs([frames[int(i)] for i in items[start : start + 64]])
+        pred.append(net(rgb))
+        true.append(depth)
     p, t = torch.cat(pred).clamp_min(1e-3), torch.cat(true)
     valid = t > 1e-3
     p, t = p[valid], t[valid]

@@ -14,7 +14,6 @@ from safetensors.torch import load_file, save_file
 from guidedvla.checkpoint import load_checkpoint, save_checkpoint
 from guidedvla.config import GuidanceConfig
 from guidedvla.errors import UserError
-from guidedvla.model.depth import TinyDepthNet
 from guidedvla.train import (
     Batches,
     Ema,
@@ -23,6 +22,7 @@ from guidedvla.train import (
     lr_at,
     random_shift,
     train,
+    train_depth_encoder,
 )
 from tests.helpers import guided
 
@@ -34,10 +34,12 @@ def data(fixtures_dir):
 
 @pytest.fixture(scope="module")
 def depth_encoder(data, tmp_path_factory):
-    """A freshly initialised depth encoder file, as `guidedvla train-depth` writes one: what variants with depth
-    heads read."""
+    """A depth encoder file written by `guidedvla train-depth` (2 steps) on the lerobot-written fixture, whose
+    96 px depth maps are resampled onto the 112 px model image (they once crashed the L1 loss): what variants
+    with depth heads read."""
     path = tmp_path_factory.mktemp("depth") / "depth.safetensors"
-    save_file(TinyDepthNet().state_dict(), path, metadata={"feature_dim": "64", "max_depth": "4.0"})
+    metrics = train_depth_encoder(data, path, steps=2, batch_size=4, progress=False)
+    assert metrics["abs_rel"] > 0 and 0 <= metrics["delta1"] <= 1 and metrics["frames"] > 0
     return str(path)
 
 
