@@ -11,9 +11,9 @@ A place records, for the captured heads:
     pattern        attention probabilities of the suffix queries over the joint keys   [B, n, Q, S]
     depth_pattern  depth heads' probabilities over the depth tokens                    [B, n, Q, Td]
     head_out       per-head attention outputs before o_proj                             [B, n, Q, H]
-Q = 1 + action_horizon suffix queries (row 0 is the state token, rows 1.. are the actions); S = prefix_len +
-suffix_len joint keys, addressed by name through `KeyLayout` (camera v patch p, language token i, state,
-action j), never by magic offsets. `Record.stack` gives the documented `[layer, batch, head, query, key]` view.
+Q = 1 + action_horizon suffix queries (row 0 is the state token, rows 1.. are the actions); S = prefix tokens +
+Q joint keys, addressed by name through `KeyLayout` (camera v patch p, language token i, state, action j),
+never by magic offsets. `Record.stack` gives the documented `[layer, batch, head, query, key]` view.
 
 Heads that are neither captured nor intervened on stay on the fused SDPA path; a captured head's probabilities
 are computed beside it, so a capture never changes the model's output.

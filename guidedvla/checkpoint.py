@@ -51,9 +51,7 @@ def read_safetensors(path: Path, what: str = "checkpoint") -> tuple[dict[str, to
     """(tensors, metadata) of a safetensors file of weights; UserError naming `what` and the file when it is
     missing, unreadable (truncated, corrupt) or holds a NaN or an infinity (naming the first such tensor)."""
     if not path.exists():
-        raise UserError(
-            f"{what} {path} does not exist; pass a .safetensors file or a lerobot checkpoint folder"
-        )
+        raise UserError(f"{what} {path} does not exist; check the path")
     try:
         with safe_open(str(path), framework="pt") as f:
             meta = f.metadata() or {}

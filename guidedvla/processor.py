@@ -33,6 +33,7 @@ from guidedvla.tokenizer import WordTokenizer
 PROCESSOR_KEY = "processor"  # checkpoint extra holding `Processor.to_json()`
 TOKENIZER_KEY = "tokenizer"  # checkpoint extra holding a bare tokenizer (checkpoints without a processor)
 CAMERA_PREFIX = "observation.images."
+SLOT_ORDER = ("front", "wrist", "extra")  # the suite's cameras, in the model's view slots
 
 
 def camera_key(short: str) -> str:
@@ -41,8 +42,8 @@ def camera_key(short: str) -> str:
 
 
 def camera_name(key: str) -> str:
-    """`observation.images.front` -> `front`."""
-    return key.rsplit(".", 1)[-1]
+    """`observation.images.front` -> `front` (a key outside `observation.images.` is kept whole)."""
+    return key.removeprefix(CAMERA_PREFIX)
 
 
 def build_tokenizer(texts: Sequence[str], vocab_size: int, what: str) -> WordTokenizer:
@@ -93,6 +94,8 @@ class Processor:
 
     def __post_init__(self):
         self.cameras = tuple(self.cameras)
+        if not self.cameras:
+            raise UserError("a processor needs at least one camera; the dataset has none")
         if len(self.cameras) > self.num_views:
             raise UserError(f"{len(self.cameras)} cameras do not fit the model's {self.num_views} view slots")
 
@@ -179,27 +182,48 @@ class Processor:
         )
 
 
+def saved_processor(config, extras: Mapping[str, str], what: str) -> Processor:
+    """The processor training wrote into a checkpoint (extra `processor`), fitted to the model `config`: its
+    camera slots, prompt length and image size (frames are resized to it). UserError when there is none, or
+    when it feeds more cameras than the model has slots. `what` names the checkpoint in the message."""
+    if PROCESSOR_KEY not in extras:
+        raise UserError(
+            f"{what} carries no '{PROCESSOR_KEY}' entry (tokenizer and training stats); use a checkpoint "
+            "written by `guidedvla train`, or save one with extras={'processor': processor.to_json()}"
+        )
+    processor = Processor.from_json(extras[PROCESSOR_KEY])
+    if len(processor.cameras) > config.num_cameras:
+        raise UserError(
+            f"{what}: its processor feeds {len(processor.cameras)} cameras to a model with "
+            f"{config.num_cameras} camera slots; the checkpoint is inconsistent, retrain or re-save it"
+        )
+    processor.num_views, processor.max_token_len = config.num_cameras, config.max_token_len
+    processor.image_size = config.vision.image_size
+    return processor
+
+
+def dataset_cameras(dataset) -> list[str]:
+    """The short names of a dataset's cameras in slot order: the suite's (`front`, `wrist`, `extra`) first, as
+    training fills the slots, then any others in the dataset's own order."""
+    names = [camera_name(k) for k in dataset.camera_keys]
+    known = [c for c in SLOT_ORDER if c in names]
+    return known + [c for c in names if c not in known]
+
+
 def processor_for(config, extras: Mapping[str, str], dataset) -> Processor:
     """The processor of a checkpoint (model `config`, its string `extras`) reading `dataset` (a
-    `LeRobotV3Dataset`): the one training wrote into the checkpoint, else the dataset's own stats, the
-    checkpoint's bare tokenizer or the word tokenizer training would build over the dataset's tasks, and the
-    dataset's cameras in order. UserError when the checkpoint reads a camera the dataset lacks."""
-    cameras = [camera_name(k) for k in dataset.camera_keys]
+    `LeRobotV3Dataset`): the one training wrote into the checkpoint (`saved_processor`), else the dataset's own
+    stats, the checkpoint's bare tokenizer or the word tokenizer training would build over the dataset's tasks,
+    and the dataset's cameras (`dataset_cameras`). UserError when the checkpoint reads a camera the dataset
+    lacks."""
+    cameras = dataset_cameras(dataset)
     if PROCESSOR_KEY in extras:
-        processor = Processor.from_json(extras[PROCESSOR_KEY])
+        processor = saved_processor(config, extras, "the checkpoint")
         missing = [c for c in processor.cameras if c not in cameras]
         if missing:
             raise UserError(
                 f"the checkpoint reads cameras {list(processor.cameras)}; dataset {dataset.root} lacks {missing}"
             )
-        if len(processor.cameras) > config.num_cameras:
-            raise UserError(
-                f"the checkpoint's processor feeds {len(processor.cameras)} cameras to a model with "
-                f"{config.num_cameras} camera slots; the checkpoint is inconsistent, re-save it"
-            )
-        # the model's slots and prompt length, whatever the processor was saved with
-        processor.num_views, processor.max_token_len = config.num_cameras, config.max_token_len
-        processor.image_size = config.vision.image_size
         return processor
     if TOKENIZER_KEY in extras:
         tokenizer = WordTokenizer.from_json(extras[TOKENIZER_KEY])

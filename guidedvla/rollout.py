@@ -34,7 +34,7 @@ from guidedvla.data.annotate import MODEL_DIM
 from guidedvla.demo import resolve
 from guidedvla.errors import UserError
 from guidedvla.observation import Observation
-from guidedvla.processor import PROCESSOR_KEY, Processor
+from guidedvla.processor import Processor, saved_processor
 from guidedvla.sim.env import SuiteEnv
 from guidedvla.sim.perturb import NONE, Perturbation
 from guidedvla.sim.tasks import TASKS, TaskSpec
@@ -439,17 +439,6 @@ def load_policy(ckpt: str | Path):
     if not path.exists():
         raise UserError(f"--ckpt {path} does not exist; pass a checkpoint written by `guidedvla train`.")
     model, extras = load_checkpoint(path)
-    if PROCESSOR_KEY not in extras:
-        raise UserError(
-            f"--ckpt {path} carries no '{PROCESSOR_KEY}' entry (tokenizer and dataset stats); evaluate a "
-            "checkpoint trained on a suite dataset, or save one with extras={'processor': processor.to_json()}."
-        )
-    processor = Processor.from_json(extras[PROCESSOR_KEY])
-    if len(processor.cameras) > model.config.num_cameras:
-        raise UserError(
-            f"--ckpt {path}: its processor feeds {len(processor.cameras)} cameras to a model with "
-            f"{model.config.num_cameras} camera slots; the checkpoint is inconsistent, retrain or re-save it."
-        )
-    processor.num_views, processor.max_token_len = model.config.num_cameras, model.config.max_token_len
+    processor = saved_processor(model.config, extras, f"--ckpt {path}")
     model.eval()
     return model, processor

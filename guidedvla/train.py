@@ -104,7 +104,7 @@ class TrainConfig:
     def guidance_config(self, skill_classes: int) -> GuidanceConfig:
         try:
             return GuidanceConfig(variant=self.variant, skill_num_classes=skill_classes, **self.guidance)
-        except TypeError as err:
+        except (TypeError, ValueError) as err:
             raise UserError(f"bad guidance override in the training config: {err}") from None
 
 
@@ -183,11 +183,15 @@ class Batches:
 
 def open_data(data: str | Path, model_cfg, skill_classes: int, seed: int):
     from guidedvla.data.batches import Collate, FrameDataset, split_episodes
-    from guidedvla.processor import build_tokenizer
+    from guidedvla.data.lerobot import LeRobotV3Dataset
+    from guidedvla.processor import build_tokenizer, camera_key, dataset_cameras
 
+    # the dataset's cameras fill the first view slots in the order the saved processor replays them
+    present = dataset_cameras(LeRobotV3Dataset(data, cache_episodes=1))[: model_cfg.num_cameras]
+    slots = [camera_key(c) for c in present] + [None] * (model_cfg.num_cameras - len(present))
     # the policy never reads the depth column (the depth heads read the frozen encoder's features of the RGB)
     frames = FrameDataset.for_model(
-        data, model_cfg, num_skills=skill_classes, cache_episodes=10**6, depth=False
+        data, model_cfg, cameras=slots, num_skills=skill_classes, cache_episodes=10**6, depth=False
     )
     train_eps, val_eps = split_episodes(frames.source.num_episodes, 0.07, seed)
     items = {e: np.array(frames.episode_items(e)) for e in frames.episodes}
@@ -209,6 +213,7 @@ def processor_json(frames, tokenizer, model_cfg) -> str:
         cameras=cameras,
         num_views=model_cfg.num_cameras,
         max_token_len=model_cfg.max_token_len,
+        image_size=model_cfg.vision.image_size,
     ).to_json()
 
 
@@ -464,7 +469,10 @@ def run_settings(cfg: TrainConfig, data: Path, init: Path | None) -> dict[str, A
     """What a run folder's results depend on: the config's fields (less `_RUN_FREE`), the dataset and `init`
     (absolute paths), as JSON values."""
     settings = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in _RUN_FREE}
-    settings.update(data=str(data.absolute()), init=None if init is None else str(init.absolute()))
+    settings.update(data=str(data.resolve()), init=None if init is None else str(init.resolve()))
+    for key in ("depth_encoder", "stage1_init"):  # demo:NAME and relative paths compare as the file they name
+        if settings.get(key):
+            settings[key] = str(resolve(settings[key]).resolve())
     return json.loads(json.dumps(settings))
 
 
@@ -481,7 +489,9 @@ def check_run_folder(out: Path, settings: dict[str, Any]) -> None:
         else:  # a run folder from before run.json: its first line is the start event with the config
             with log.open() as f:
                 saved = {k: v for k, v in json.loads(f.readline())["config"].items() if k not in _RUN_FREE}
-    except (json.JSONDecodeError, KeyError, TypeError):
+        if not isinstance(saved, dict):
+            raise TypeError(f"{type(saved).__name__}, not an object")
+    except (json.JSONDecodeError, KeyError, TypeError, AttributeError):
         raise UserError(
             f"{path if path.exists() else log} is unreadable, so {out} cannot be resumed safely; "
             "pass another --out"

@@ -32,7 +32,7 @@ def head_points(
     if not records:
         raise UserError("no episodes were extracted; pass a dataset with at least one episode")
     layers = probe_layers(guidance, records[0].num_layers)
-    rows = [records[0].layers.index(layer) for layer in layers]
+    rows = records[0].rows(layers)
     out = np.concatenate([r.head_out[:, rows] for r in records])  # [F, Lg, N, H]
     F, Lg, N, H = out.shape
     names = np.array(head_groups(guidance, N))

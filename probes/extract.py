@@ -128,6 +128,18 @@ class StepRecord:
     def num_frames(self) -> int:
         return int(self.attn.shape[0])
 
+    def rows(self, layers: Sequence[int]) -> list[int]:
+        """The positions of expert `layers` on this record's layer axis (UserError for one it lacks)."""
+        return layer_rows(self.layers, layers)
+
+
+def layer_rows(recorded: Sequence[int], layers: Sequence[int]) -> list[int]:
+    """Positions of `layers` in `recorded` (a record's `layers`); UserError for a layer not recorded."""
+    missing = [layer for layer in layers if layer not in recorded]
+    if missing:
+        raise UserError(f"expert layers {missing} are not in this record (it holds layers {list(recorded)})")
+    return [list(recorded).index(layer) for layer in layers]
+
 
 # the arrays of an EpisodeRecord with a step axis K (StepRecord reads one step of them, or their mean)
 _STEP_FIELDS = ("attn", "argmax", "head_out", "depth_attn", "skill_logits")
@@ -164,6 +176,23 @@ class EpisodeRecord:
     @property
     def num_steps(self) -> int:
         return int(self.attn.shape[1])
+
+    def rows(self, layers: Sequence[int]) -> list[int]:
+        """The positions of expert `layers` on this record's layer axis (UserError for one it lacks)."""
+        return layer_rows(self.layers, layers)
+
+    def select_layers(self, layers: Sequence[int]) -> EpisodeRecord:
+        """The record of some of its layers only (every per-layer array cut on its layer axis)."""
+        rows = self.rows(layers)
+        per_layer = {name: getattr(self, name) for name in ("attn", "argmax", "head_out", "depth_attn")}
+        return dataclasses.replace(
+            self,
+            layers=[self.layers[i] for i in rows],
+            places=[self.places[i] for i in rows],
+            attn_heads=self.attn_heads[rows],
+            depth_heads=None if self.depth_heads is None else self.depth_heads[rows],
+            **{name: None if value is None else value[:, :, rows] for name, value in per_layer.items()},
+        )
 
     def at(self, step: str | int = "first") -> StepRecord:
         """The record at one denoising step: "first" (k = 0, t = 1), "mean" (over the K captured steps) or an
@@ -590,13 +619,15 @@ def cached_episode(
     model: Pi0Model, frames: FrameDataset, episode: int, session: Session, spec: ExtractSpec | None = None
 ) -> EpisodeRecord | None:
     """The episode's record if `session` holds it already (no forward pass), else None. For a spec of some
-    layers, a record of every layer under the same spec serves too (`EpisodeRecord.layers` says which)."""
+    layers, a record of every layer under the same spec serves too (cut down to the spec's layers)."""
     spec = spec or ExtractSpec()
     _check_episode(frames, episode)
     for candidate in dict.fromkeys([spec, dataclasses.replace(spec, layers=None)]):
         record = _cache(model, frames, episode, session, candidate).load()
         if record is not None:
-            return EpisodeRecord.from_tensors(record.tensors, record.meta)
+            found = EpisodeRecord.from_tensors(record.tensors, record.meta)
+            # every record under one spec holds the same layers, whichever entry it was read from
+            return found if spec.layers is None else found.select_layers(spec.layers)
     return None
 
 

@@ -125,7 +125,7 @@ def grounding(records: Sequence[StepRecord], guidance: GuidanceConfig) -> dict:
             }
         )
     layers = probe_layers(guidance, first.num_layers)
-    rows = [first.layers.index(layer) for layer in layers]
+    rows = first.rows(layers)
     per_group = []
     for name in GROUPS:
         hs = [h for h in range(N) if groups[h] == name and heads_ok[rows, h].all()]

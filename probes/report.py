@@ -112,7 +112,7 @@ def keyframe_grid(
     g = model.guidance
     N = record.attn_heads.shape[1]
     layers = probe_layers(g, record.num_layers)
-    rows_idx = [record.layers.index(layer) for layer in layers]
+    rows_idx = record.rows(layers)
     obj_heads = [h for h in g.object_heads if record.attn_heads[rows_idx, h].all()]
     depth_heads = (
         [h for h in g.depth_heads if h < N and record.depth_heads[rows_idx, h].all()]

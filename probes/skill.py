@@ -178,7 +178,7 @@ def skill_features(
 ) -> np.ndarray:
     """Per frame, the mean over `layers` and `heads` of the pooled head outputs: [F, H] (the paper's f-bar
     for the skill heads of the guided layers)."""
-    rows = [records[0].layers.index(layer) for layer in layers]
+    rows = records[0].rows(layers)
     return np.concatenate([r.head_out[:, rows][:, :, list(heads)].mean((1, 2)) for r in records])
 
 

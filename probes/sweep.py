@@ -35,7 +35,7 @@ from guidedvla.config import GuidanceConfig
 from guidedvla.errors import UserError
 from guidedvla.model import Pi0Model
 from guidedvla.model.depth import mix_with_noise
-from guidedvla.processor import PROCESSOR_KEY, Processor
+from guidedvla.processor import saved_processor
 from probes.extract import (
     ExtractSpec,
     depth_feature_stats,
@@ -147,7 +147,7 @@ def depth_probe(
     if any(r.depth_target is None for r in records):
         raise UserError("the dataset has no depth (observation.depth), so depth quality cannot be measured")
     layers = probe_layers(guidance, records[0].num_layers)
-    rows = [records[0].layers.index(layer) for layer in layers]
+    rows = records[0].rows(layers)
     if heads is None:
         heads = guidance.heads("depth", records[0].head_out.shape[2])
     heads = list(heads)
@@ -260,13 +260,7 @@ def rollout_success(
     from guidedvla import rollout
     from guidedvla.sim.perturb import Perturbation
 
-    if PROCESSOR_KEY not in extras:
-        raise UserError(
-            "the checkpoint carries no processor (tokenizer and dataset stats) to roll it out with; "
-            "sweep a checkpoint written by `guidedvla train`"
-        )
-    processor = Processor.from_json(extras[PROCESSOR_KEY])
-    processor.max_token_len = model.config.max_token_len
+    processor = saved_processor(model.config, extras, "the swept checkpoint")
     result = rollout.evaluate(
         InterventionPolicy(model, intervene),
         processor,

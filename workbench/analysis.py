@@ -123,7 +123,7 @@ def frame_object_mass(rec: extract.EpisodeRecord, handle: ModelHandle, t: int, s
     record = rec.at(min(step, rec.num_steps - 1))
     if not record.object_valid[t].any():
         return None
-    rows = [record.layers.index(layer) for layer in handle.layers]
+    rows = record.rows(handle.layers)
     groups = head_groups(handle.model.guidance, record.attn_heads.shape[1])
     heads = [h for h, g in enumerate(groups) if g == "object" and record.attn_heads[rows, h].all()]
     if not heads:

@@ -39,7 +39,7 @@ class Renderer:
         if view.layer != "mean" and int(view.layer) not in rec.layers:
             return None  # a compared checkpoint of another size may not have this layer
         layers = handle.layers if view.layer == "mean" else (int(view.layer),)
-        rows = [rec.layers.index(layer) for layer in layers]
+        rows = rec.rows(layers)
         heads = handle.heads(view.group)
         if view.head != "mean":
             if int(view.head) not in heads:

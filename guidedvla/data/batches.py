@@ -19,7 +19,7 @@ from guidedvla.data import annotate
 from guidedvla.data.lerobot import LeRobotV3Dataset
 from guidedvla.errors import UserError
 from guidedvla.observation import GuidanceTargets, Observation
-from guidedvla.processor import resize_frames, to_model_range
+from guidedvla.processor import camera_name, resize_frames, to_model_range
 
 DEFAULT_CAMERAS = ("observation.images.front", "observation.images.wrist", "observation.images.extra")
 PRIMARY_DEPTH = "observation.depth"
@@ -27,7 +27,7 @@ PRIMARY_DEPTH = "observation.depth"
 
 def mask_key(camera: str) -> str:
     """`observation.images.front` -> `observation.object_mask.front`."""
-    return "observation.object_mask." + camera.rsplit(".", 1)[-1]
+    return "observation.object_mask." + camera_name(camera)
 
 
 def split_episodes(

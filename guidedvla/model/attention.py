@@ -6,8 +6,9 @@ queries, S keys, S_j joint keys [prefix | suffix], Td depth tokens, H head dim.
 One call runs one of three ways, picked by `attend`:
   fused         SDPA for every head: the path of an uninstrumented model (no Site);
   fused + probs SDPA for every head, and the heads whose probabilities the Site needs (captures, clamps,
-                losses) recomputed eagerly beside it; only heads whose probabilities were edited take the
-                eager output, so a capture never changes the output;
+                losses) recomputed eagerly beside it; when an edit (a clamp) changed any of them, those
+                recomputed heads take the eager output, else the SDPA output stands, so a capture alone never
+                changes the output;
   eager         every softmax explicit, as the reference computes it (`attn_impl = "eager"`).
 A call's keys are joint keys, depth tokens, or both (`[joint | depth]`, the mixture control); `depth_keys` says how
 many trailing keys are depth tokens. Probabilities over joint keys are the `pattern` (clamps edit them, the

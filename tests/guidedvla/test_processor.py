@@ -73,3 +73,28 @@ def test_a_tokenizer_over_no_tasks_or_too_many_words_is_refused():
         build_tokenizer([], 512, "dataset demo")
     with pytest.raises(UserError, match="vocabulary of"):
         build_tokenizer([" ".join(f"w{i}" for i in range(600))], 512, "dataset big")
+
+
+def test_a_saved_processor_is_fitted_to_the_model_it_feeds():
+    """A processor saved without an image size (as training once wrote them) feeds a 224 px model 224 px images
+    from the suite's 112 px frames, in the model's slots; a processor with more cameras than slots is refused."""
+    import dataclasses
+
+    from guidedvla.config import preset
+    from guidedvla.processor import saved_processor
+
+    cfg = preset("small")  # 224 px, 3 slots
+    saved = Processor.from_stats(training_stats(), WordTokenizer.from_texts(["open the drawer"]))
+    processor = saved_processor(cfg, {"processor": saved.to_json()}, "ckpt.safetensors")
+    assert (processor.image_size, processor.num_views, processor.max_token_len) == (224, 3, cfg.max_token_len)
+
+    class Frame:
+        rgb = {"front": np.zeros((112, 112, 3), np.uint8), "wrist": np.zeros((112, 112, 3), np.uint8)}
+        state = np.zeros(4, np.float32)
+
+    obs = processor.env_observation([Frame()], ["open the drawer"])
+    assert obs.images.shape == (1, 3, 3, 224, 224) and obs.tokens.shape == (1, cfg.max_token_len)
+    with pytest.raises(UserError, match="2 cameras to a model with 1 camera slots"):
+        saved_processor(dataclasses.replace(cfg, num_cameras=1), {"processor": saved.to_json()}, "ckpt")
+    with pytest.raises(UserError, match="carries no 'processor' entry"):
+        saved_processor(cfg, {}, "ckpt")

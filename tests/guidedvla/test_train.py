@@ -260,3 +260,15 @@ def test_a_corrupt_training_state_is_one_sentence_naming_the_file(tmp_path, data
     save_file(tensors, state, metadata=meta)
     with pytest.raises(UserError, match=r"training state .*state\.safetensors does not fit this run"):
         train(cfg, data, tmp_path / "run", progress=False)
+
+
+def test_bad_guidance_overrides_and_an_unreadable_run_json_are_one_sentence(tmp_path, data):
+    from guidedvla.train import TrainConfig
+
+    with pytest.raises(UserError, match="bad guidance override"):  # GuidanceConfig's ValueError
+        TrainConfig(guidance={"object_loss": "foo"}).guidance_config(8)
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "run.json").write_text("[1, 2]")  # valid JSON, not the settings object
+    with pytest.raises(UserError, match="cannot be resumed safely"):
+        train(_cfg(variant="pi0", stage1_steps=1, stage2_steps=0), data, out, progress=False)

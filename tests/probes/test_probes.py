@@ -358,7 +358,7 @@ def test_readme_one_record_snippet_runs_on_the_demo_assets(tmp_path):
     assert np.all((m >= 0) & (m <= 1 + 1e-3))
 
 
-def test_a_record_of_some_layers_is_served_by_a_record_of_every_layer(model, data, session, monkeypatch):
+def test_a_record_of_some_layers_is_served_by_a_record_of_every_layer_cut_to_them(model, data, session, monkeypatch):
     frames = open_frames(data, model)
     with pytest.raises(UserError, match="not all among the model's expert layers"):
         extract_episode(model, frames, 0, session, ExtractSpec(layers=(99,)))
@@ -370,4 +370,6 @@ def test_a_record_of_some_layers_is_served_by_a_record_of_every_layer(model, dat
     every = extract_episode(model, frames, 1, session)
     monkeypatch.setattr(extract_mod, "run_batch", lambda *a, **k: pytest.fail("recomputed"))
     served = extract_episode(model, frames, 1, session, ExtractSpec(layers=(4, 5)))
-    assert served.layers == every.layers and np.array_equal(served.attn, every.attn)
+    # cut to the spec's layers: records of one spec read together (probes index every record alike)
+    assert served.layers == [4, 5] and np.array_equal(served.attn, every.attn[:, :, [4, 5]])
+    assert np.array_equal(served.attn_heads, every.attn_heads[[4, 5]]) and served.places == every.places[4:6]

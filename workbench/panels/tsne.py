@@ -93,7 +93,7 @@ class TsnePanel:
         stride = max(1, -(-total // MAX_FRAMES))
         feats, meta = [], []
         for record in records:
-            rows = [record.layers.index(layer) for layer in probe_layers(model.guidance, record.num_layers)]
+            rows = record.rows(probe_layers(model.guidance, record.num_layers))
             for t in range(0, record.num_frames, stride):
                 for row in rows:
                     for h in range(N):
