@@ -29,8 +29,15 @@ from probes.sweep import DEFAULT_LEVELS, FACTORS, SweepConfig, run_sweep
 from sessions import Session
 
 
-def _step(text: str) -> str | int:
-    return int(text) if text.isdigit() else text
+def _step(args) -> str | int:
+    """--step checked against what --capture-steps records, before any extraction runs."""
+    text = args.step
+    step: str | int = int(text) if text.isdigit() else text
+    if step not in ("first", "mean") and not isinstance(step, int):
+        raise UserError(f"--step {text!r} must be first, mean or a denoising step index such as 3")
+    if args.capture_steps == "first" and step not in ("first", "mean", 0):
+        raise UserError(f"--step {text} needs every denoising step recorded; drop --capture-steps first")
+    return step
 
 
 def _episodes(text: str | None) -> list[int] | None:
@@ -82,7 +89,7 @@ def cmd_report(args) -> int:
         compare=args.compare,
         session_dir=args.session,
         spec=_spec(args),
-        step=_step(args.step),
+        step=_step(args),
         episodes=_episodes(args.episodes),
         keyframe_episode=args.keyframe_episode,
         tsne_method=args.tsne,
@@ -119,7 +126,6 @@ def _common(p: argparse.ArgumentParser) -> None:
         help="LeRobot v3 dataset with object masks and skill labels",
     )
     p.add_argument("--episodes", help="episodes to use: 0,1,2 or 0..9 (default: all)")
-    p.add_argument("--step", default="first", help="denoising step the probes read: first (t=1), mean, or an index")
     p.add_argument(
         "--capture-steps",
         choices=("all", "first"),
@@ -150,6 +156,9 @@ def probe_parser() -> argparse.ArgumentParser:
         "--keyframe-episode", type=non_negative_int, help="episode of the keyframe grid (default: the first)"
     )
     rep.add_argument("--tsne", default=DEFAULT_TSNE, choices=["opentsne", "sklearn"])
+    rep.add_argument(
+        "--step", default="first", help="denoising step the probes read: first (t=1), mean, or an index"
+    )
     rep.set_defaults(func=cmd_report)
     ext = sub.add_parser("extract", help="cache the extraction of a checkpoint over a dataset in a session")
     _common(ext)

@@ -249,7 +249,9 @@ class EpisodeRecord:
 
 # --- one model object per checkpoint per process ----------------------------------------------------------------
 
-_MODELS: dict[tuple[Path, int, int], tuple[Pi0Model, dict[str, str]]] = {}
+# held weakly: a model stays the one object for its file while anything uses it, and is freed after (a sweep's
+# fine-tuned cells would otherwise pile up for the workbench's lifetime)
+_MODELS: weakref.WeakValueDictionary[tuple[Path, int, int], Pi0Model] = weakref.WeakValueDictionary()
 _MODELS_LOCK = threading.Lock()
 _MODEL_IDS: weakref.WeakKeyDictionary[Pi0Model, dict[Path, str]] = weakref.WeakKeyDictionary()
 _EXTRAS: weakref.WeakKeyDictionary[Pi0Model, dict[str, str]] = weakref.WeakKeyDictionary()
@@ -266,12 +268,12 @@ def load_model(session: Session | None, path: str | Path) -> Pi0Model:
     stat = path.stat() if path.exists() else None
     key = (path, stat.st_size if stat else -1, stat.st_mtime_ns if stat else -1)
     with _MODELS_LOCK:
-        if key not in _MODELS:
+        model = _MODELS.get(key)
+        if model is None:
             model, extras = load_checkpoint(path)
             model.eval()
-            _MODELS[key] = (model, extras)
+            _MODELS[key] = model
             _EXTRAS[model], _PATHS[model] = extras, path
-        model = _MODELS[key][0]
     if session is not None:
         model_id(session, model)
     return model
@@ -560,18 +562,15 @@ def _compute_episode(
         "layers": layers,
         "places": places,
     }
-    parts: dict[str, list[np.ndarray]] = {}
+    T = stop - start
+    per_frame: dict[str, np.ndarray] = {}  # [T, ...] each, filled batch by batch
     fixed: dict[str, np.ndarray] = {}
-    skill_id = None
     if SKILL_KEY in frames.source.features:
         ids = frames.source.read_episode(episode, [SKILL_KEY])[SKILL_KEY]
-        skill_id = np.asarray(ids, dtype=np.int64).reshape(-1)
+        per_frame["skill_id"] = np.asarray(ids, dtype=np.int64).reshape(-1)
 
-    def merged() -> dict[str, np.ndarray]:
-        tensors = {k: np.concatenate(v) for k, v in parts.items()} | fixed
-        if skill_id is not None:
-            tensors["skill_id"] = skill_id[: len(tensors["attn"])]
-        return tensors
+    def first(done: int) -> dict[str, np.ndarray]:  # views of the first `done` frames: no copy per batch
+        return {k: v[:done] for k, v in per_frame.items()} | fixed
 
     batches = range(start, stop, spec.batch_size)
     for b0 in tqdm(batches, desc=f"episode {episode}", disable=not progress, leave=False, unit="batch"):
@@ -581,18 +580,19 @@ def _compute_episode(
         out = run_batch(model, batch.observation, noise, spec, maps)
         if "actions" in out:
             out["actions"] = torch.from_numpy(processor.env_action(out["actions"]))
+        lo, hi = b0 - start, min(b0 + spec.batch_size, stop) - start
         for key, value in (out | _targets(batch, model)).items():
             if key in ("attn_heads", "depth_heads"):
                 fixed[key] = value.numpy()
                 continue
-            value = value.numpy()
             # attention maps are probabilities: float16 keeps them (~1 MB per frame for a full pi0 otherwise)
-            parts.setdefault(key, []).append(value.astype(np.float16) if key.endswith("attn") else value)
-        if on_batch is not None:
-            done = min(b0 + spec.batch_size, stop) - start
-            if on_batch(done, stop - start, EpisodeRecord.from_tensors(merged(), meta)) is False:
-                return None
-    tensors = merged()
+            dtype = np.float16 if key.endswith("attn") else value.numpy().dtype
+            if key not in per_frame:
+                per_frame[key] = np.zeros((T, *value.shape[1:]), dtype)
+            per_frame[key][lo:hi] = value.numpy()
+        if on_batch is not None and on_batch(hi, T, EpisodeRecord.from_tensors(first(hi), meta)) is False:
+            return None
+    tensors = first(T)
     check_no_nan(tensors, f"the extraction of episode {episode}")
     return tensors, meta
 

@@ -241,6 +241,9 @@ def analyse(
     path = resolve(path)
     model = load_model(session, path)
     frames = open_frames(data, model)
+    num_steps = 1 if spec.steps == "first" else spec.num_steps or model.config.num_steps
+    if isinstance(step, int) and not 0 <= step < num_steps:  # said before the extraction, not after it
+        raise UserError(f"step {step} is past the {num_steps} denoising steps recorded; pass 0..{num_steps - 1}")
     started = time.perf_counter()
     records = extract(model, frames, session, spec, episodes=episodes, step=step, progress=progress)
     extract_seconds = time.perf_counter() - started

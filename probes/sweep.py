@@ -20,6 +20,7 @@ local process pool by default and as Ray tasks with `ray_address`; results are d
 from __future__ import annotations
 
 import concurrent.futures
+import copy
 import dataclasses
 import math
 import multiprocessing
@@ -307,12 +308,11 @@ def _finetune(fn: FinetuneFn, model, data, config: SweepConfig, level: float, de
     }
     if config.factor != "depth":
         return fn(model, data, **kwargs)
-    clean = model.depth_encoder
-    model.depth_encoder = NoisyDepthEncoder(clean, level, config.seed, depth_stats)
-    try:
-        tuned = fn(model, data, **kwargs)
-    finally:
-        model.depth_encoder = clean
+    # the noisy encoder goes on a copy: `model` is the process's one object for its checkpoint (the workbench
+    # may be drawing from it meanwhile)
+    clean, noisy = model.depth_encoder, copy.deepcopy(model)
+    noisy.depth_encoder = NoisyDepthEncoder(clean, level, config.seed, depth_stats)
+    tuned = fn(noisy, data, **kwargs)
     tuned.depth_encoder = clean  # the checkpoint keeps the clean encoder; measure and evaluate mix it again
     return tuned
 

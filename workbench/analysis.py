@@ -7,6 +7,7 @@ number the probe report gives for the same checkpoint, episode, frame and denois
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -54,6 +55,17 @@ class ModelHandle:
         for the layers; a session the report filled with every layer serves it, `extract.cached_episode`)."""
         return extract.ExtractSpec(layers=self.layers)
 
+    @functools.cached_property
+    def depth_feature_shape(self) -> tuple[int, int] | None:
+        """(h, w) of the depth encoder's feature map for a model image (None without depth heads); once per
+        checkpoint, not per drawn frame."""
+        if not self.model.guidance.uses_depth:
+            return None
+        S = self.image_size
+        with torch.no_grad():
+            feats = self.model.depth_encoder.features(torch.zeros(1, 3, S, S))
+        return int(feats.shape[-2]), int(feats.shape[-1])
+
     @property
     def image_size(self) -> int:
         return self.model.config.vision.image_size
@@ -63,11 +75,12 @@ class ModelHandle:
         return self.model.config.vision.patch_size
 
     def heads(self, group: str) -> tuple[int, ...]:
-        """Head indices of a group ("all" or one of object / skill / depth / free)."""
+        """Head indices of a group ("all" or one of object / skill / depth / free): the report's partition
+        (`probes.grounding.head_groups`), so the overlay of a group and its numbers cover the same heads."""
         N = self.model.config.expert.num_heads
         if group == "all":
             return tuple(range(N))
-        return self.model.guidance.heads(group, N)
+        return tuple(h for h, g in enumerate(head_groups(self.model.guidance, N)) if g == group)
 
     @property
     def groups(self) -> list[str]:
@@ -105,17 +118,6 @@ def sample(
     return extract.sample(handle.model, handle.frames, episode, frames, intervene, seed=handle.spec.seed)
 
 
-def depth_feature_shape(handle: ModelHandle) -> tuple[int, int] | None:
-    """(h, w) of the depth encoder's feature map for a model image, or None without depth heads."""
-    model = handle.model
-    if not model.guidance.uses_depth:
-        return None
-    S = handle.image_size
-    with torch.no_grad():
-        feats = model.depth_encoder.features(torch.zeros(1, 3, S, S))
-    return int(feats.shape[-2]), int(feats.shape[-1])
-
-
 def frame_object_mass(rec: extract.EpisodeRecord, handle: ModelHandle, t: int, step: int) -> np.ndarray | None:
     """[V] the object heads' mass inside the mask on each camera at frame t (sums to the paper's m), mean over
     the guided layers; None for a frame without a valid mask (the loss's rule) or a model without object
@@ -124,8 +126,7 @@ def frame_object_mass(rec: extract.EpisodeRecord, handle: ModelHandle, t: int, s
     if not record.object_valid[t].any():
         return None
     rows = record.rows(handle.layers)
-    groups = head_groups(handle.model.guidance, record.attn_heads.shape[1])
-    heads = [h for h, g in enumerate(groups) if g == "object" and record.attn_heads[rows, h].all()]
+    heads = [h for h in handle.heads("object") if record.attn_heads[rows, h].all()]
     if not heads:
         return None
     return object_mass_by_view(record, slice(t, t + 1))[0, rows][:, heads].mean((0, 1))

@@ -73,10 +73,13 @@ def export_rrd(wb, e: int, path: Path, progress=None) -> Path:
     stream.log("metrics/instruction", rr.TextDocument(episode.info.instruction), static=True)
     dims = ["dx", "dy", "dz", "grip"][: episode.actions.shape[1]]
     A = handle.model.config.action_horizon
+    probs = None if rec is None else skill_probs(rec)  # [T, C], once for the episode
     for t in range(episode.length):
         stream.set_time("frame", sequence=t)
         stream.set_time("time", duration=t / wb.source.fps)
         frame_view = dataclasses.replace(view, frame=t)
+        analysed = rec is not None and t < rec.num_frames
+        mass = frame_object_mass(rec, handle, t, view.step) if analysed else None  # [V], every camera
         for v, cam in enumerate(cams):
             rgb = episode.cameras[cam][t]
             stream.log(f"cameras/{cam}/rgb", rr.Image(rgb).compress(jpeg_quality=90))
@@ -92,7 +95,6 @@ def export_rrd(wb, e: int, path: Path, progress=None) -> Path:
                     f"cameras/{cam}/mask",
                     rr.SegmentationImage(episode.masks[cam][t], opacity=0.35, draw_order=2.0),
                 )
-                mass = frame_object_mass(rec, handle, t, view.step) if heat is not None else None
                 if mass is not None:  # the paper's m of the object heads, the part on this camera
                     stream.log(f"metrics/object_mass/{cam}", rr.Scalars(float(mass[v])))
         if camera is not None:
@@ -108,10 +110,9 @@ def export_rrd(wb, e: int, path: Path, progress=None) -> Path:
             colours.append((255, 140, 0))
             for d, name in enumerate(dims):
                 stream.log(f"actions/predicted/{name}", rr.Scalars(float(rec.actions[t, 0, d])))
-            if rec.skill_logits is not None:
-                probs = skill_probs(rec)[t]
-                stream.log("metrics/skill/confidence", rr.Scalars(float(probs.max())))
-                stream.log("metrics/skill/predicted", rr.Scalars(float(probs.argmax())))
+            if probs is not None:
+                stream.log("metrics/skill/confidence", rr.Scalars(float(probs[t].max())))
+                stream.log("metrics/skill/predicted", rr.Scalars(float(probs[t].argmax())))
         for d, name in enumerate(dims):
             stream.log(f"actions/expert/{name}", rr.Scalars(float(episode.actions[t, d])))
         if episode.skill_ids is not None:

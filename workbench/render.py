@@ -11,7 +11,7 @@ import threading
 
 import numpy as np
 
-from workbench import analysis, overlay
+from workbench import overlay
 
 DISPLAY_SIZE = 224  # camera images are shown upscaled (nearest) to about this size
 RENDER_CACHE = 400  # rendered images kept (150 KB each at 224 px): two cameras x two checkpoints x 100 frames
@@ -50,7 +50,7 @@ class Renderer:
             if cam != 0:
                 return None  # the depth heads read the front camera's depth features only
             tokens = rec.depth_attn[view.frame, step][rows][:, list(heads)].astype(np.float32).mean((0, 1))
-            feat_h, _ = analysis.depth_feature_shape(handle)
+            feat_h, _ = handle.depth_feature_shape
             stride = handle.image_size // feat_h
             grid = handle.model.guidance.depth_grid
             # depth attention sums to 1 over the Td tokens: x Td is "x uniform"

@@ -146,3 +146,16 @@ def test_sweep_script_rejects_bad_levels_without_a_traceback(setup, tmp_path):
     )
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert proc.stderr.startswith("error: sweep levels must be") and sweep_main is not None
+
+
+def test_a_step_the_extraction_does_not_record_is_refused_before_any_work(setup, tmp_path, capsys):
+    root, data = setup
+    common = ["report", "--ckpt", str(root / "guidedvla.safetensors"), "--data", str(data)]
+    for extra, words in (
+        (["--step", "foo"], "must be first, mean or a denoising step index"),
+        (["--step", "3", "--capture-steps", "first"], "drop --capture-steps first"),
+        (["--step", "12"], "past the 10 denoising steps"),
+    ):
+        assert probe_main([*common, "--out", str(tmp_path / "out"), *extra, "--quiet"]) == 2
+        assert words in capsys.readouterr().err
+    assert not (tmp_path / "out" / "session" / "cache").exists()  # nothing was extracted

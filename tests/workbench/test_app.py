@@ -433,7 +433,7 @@ def test_the_workbench_shows_the_report_object_mass_and_reads_its_records_withou
         )
         step = wb.record(0, 1).at("first")
         m, _, valid = frame_masses(step)
-        rows = list(probe_layers(handle.model.guidance, handle.model.config.expert.depth))
+        rows = step.rows(probe_layers(handle.model.guidance, handle.model.config.expert.depth))
         t = int(np.flatnonzero(valid)[0])
         shown = frame_object_mass(wb.record(0, 1), handle, t, step=0).sum()
         assert shown == pytest.approx(float(m[t, rows][:, [0, 1]].mean()), abs=1e-6)
@@ -474,3 +474,19 @@ def test_replay_scene_and_heads_values_the_page_could_not_offer_are_told_and_not
     finally:
         replay.speed.value, scene.size.value, heads.group.value = "1x", 0.006, workbench.view.group
         workbench.notify("")
+
+
+def test_a_what_if_computes_the_frame_on_screen_at_the_click(workbench):
+    from workbench import inputs
+
+    panel = workbench.panels["whatif"]
+    workbench.set_frame(2)
+    panel.zero.value = "object"
+    try:
+        assert inputs.submit_checked(workbench, "whatif", panel._read, panel._compute)
+        workbench.set_frame(4)  # moving on before the job runs does not change what it computes
+        assert workbench.worker.wait_idle(60)
+        assert panel.result.content.startswith("frame 2, edits: ScaleHeads")
+        assert "mean |Δa| per step" in panel.result.content
+    finally:
+        panel.zero.value = "none"

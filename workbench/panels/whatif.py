@@ -40,8 +40,14 @@ class WhatIfPanel:
         self.result = gui.add_markdown("")
         self.plot = gui.add_plotly(go.Figure(), aspect=1.4)
         self.run.on_click(
-            lambda _: inputs.submit_checked(wb, "whatif", self.controls.values, self._compute, first=True)
+            lambda _: inputs.submit_checked(wb, "whatif", self._read, self._compute, first=True)
         )
+
+    def _read(self) -> tuple[int, int, dict]:
+        """(episode, frame, checked values) at the click: the job computes what was on screen then."""
+        with self.wb.lock:
+            e, t = self.wb.view.episode, self.wb.view.frame
+        return e, t, self.controls.values()
 
     def interventions(self, episode, t: int, values: dict) -> list:
         """The edits that `values` (the checked `self.controls.values()`) ask for at frame t."""
@@ -64,11 +70,13 @@ class WhatIfPanel:
             edits.append(ControlOff())
         return edits
 
-    def _compute(self, ticket, values: dict) -> None:
+    def _compute(self, ticket, target: tuple[int, int, dict]) -> None:
         wb = self.wb
-        handle, episode, t = wb.models[0], wb.episode(), wb.view.frame
+        e, t, values = target
+        handle, episode = wb.models[0], wb.episode(e)
         edits = self.interventions(episode, t, values)
-        e = episode.info.index
+        # sampled here at batch 1 like the edit, not read from the record (sampled in batches): float32
+        # rounding with the batch would show as a change
         original = analysis.sample(handle, e, [t])[0]
         edited = analysis.sample(handle, e, [t], edits)[0] if edits else original
         if ticket.stale:
