@@ -23,6 +23,8 @@ from typing import Any
 
 import numpy as np
 
+from guidedvla.errors import UserError
+
 TEMP_TAG = ".tmp-"
 _TEMP_RE = re.compile(r"^\..+\.tmp-(\d+)-[0-9a-f]+")
 # safetensors metadata key listing the tensors that were numpy arrays, so a load gives back what was saved
@@ -128,12 +130,16 @@ def to_jsonable(obj: Any) -> Any:
     raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
 
 
+class NonFiniteJsonError(UserError, ValueError):
+    """A value to write as JSON holds NaN or infinity (one sentence for the user; a ValueError for callers)."""
+
+
 def dumps_json(obj: Any, *, indent: int | None = 2, what: str = "value") -> str:
     """JSON text of `obj`; NaN or infinity (which JSON cannot hold) is refused in a sentence naming `what`."""
     try:
         return json.dumps(obj, indent=indent, default=to_jsonable, allow_nan=False, ensure_ascii=False)
     except ValueError as err:
-        raise ValueError(
+        raise NonFiniteJsonError(
             f"cannot write {what}: it contains NaN or infinity, which JSON cannot hold; store None instead"
         ) from err
 

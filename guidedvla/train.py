@@ -41,6 +41,7 @@ VARIANTS = ("pi0", "object", "skill", "depth", "all", "mixture")
 _COUNTS = ("batch_size", "val_every", "val_batches", "ckpt_every", "log_every")
 _AMOUNTS = ("stage1_steps", "stage2_steps", "warmup_steps", "augment_shift", "seed", "threads")
 _RATES = ("lr", "stage2_lr", "weight_decay", "grad_clip", "stage1_ema")
+_OPTIONAL = ("sample_seed", "skill_num_classes")  # None, or a whole number
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,9 +84,11 @@ class TrainConfig:
             raise UserError(f"unknown variant {self.variant!r}; choose one of {', '.join(VARIANTS)}")
         # a config file is input like the command line: a zero batch or a NaN learning rate is refused here,
         # not found as a crash or a diverged run hours later
-        for names, least in ((_COUNTS, 1), (_AMOUNTS, 0)):
+        for names, least, optional in ((_COUNTS, 1, False), (_AMOUNTS, 0, False), (_OPTIONAL, 0, True)):
             for name in names:
                 value = getattr(self, name)
+                if optional and value is None:
+                    continue
                 if not isinstance(value, int) or isinstance(value, bool) or value < least:
                     raise UserError(
                         f"{name}={value!r} in the training config must be a whole number >= {least}"

@@ -272,3 +272,15 @@ def test_bad_guidance_overrides_and_an_unreadable_run_json_are_one_sentence(tmp_
     (out / "run.json").write_text("[1, 2]")  # valid JSON, not the settings object
     with pytest.raises(UserError, match="cannot be resumed safely"):
         train(_cfg(variant="pi0", stage1_steps=1, stage2_steps=0), data, out, progress=False)
+
+
+def test_optional_numbers_of_a_config_file_and_nan_in_written_json_are_one_sentence(tmp_path):
+    from guidedvla.atomic import atomic_write_json
+    from guidedvla.train import TrainConfig
+
+    for field, value in (("sample_seed", -1), ("skill_num_classes", 2.5)):
+        with pytest.raises(UserError, match=f"{field}="):
+            TrainConfig(**{field: value})
+    with pytest.raises(UserError, match="NaN or infinity"):
+        atomic_write_json(tmp_path / "r.json", {"success": float("nan")})
+    assert not list(tmp_path.iterdir())  # nothing half-written
