@@ -132,8 +132,10 @@ def frame_object_mass(rec: extract.EpisodeRecord, handle: ModelHandle, t: int, s
     return object_mass_by_view(record, slice(t, t + 1))[0, rows][:, heads].mean((0, 1))
 
 
-def skill_probs(rec: extract.EpisodeRecord) -> np.ndarray | None:
-    """[T, C] the skill head's distribution per frame at the last denoising step (None without a skill head)."""
+def skill_probs(rec: extract.EpisodeRecord, step: int) -> np.ndarray | None:
+    """[T, C] the skill head's distribution per frame at denoising `step` (the last recorded one if the record
+    holds fewer), or None without a skill head."""
     if rec.skill_logits is None:
         return None
-    return torch.softmax(torch.from_numpy(rec.skill_logits[:, -1]).float(), -1).numpy()
+    logits = rec.skill_logits[:, min(step, rec.num_steps - 1)]
+    return torch.softmax(torch.from_numpy(logits).float(), -1).numpy()

@@ -73,7 +73,7 @@ def export_rrd(wb, e: int, path: Path, progress=None) -> Path:
     stream.log("metrics/instruction", rr.TextDocument(episode.info.instruction), static=True)
     dims = ["dx", "dy", "dz", "grip"][: episode.actions.shape[1]]
     A = handle.model.config.action_horizon
-    probs = None if rec is None else skill_probs(rec)  # [T, C], once for the episode
+    probs = None if rec is None else skill_probs(rec, view.step)  # [T, C], once for the episode
     for t in range(episode.length):
         stream.set_time("frame", sequence=t)
         stream.set_time("time", duration=t / wb.source.fps)

@@ -245,6 +245,9 @@ class Workbench:
         with self.lock:
             for k, v in changes.items():
                 setattr(self.view, k, v)
+        for panel in self.panels.values():  # panels that draw more than the frame follow the view too
+            if hasattr(panel, "on_view"):
+                panel.on_view(self, changes)
         self.render()
 
     def notify(self, message: str) -> None:

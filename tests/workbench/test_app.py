@@ -490,3 +490,17 @@ def test_a_what_if_computes_the_frame_on_screen_at_the_click(workbench):
         assert "mean |Δa| per step" in panel.result.content
     finally:
         panel.zero.value = "none"
+
+
+def test_the_skill_timeline_follows_the_denoising_step_on_screen(workbench):
+    panel, rec = workbench.panels["skill"], workbench.record(0, 0)
+    try:
+        for step in (0, 3):
+            workbench.update_view(step=step)
+            heat = panel.plot.figure.data[0]
+            expected = torch.softmax(torch.from_numpy(rec.skill_logits[:, step]).float(), -1).numpy()
+            np.testing.assert_allclose(np.asarray(heat.z), expected.T, rtol=1e-6)
+            assert f"denoising step {step}" in panel.plot.figure.layout.title.text
+        assert not np.allclose(rec.skill_logits[:, 0], rec.skill_logits[:, 3])  # the steps do differ
+    finally:
+        workbench.update_view(step=0)

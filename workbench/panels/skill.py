@@ -29,10 +29,15 @@ class SkillPanel:
     def on_episode(self, wb) -> None:
         self.refresh(wb)
 
+    def on_view(self, wb, changes: dict) -> None:
+        if "step" in changes:
+            self.refresh(wb)
+
     def refresh(self, wb) -> None:
         rec, episode = wb.record(0), wb.episode()
         fig = go.Figure()
-        probs = None if rec is None else skill_probs(rec)  # [T, C] at the last denoising step
+        step = wb.view.step
+        probs = None if rec is None else skill_probs(rec, step)  # [T, C] at the view's denoising step
         if probs is not None:
             names = self.class_names(wb, probs.shape[1])
             fig.add_trace(
@@ -48,7 +53,9 @@ class SkillPanel:
                         name="label",
                     )
                 )
-            fig.update_layout(title="skill head p(skill | frame) vs label", xaxis_title="frame")
+            fig.update_layout(
+                title=f"skill head p(skill | frame) at denoising step {step} vs label", xaxis_title="frame"
+            )
         else:
             fig.update_layout(title="no skill head in this checkpoint" if rec is not None else "analysing…")
         fig.update_layout(margin={"l": 60, "r": 10, "t": 40, "b": 30}, showlegend=False)
