@@ -19,7 +19,6 @@ from pathlib import Path
 
 import torch
 from safetensors import SafetensorError, safe_open
-from safetensors.torch import load_file
 
 from guidedvla import config as _config
 from guidedvla.atomic import save_tensors
@@ -53,9 +52,9 @@ def read_safetensors(path: Path, what: str = "checkpoint") -> tuple[dict[str, to
     if not path.exists():
         raise UserError(f"{what} {path} does not exist; check the path")
     try:
-        with safe_open(str(path), framework="pt") as f:
+        with safe_open(str(path), framework="pt") as f:  # one open: the metadata and the tensors
             meta = f.metadata() or {}
-        tensors = load_file(str(path))
+            tensors = {key: f.get_tensor(key) for key in f.keys()}  # noqa: SIM118 (safe_open is not a dict)
     except (SafetensorError, OSError, ValueError) as err:
         raise UserError(
             f"{what} {path} is not a readable safetensors file (truncated or corrupt?): {err}"

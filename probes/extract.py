@@ -226,13 +226,6 @@ class EpisodeRecord:
         }
         return StepRecord(step=step, **shared, **{name: read(name) for name in _STEP_FIELDS})
 
-    def tensors(self) -> dict[str, np.ndarray]:
-        return {
-            f.name: getattr(self, f.name)
-            for f in dataclasses.fields(self)
-            if isinstance(getattr(self, f.name), np.ndarray)
-        }
-
     @classmethod
     def from_tensors(cls, tensors: dict[str, Any], meta: dict[str, Any]) -> EpisodeRecord:
         arrays = {k: np.asarray(v) for k, v in tensors.items()}
