@@ -146,7 +146,7 @@ class DA3Config:
         pos_grid = round(pos_tokens**0.5)
         small = cls.small()
         has_camera = prefix + "camera_token" in tensors
-        return cls(
+        fields = dict(
             embed_dim=embed_dim,
             depth=depth,
             num_heads=num_heads,
@@ -161,6 +161,10 @@ class DA3Config:
             rope_frequency=small.rope_frequency,
             layer_scale=prefix + "blocks.0.ls1.gamma" in tensors,
         )
+        try:
+            return cls(**fields)
+        except ValueError as e:  # e.g. fewer blocks than DA3-Small's feature layers need
+            raise UserError(f"the DA3 backbone in {source} does not fit GuidedVLA: {e}.") from None
 
 
 def _rope_angles(positions: torch.Tensor, head_dim: int, frequency: float) -> torch.Tensor:

@@ -103,6 +103,12 @@ def test_config_inference_refuses_num_heads_that_contradict_the_head_dim(officia
         DA3Config.from_state_dict(official_tensors["model"], num_heads=4)
 
 
+def test_config_inference_refuses_a_backbone_too_shallow_for_the_feature_layers(official_tensors):
+    shallow = {k: v for k, v in official_tensors["model"].items() if ".blocks.11." not in k}
+    with pytest.raises(UserError, match=r"ckpt\.safetensors does not fit GuidedVLA: feature_layers"):
+        DA3Config.from_state_dict(shallow, source="ckpt.safetensors")
+
+
 def _full_size_shapes(official: Path) -> dict[str, tuple[int, ...]]:
     shapes = {}
     for line in (official / "full_size_state_dict_keys.tsv").read_text().splitlines()[1:]:
