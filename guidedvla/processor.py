@@ -5,12 +5,18 @@ exactly what it was trained on (lerobot's configuration / modeling / processor s
 
     processor = processor_for(model.config, extras, dataset)   # the checkpoint's, else the dataset's stats
     obs = processor.observation({"front": rgb[B, H, W, 3], ...}, state[B, D], prompts)
-    raw = processor.env_action(chunk)                           # [B, horizon, 32] normalised -> [B, horizon, D]
+    raw = processor.env_action(chunk, state)                    # [B, horizon, 32] normalised -> [B, horizon, D]
 
 Images: uint8 RGB per camera short name, resized to the model's image size with `resize_frames` (the patch
 targets share its geometry), to [-1, 1] channels-first, camera-major in `cameras` order; slots past them are
 filled with -1 and masked out, as pi0 pads missing cameras. State and actions: mean/std normalised with the
 training data's stats and zero-padded to 32.
+
+Official (openpi) checkpoints: `Processor.openpi` reproduces openpi's pi0 LIBERO pipeline: PaliGemma SentencePiece
+prompts, images resized with padding (`resize_with_pad`), z-score stats with eps 1e-6, and on the way out
+Unnormalize + AbsoluteActions (the first `delta_action_dims` action dims are deltas to the state's, LIBERO's
+`extra_delta_transform`) + LiberoOutputs (the first `action_out_dims` dims). Such a processor knows no camera
+names (the checkpoint does not say); `processor_for` takes them from the dataset it reads.
 """
 
 from __future__ import annotations
@@ -28,7 +34,7 @@ from guidedvla.data import annotate
 from guidedvla.data.annotate import Normalizer
 from guidedvla.errors import UserError
 from guidedvla.observation import Observation
-from guidedvla.tokenizer import WordTokenizer
+from guidedvla.tokenizer import Tokenizer, WordTokenizer, check_vocab, tokenizer_from_json
 
 PROCESSOR_KEY = "processor"  # checkpoint extra holding `Processor.to_json()`
 TOKENIZER_KEY = "tokenizer"  # checkpoint extra holding a bare tokenizer (checkpoints without a processor)
@@ -84,20 +90,33 @@ def to_model_range(pixels: np.ndarray) -> np.ndarray:
 class Processor:
     """Raw frames <-> model inputs and outputs for one checkpoint (module docstring)."""
 
-    tokenizer: WordTokenizer
+    tokenizer: Tokenizer
     state_norm: Normalizer
     action_norm: Normalizer
-    cameras: tuple[str, ...] = ("front", "wrist")  # camera short names filling the first view slots
+    # camera short names filling the first view slots; () for an imported checkpoint: `processor_for` fills them
+    cameras: tuple[str, ...] = ("front", "wrist")
     num_views: int = 3
     max_token_len: int = 16
     image_size: int | None = None  # None: images are fed at their own size (the suite renders at model size)
+    pad_images: bool = False  # resize keeping the aspect ratio, padded with black (openpi `resize_with_pad`)
+    # the first n action dims are deltas to the state's first n (openpi DeltaActions / AbsoluteActions)
+    delta_action_dims: int = 0
+    action_out_dims: int | None = None  # raw action dims `env_action` returns; None: every dim of the stats
 
     def __post_init__(self):
         self.cameras = tuple(self.cameras)
-        if not self.cameras:
-            raise UserError("a processor needs at least one camera; the dataset has none")
         if len(self.cameras) > self.num_views:
             raise UserError(f"{len(self.cameras)} cameras do not fit the model's {self.num_views} view slots")
+        action_dims, state_dims = self.action_norm.mean.size, self.state_norm.mean.size
+        if not 0 <= self.delta_action_dims <= min(action_dims, state_dims):
+            raise UserError(
+                f"delta_action_dims={self.delta_action_dims} must lie in 0..{min(action_dims, state_dims)} (the "
+                "action and state dims of the stats)"
+            )
+        if self.action_out_dims is not None and not 0 < self.action_out_dims <= action_dims:
+            raise UserError(
+                f"action_out_dims={self.action_out_dims} must lie in 1..{action_dims} (the stats' dims)"
+            )
 
     @classmethod
     def from_stats(cls, stats: Mapping, tokenizer: WordTokenizer, **kwargs) -> Processor:
@@ -109,6 +128,35 @@ class Processor:
             **kwargs,
         )
 
+    @classmethod
+    def openpi(
+        cls,
+        tokenizer: Tokenizer,
+        state_norm: Normalizer,
+        action_norm: Normalizer,
+        *,
+        delta_action_dims: int = 6,
+        action_out_dims: int = 7,
+        num_views: int = 3,
+        max_token_len: int = 48,
+        image_size: int = 224,
+        cameras: Sequence[str] = (),
+    ) -> Processor:
+        """openpi's pi0 serving pipeline (the official LIBERO defaults: `make_bool_mask(6, -1)` deltas, 7 output
+        dims, 48 prompt tokens, 224 px padded resize); cameras () until `processor_for` names them."""
+        return cls(
+            tokenizer=tokenizer,
+            state_norm=state_norm,
+            action_norm=action_norm,
+            cameras=tuple(cameras),
+            num_views=num_views,
+            max_token_len=max_token_len,
+            image_size=image_size,
+            pad_images=True,
+            delta_action_dims=delta_action_dims,
+            action_out_dims=action_out_dims,
+        )
+
     @property
     def slot_keys(self) -> list[str | None]:
         """The dataset camera key of each of the model's view slots (None: an empty, masked slot)."""
@@ -116,6 +164,11 @@ class Processor:
 
     def images(self, rgb: Mapping[str, np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
         """uint8 [B, H, W, 3] per camera short name -> images [B, V, 3, S, S] in [-1, 1] and masks [B, V]."""
+        if not self.cameras:
+            raise UserError(
+                "this processor names no cameras (an imported checkpoint); read frames through "
+                "processor_for(config, extras, dataset), which takes the dataset's cameras"
+            )
         missing = [c for c in self.cameras if c not in rgb]
         if missing:
             raise UserError(f"the frames lack the camera(s) {missing} this checkpoint reads ({list(self.cameras)})")
@@ -124,7 +177,7 @@ class Processor:
         size = self.image_size or first.shape[1]
         pixels = np.zeros((B, self.num_views, size, size, 3), dtype=np.uint8)
         for v, cam in enumerate(self.cameras):
-            pixels[:, v] = resize_frames(np.asarray(rgb[cam]), size)
+            pixels[:, v] = resize_frames(np.asarray(rgb[cam]), size, self.pad_images)
         images = torch.from_numpy(to_model_range(pixels.transpose(0, 1, 4, 2, 3)))
         masks = torch.zeros(B, self.num_views, dtype=torch.bool)
         masks[:, : len(self.cameras)] = True
@@ -145,41 +198,87 @@ class Processor:
         rgb = {c: np.stack([f.rgb[c] for f in frames]) for c in self.cameras}
         return self.observation(rgb, np.stack([f.state for f in frames]), instructions)
 
-    def env_action(self, chunk: torch.Tensor) -> np.ndarray:
-        """[B, horizon, 32] normalised -> [B, horizon, D] raw actions (D: the dataset's action dims)."""
-        return np.asarray(
-            self.action_norm.unnormalize(chunk.detach().float().cpu().numpy()), dtype=np.float32
-        )
+    def env_action(self, chunk: torch.Tensor, state: np.ndarray | None = None) -> np.ndarray:
+        """[B, horizon, 32] normalised -> [B, horizon, D] raw actions (D: `action_out_dims`, else the dataset's
+        action dims). `state` [B, Ds], the raw state the chunk was predicted from, is needed when the first
+        `delta_action_dims` dims are deltas: openpi's AbsoluteActions adds the state as its Unnormalize returns
+        it (normalised and back, in float64)."""
+        actions = self.action_norm.unnormalize(chunk.detach().float().cpu().numpy())
+        if self.delta_action_dims:
+            if state is None:
+                raise UserError(
+                    f"this checkpoint predicts its first {self.delta_action_dims} action dims as deltas to the "
+                    "state; pass the state the chunk was predicted from to env_action"
+                )
+            n, norm = self.delta_action_dims, self.state_norm
+            state = np.asarray(state, dtype=np.result_type(norm.mean.dtype, np.float32))
+            if state.shape[-1] < n:
+                raise UserError(
+                    f"the state has {state.shape[-1]} dims; this checkpoint adds the first {n} to its actions"
+                )
+            state = state[..., :n]
+            round_trip = (state - norm.mean[:n]) / norm.scale[:n] * norm.scale[:n] + norm.mean[:n]
+            actions[..., :n] += round_trip[..., None, :]
+        return np.asarray(actions[..., : self.action_out_dims], dtype=np.float32)
+
+    def model_actions(self, actions: np.ndarray, state: np.ndarray) -> np.ndarray:
+        """Raw action chunks [..., horizon, D] and the raw state [..., Ds] they start from -> the model's
+        normalised targets [..., horizon, 32]: the first `delta_action_dims` dims made deltas to the state (openpi
+        DeltaActions, in the actions' own precision), then normalised; the inverse of `env_action`."""
+        deltas = np.array(actions, copy=True)
+        n = self.delta_action_dims
+        deltas[..., :n] -= np.asarray(state)[..., None, :n]
+        return self.action_norm.normalize(deltas)
 
     def to_json(self) -> str:
         return json.dumps(
             {
                 "tokenizer": json.loads(self.tokenizer.to_json()),
-                "state": {"mean": self.state_norm.mean.tolist(), "std": self.state_norm.std.tolist()},
-                "action": {"mean": self.action_norm.mean.tolist(), "std": self.action_norm.std.tolist()},
+                "state": _norm_json(self.state_norm),
+                "action": _norm_json(self.action_norm),
                 "cameras": list(self.cameras),
                 "num_views": self.num_views,
                 "max_token_len": self.max_token_len,
                 "image_size": self.image_size,
+                "pad_images": self.pad_images,
+                "delta_action_dims": self.delta_action_dims,
+                "action_out_dims": self.action_out_dims,
             }
         )
 
     @classmethod
     def from_json(cls, text: str) -> Processor:
         d = json.loads(text)
+        # processors saved before the openpi fields load with their defaults (float32 stats, no eps, no deltas)
         norm = {
-            k: Normalizer(np.array(d[k]["mean"], np.float32), np.array(d[k]["std"], np.float32))
+            k: Normalizer(
+                np.array(d[k]["mean"], d[k].get("dtype", "float32")),
+                np.array(d[k]["std"], d[k].get("dtype", "float32")),
+                eps=float(d[k].get("eps", 0.0)),
+            )
             for k in ("state", "action")
         }
         return cls(
-            tokenizer=WordTokenizer.from_json(json.dumps(d["tokenizer"])),
+            tokenizer=tokenizer_from_json(json.dumps(d["tokenizer"])),
             state_norm=norm["state"],
             action_norm=norm["action"],
             cameras=tuple(d["cameras"]),
             num_views=int(d["num_views"]),
             max_token_len=int(d["max_token_len"]),
             image_size=d.get("image_size"),
+            pad_images=bool(d.get("pad_images", False)),
+            delta_action_dims=int(d.get("delta_action_dims", 0)),
+            action_out_dims=d.get("action_out_dims"),
         )
+
+
+def _norm_json(norm: Normalizer) -> dict:
+    return {
+        "mean": norm.mean.tolist(),
+        "std": norm.std.tolist(),
+        "eps": norm.eps,
+        "dtype": str(norm.mean.dtype),
+    }
 
 
 def saved_processor(config, extras: Mapping[str, str], what: str) -> Processor:
@@ -192,6 +291,7 @@ def saved_processor(config, extras: Mapping[str, str], what: str) -> Processor:
             "written by `guidedvla train`, or save one with extras={'processor': processor.to_json()}"
         )
     processor = Processor.from_json(extras[PROCESSOR_KEY])
+    check_vocab(processor.tokenizer, config.vocab_size, f"{what}: its tokenizer")
     if len(processor.cameras) > config.num_cameras:
         raise UserError(
             f"{what}: its processor feeds {len(processor.cameras)} cameras to a model with "
@@ -214,11 +314,17 @@ def processor_for(config, extras: Mapping[str, str], dataset) -> Processor:
     """The processor of a checkpoint (model `config`, its string `extras`) reading `dataset` (a
     `LeRobotV3Dataset`): the one training wrote into the checkpoint (`saved_processor`), else the dataset's own
     stats, the checkpoint's bare tokenizer or the word tokenizer training would build over the dataset's tasks,
-    and the dataset's cameras (`dataset_cameras`). UserError when the checkpoint reads a camera the dataset
-    lacks."""
+    and the dataset's cameras (`dataset_cameras`); a saved processor naming no cameras (an imported checkpoint)
+    takes the dataset's. UserError when the checkpoint reads a camera the dataset lacks."""
     cameras = dataset_cameras(dataset)
+    if not cameras:
+        raise UserError(
+            f"dataset {dataset.root} has no cameras (observation.images.*); collect it with cameras"
+        )
     if PROCESSOR_KEY in extras:
         processor = saved_processor(config, extras, "the checkpoint")
+        if not processor.cameras:
+            processor.cameras = tuple(cameras[: config.num_cameras])
         missing = [c for c in processor.cameras if c not in cameras]
         if missing:
             raise UserError(
@@ -226,7 +332,7 @@ def processor_for(config, extras: Mapping[str, str], dataset) -> Processor:
             )
         return processor
     if TOKENIZER_KEY in extras:
-        tokenizer = WordTokenizer.from_json(extras[TOKENIZER_KEY])
+        tokenizer = tokenizer_from_json(extras[TOKENIZER_KEY])
     else:
         tokenizer = build_tokenizer(dataset.tasks, config.vocab_size, f"dataset {Path(dataset.root)}")
     return Processor.from_stats(

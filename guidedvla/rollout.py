@@ -294,7 +294,8 @@ def evaluate(
             with torch.no_grad():
                 chunk = policy.sample_actions(obs.to(device) if device else obs)
             t2 = time.perf_counter()
-            actions = processor.env_action(chunk)[:, :replan_every]
+            states = np.stack([slots[w]["frame"].state for w in active])  # delta actions are added to it
+            actions = processor.env_action(chunk, states)[:, :replan_every]
             timing["processor_s"] += (t1 - t0) + (time.perf_counter() - t2)
             timing["policy_s"] += t2 - t1
             chunks += 1

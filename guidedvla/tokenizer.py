@@ -1,17 +1,24 @@
 """Language tokenisers.
 
 pi0 uses PaliGemma's SentencePiece model (`encode(clean(prompt), add_bos=True) + encode("\\n")`, padded with id 0
-to max_len, see openpi `models/tokenizer.py`). That model file cannot be fetched here, so the built-in suite uses a
-word-level tokeniser whose vocabulary is stored inside the checkpoint; a real PaliGemma tokeniser can be used by
-pointing `SentencePieceTokenizer` at a local `tokenizer.model`.
+to max_len, see openpi `models/tokenizer.py`): `SentencePieceTokenizer`, loaded from a local `tokenizer.model` with
+`load_sentencepiece` (official checkpoints). The built-in suite trains with `WordTokenizer`, a word-level
+tokeniser whose vocabulary is stored inside the checkpoint. Both tokenise a batch the same way (`tokens, masks =
+tokenizer(prompts, max_len)`) and serialise to JSON with a "type" that `tokenizer_from_json` dispatches on.
 """
 
 from __future__ import annotations
 
+import base64
 import json
 import re
+from collections.abc import Sequence
+from pathlib import Path
 
+import sentencepiece
 import torch
+
+from guidedvla.errors import UserError
 
 PAD_ID = 0
 UNK_ID = 1
@@ -23,6 +30,18 @@ _SPECIALS = ["<pad>", "<unk>", "<bos>", "\n"]
 def clean_prompt(text: str) -> str:
     # openpi PaligemmaTokenizer: strip, "_" -> space, newline -> space
     return text.strip().replace("_", " ").replace("\n", " ")
+
+
+def pad_ids(sequences: Sequence[list[int]], max_len: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Right-padded token ids [B, max_len] (pad id 0) and validity masks; longer sequences are cut to max_len
+    (openpi: `tokens[:max_len]`, every mask entry True)."""
+    tokens = torch.full((len(sequences), max_len), PAD_ID, dtype=torch.long)
+    masks = torch.zeros((len(sequences), max_len), dtype=torch.bool)
+    for b, ids in enumerate(sequences):
+        ids = ids[:max_len]
+        tokens[b, : len(ids)] = torch.tensor(ids, dtype=torch.long)
+        masks[b, : len(ids)] = True
+    return tokens, masks
 
 
 class WordTokenizer:
@@ -49,13 +68,7 @@ class WordTokenizer:
 
     def __call__(self, texts: list[str], max_len: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Right-padded token ids [B, max_len] and validity masks; over-long prompts are truncated."""
-        tokens = torch.full((len(texts), max_len), PAD_ID, dtype=torch.long)
-        masks = torch.zeros((len(texts), max_len), dtype=torch.bool)
-        for b, text in enumerate(texts):
-            ids = self.encode(text)[:max_len]
-            tokens[b, : len(ids)] = torch.tensor(ids)
-            masks[b, : len(ids)] = True
-        return tokens, masks
+        return pad_ids([self.encode(t) for t in texts], max_len)
 
     def to_json(self) -> str:
         return json.dumps({"type": "word", "vocab": self.vocab})
@@ -66,3 +79,77 @@ class WordTokenizer:
         if data.get("type") != "word":
             raise ValueError(f"not a word tokenizer: type={data.get('type')!r}")
         return cls(data["vocab"][len(_SPECIALS) :])
+
+
+class SentencePieceTokenizer:
+    """A SentencePiece model (PaliGemma's `tokenizer.model` for official checkpoints) tokenising as openpi's
+    `PaligemmaTokenizer` does for pi0: `encode(clean_prompt(p), add_bos=True) + encode("\\n")`, right-padded with
+    id 0, cut at max_len. The model proto travels inside `to_json`, so a re-saved checkpoint needs no file."""
+
+    def __init__(self, proto: bytes):
+        self.proto = bytes(proto)
+        self._sp = sentencepiece.SentencePieceProcessor(model_proto=self.proto)
+
+    @property
+    def vocab_size(self) -> int:
+        return int(self._sp.vocab_size())
+
+    def encode(self, text: str) -> list[int]:
+        # "\n" is encoded on its own: pi0's "start of answer" token after the prompt
+        return list(self._sp.encode(clean_prompt(text), add_bos=True)) + list(self._sp.encode("\n"))
+
+    def __call__(self, texts: list[str], max_len: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Right-padded token ids [B, max_len] and validity masks; over-long prompts are truncated."""
+        return pad_ids([self.encode(t) for t in texts], max_len)
+
+    def to_json(self) -> str:
+        return json.dumps({"type": "sentencepiece", "model": base64.b64encode(self.proto).decode("ascii")})
+
+    @classmethod
+    def from_json(cls, text: str) -> SentencePieceTokenizer:
+        data = json.loads(text)
+        if data.get("type") != "sentencepiece":
+            raise ValueError(f"not a sentencepiece tokenizer: type={data.get('type')!r}")
+        return cls(base64.b64decode(data["model"]))
+
+
+Tokenizer = WordTokenizer | SentencePieceTokenizer
+_TYPES: dict[str, type[WordTokenizer] | type[SentencePieceTokenizer]] = {
+    "word": WordTokenizer,
+    "sentencepiece": SentencePieceTokenizer,
+}
+
+
+def tokenizer_from_json(text: str) -> Tokenizer:
+    """The tokenizer a checkpoint stored (`to_json` of either kind, told apart by its "type")."""
+    kind = json.loads(text).get("type")
+    if kind not in _TYPES:
+        raise UserError(
+            f"the checkpoint's tokenizer has type {kind!r}, not one of {sorted(_TYPES)}; re-save the checkpoint"
+        )
+    return _TYPES[kind].from_json(text)
+
+
+def load_sentencepiece(path: str | Path) -> SentencePieceTokenizer:
+    """The SentencePiece model at `path` (e.g. PaliGemma's `tokenizer.model`); UserError when the file is missing
+    or is not a SentencePiece model."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(
+            f"tokenizer file {path} does not exist; pass the PaliGemma tokenizer.model with --tokenizer"
+        )
+    try:
+        return SentencePieceTokenizer(path.read_bytes())
+    except RuntimeError:  # sentencepiece's error for a proto that does not parse
+        raise UserError(
+            f"{path} is not a SentencePiece model; pass the PaliGemma tokenizer.model with --tokenizer"
+        ) from None
+
+
+def check_vocab(tokenizer: Tokenizer, vocab_size: int, what: str) -> None:
+    """UserError when `tokenizer` (named `what`) can emit ids past the model's `vocab_size` embedding rows."""
+    if tokenizer.vocab_size > vocab_size:
+        raise UserError(
+            f"{what} has a vocabulary of {tokenizer.vocab_size} tokens but the model embeds only {vocab_size}; "
+            "use the tokenizer the checkpoint was trained with"
+        )

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import torch
 
 from guidedvla.config import GemmaConfig, GuidanceConfig, Pi0Config, SiglipConfig
@@ -48,3 +50,64 @@ def perturb_weights(model: torch.nn.Module, scale: float = 0.05, seed: int = 3) 
 def guided(variant: str = "all", base: Pi0Model | None = None, **kw) -> Pi0Model:
     base = base or Pi0Model(MINI).eval()
     return Pi0Model.from_pi0(base, GuidanceConfig(variant=variant, **kw)).eval()
+
+
+# LIBERO-style instructions: enough text for the SentencePiece trainer to fill a small vocabulary
+_SP_OBJECTS = (
+    "black bowl",
+    "plate",
+    "cream cheese",
+    "alphabet soup",
+    "ketchup",
+    "tomato sauce",
+    "butter",
+    "milk",
+)
+_SP_VERBS = ("pick up the", "put the", "open the", "close the", "turn on the", "push the")
+SP_SENTENCES = tuple(
+    f"{v} {o} and place it in the {p}" for v in _SP_VERBS for o in _SP_OBJECTS for p in _SP_OBJECTS
+)
+
+
+def sentencepiece_model(vocab_size: int = 64) -> bytes:
+    """A tiny SentencePiece model proto (what a `tokenizer.model` file holds), trained offline on LIBERO-style
+    instructions with PaliGemma's special ids (pad 0, eos 1, bos 2, unk 3), "\\n" one piece as in PaliGemma, no
+    dummy prefix; at most `vocab_size` pieces (64 fits MINI's embedding)."""
+    import io
+
+    import sentencepiece
+
+    proto = io.BytesIO()
+    sentencepiece.SentencePieceTrainer.train(
+        sentence_iterator=iter(SP_SENTENCES),
+        model_writer=proto,
+        vocab_size=vocab_size,
+        hard_vocab_limit=False,
+        pad_id=0,
+        eos_id=1,
+        bos_id=2,
+        unk_id=3,
+        user_defined_symbols=["\n"],
+        normalization_rule_name="identity",
+        add_dummy_prefix=False,
+        remove_extra_whitespaces=False,
+        num_threads=1,
+        minloglevel=2,
+    )
+    return proto.getvalue()
+
+
+def write_openpi_norm_stats(checkpoint_dir, repo: str, state, actions) -> Path:
+    """`checkpoint_dir/assets/<repo>/norm_stats.json` in openpi's layout from (mean, std) pairs of lists, with
+    q01/q99 filled in as openpi's files have them (pi0 never reads them)."""
+    import json
+
+    path = Path(checkpoint_dir) / "assets" / repo / "norm_stats.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    stats = {}
+    for key, (mean, std) in (("state", state), ("actions", actions)):
+        low = [m - 2 * s for m, s in zip(mean, std, strict=True)]
+        high = [m + 2 * s for m, s in zip(mean, std, strict=True)]
+        stats[key] = {"mean": list(mean), "std": list(std), "q01": low, "q99": high}
+    path.write_text(json.dumps({"norm_stats": stats}, indent=2))
+    return path

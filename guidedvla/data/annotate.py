@@ -122,11 +122,14 @@ def soft_skill_labels(skill_ids: np.ndarray, horizon: int, num_classes: int) -> 
 
 @dataclasses.dataclass(frozen=True)
 class Normalizer:
-    """Mean/std normalisation with a std floor and zero padding to the model's 32 dims, and its inverse."""
+    """Mean/std normalisation with a std floor and zero padding to the model's 32 dims, and its inverse.
+    `eps` is added to std (openpi's z-score: `(x - mean) / (std + 1e-6)`, no floor); the arithmetic runs in the
+    stats' precision (float64 for openpi's JSON stats, as openpi computes in numpy)."""
 
     mean: np.ndarray  # [D]
-    std: np.ndarray  # [D], already floored
+    std: np.ndarray  # [D], already floored (from_stats); openpi stats are not, they carry eps
     dim: int = MODEL_DIM
+    eps: float = 0.0
 
     @classmethod
     def from_stats(
@@ -144,19 +147,26 @@ class Normalizer:
             raise UserError(f"{key!r} has {mean.size} dims, more than the model's {dim}; use a larger model.")
         return cls(mean, std, dim)
 
+    @property
+    def scale(self) -> np.ndarray:
+        """The divisor of the z-score: std + eps."""
+        return self.std + self.std.dtype.type(self.eps) if self.eps else self.std
+
     def normalize(self, x: np.ndarray) -> np.ndarray:
-        """[..., D] raw -> [..., dim] normalised, zero-padded."""
-        x = np.asarray(x, dtype=np.float32)
+        """[..., d] raw -> [..., dim] float32 normalised, zero-padded; data with fewer dims than the stats uses
+        their first d (openpi cuts the stats to the data)."""
+        x = np.asarray(x, dtype=np.result_type(self.mean.dtype, np.float32))
+        d = min(x.shape[-1], self.mean.size)
         out = np.zeros((*x.shape[:-1], self.dim), dtype=np.float32)
-        out[..., : self.mean.size] = (x - self.mean) / self.std
+        out[..., :d] = (x - self.mean[: x.shape[-1]]) / self.scale[: x.shape[-1]]
         return out
 
     def unnormalize(self, y):
         """[..., dim] normalised (numpy or torch) -> [..., D] raw; the padding dims are dropped."""
         head = y[..., : self.mean.size]
         if isinstance(head, np.ndarray):
-            return head * self.std + self.mean
-        return head * torch.as_tensor(self.std).to(head) + torch.as_tensor(self.mean).to(head)
+            return head * self.scale + self.mean
+        return head * torch.as_tensor(self.scale).to(head) + torch.as_tensor(self.mean).to(head)
 
 
 def views_coverage(

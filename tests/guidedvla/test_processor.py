@@ -98,3 +98,148 @@ def test_a_saved_processor_is_fitted_to_the_model_it_feeds():
         saved_processor(dataclasses.replace(cfg, num_cameras=1), {"processor": saved.to_json()}, "ckpt")
     with pytest.raises(UserError, match="carries no 'processor' entry"):
         saved_processor(cfg, {}, "ckpt")
+
+
+# --- official (openpi) checkpoints: LIBERO transforms, imported processors --------------------------------
+
+LIBERO_STATE = ([0.1, -0.2, 1.5, 3.0, 0.0, -1.0, 0.02, -0.02], [0.3, 0.2, 0.1, 1.0, 0.5, 0.7, 0.01, 0.01])
+LIBERO_ACTIONS = ([0.01, 0.0, -0.03, 0.0, 0.0, 0.001, -0.2], [0.3, 0.4, 0.5, 0.03, 0.05, 0.07, 0.98])
+
+
+@pytest.fixture(scope="module")
+def openpi_processor(tmp_path_factory) -> Processor:
+    from guidedvla.openpi_assets import read_norm_stats
+    from guidedvla.tokenizer import SentencePieceTokenizer
+    from tests.helpers import sentencepiece_model, write_openpi_norm_stats
+
+    folder = tmp_path_factory.mktemp("official")
+    write_openpi_norm_stats(folder, "ybwowen/libero", LIBERO_STATE, LIBERO_ACTIONS)
+    state_norm, action_norm = read_norm_stats(folder)
+    return Processor.openpi(SentencePieceTokenizer(sentencepiece_model()), state_norm, action_norm)
+
+
+def openpi_outputs(chunk: np.ndarray, state: np.ndarray) -> np.ndarray:
+    """openpi's pi0 LIBERO path written out from its transforms: the normalised, padded state the policy hands
+    back with the actions, Unnormalize of both (stats padded with mean 0, std 1), AbsoluteActions with
+    make_bool_mask(6, -1), LiberoOutputs' first 7 dims."""
+    s_mean, s_std = np.array(LIBERO_STATE[0]), np.array(LIBERO_STATE[1])
+    a_mean, a_std = np.array(LIBERO_ACTIONS[0]), np.array(LIBERO_ACTIONS[1])
+    pad = lambda v, fill: np.concatenate([v, np.full(32 - v.size, fill)])  # noqa: E731
+    state_in = np.concatenate([(state - s_mean) / (s_std + 1e-6), np.zeros((len(state), 24))], -1)
+    state_out = state_in * (pad(s_std, 1.0) + 1e-6) + pad(s_mean, 0.0)
+    actions = chunk.astype(np.float32) * (pad(a_std, 1.0) + 1e-6) + pad(a_mean, 0.0)
+    mask = np.array([True] * 6 + [False])
+    actions[..., :7] += np.where(mask, state_out[..., :7], 0)[:, None, :]
+    return actions[..., :7]
+
+
+def test_an_openpi_processor_returns_absolute_actions_as_openpi_unnormalize_absolute_and_libero_outputs(
+    openpi_processor,
+):
+    rng = np.random.default_rng(0)
+    chunk = rng.normal(size=(2, 5, 32)).astype(np.float32)
+    state = rng.normal(size=(2, 8))
+    out = openpi_processor.env_action(torch.from_numpy(chunk), state)
+    assert out.shape == (2, 5, 7) and out.dtype == np.float32
+    np.testing.assert_array_equal(out, openpi_outputs(chunk, state).astype(np.float32))
+    # the gripper (dim 6) is absolute: it does not move with the state
+    moved = openpi_processor.env_action(torch.from_numpy(chunk), state + 1.0)
+    np.testing.assert_allclose(moved[..., :6] - out[..., :6], 1.0, rtol=0, atol=1e-5)
+    np.testing.assert_array_equal(moved[..., 6], out[..., 6])
+
+
+def test_model_actions_are_openpis_delta_actions_then_normalize_and_invert_env_action(openpi_processor):
+    rng = np.random.default_rng(1)
+    actions = rng.normal(size=(2, 5, 7)).astype(np.float32)
+    state = rng.normal(size=(2, 8)).astype(np.float32)
+    targets = openpi_processor.model_actions(actions, state)
+    deltas = actions.copy()
+    deltas[..., :6] -= state[:, None, :6]  # DeltaActions, in place in the data's float32
+    a_mean, a_std = np.array(LIBERO_ACTIONS[0]), np.array(LIBERO_ACTIONS[1])
+    np.testing.assert_array_equal(targets[..., :7], ((deltas - a_mean) / (a_std + 1e-6)).astype(np.float32))
+    assert targets.shape == (2, 5, 32) and not targets[..., 7:].any()
+    again = openpi_processor.env_action(torch.from_numpy(targets), state)
+    np.testing.assert_allclose(again, actions, rtol=0, atol=1e-5)
+
+
+def test_env_action_of_a_delta_processor_without_the_state_is_refused_in_one_sentence(openpi_processor):
+    with pytest.raises(UserError, match="first 6 action dims as deltas to the state; pass the state"):
+        openpi_processor.env_action(torch.zeros(1, 5, 32))
+    with pytest.raises(UserError, match="the state has 4 dims; this checkpoint adds the first 6"):
+        openpi_processor.env_action(torch.zeros(1, 5, 32), np.zeros((1, 4)))
+
+
+def test_an_openpi_processor_survives_the_checkpoint_round_trip_exactly(openpi_processor):
+    again = Processor.from_json(openpi_processor.to_json())
+    assert (again.delta_action_dims, again.action_out_dims, again.pad_images) == (6, 7, True)
+    assert (again.max_token_len, again.image_size, again.cameras) == (48, 224, ())
+    saved = (openpi_processor.state_norm, openpi_processor.action_norm)
+    for a, b in zip((again.state_norm, again.action_norm), saved, strict=True):
+        assert a.mean.dtype == np.float64 and a.eps == 1e-6
+        np.testing.assert_array_equal(a.mean, b.mean)
+        np.testing.assert_array_equal(a.std, b.std)
+    assert again.tokenizer.encode("put the milk") == openpi_processor.tokenizer.encode("put the milk")
+    chunk, state = torch.randn(1, 5, 32), np.ones((1, 8))
+    np.testing.assert_array_equal(again.env_action(chunk, state), openpi_processor.env_action(chunk, state))
+
+
+def test_a_processor_saved_before_the_openpi_fields_loads_as_it_did():
+    """The JSON `Processor.to_json` wrote before delta actions, output dims, padded resize and eps existed."""
+    import json
+
+    old = {
+        "tokenizer": json.loads(WordTokenizer.from_texts(["pick the red puck"]).to_json()),
+        "state": {"mean": [0.25] * 4, "std": [3.0] * 4},
+        "action": {"mean": [-1.0] * 4, "std": [0.5] * 4},
+        "cameras": ["front", "wrist"],
+        "num_views": 3,
+        "max_token_len": 16,
+        "image_size": 112,
+    }
+    processor = Processor.from_json(json.dumps(old))
+    assert (processor.delta_action_dims, processor.action_out_dims, processor.pad_images) == (0, None, False)
+    assert processor.action_norm.mean.dtype == np.float32 and processor.action_norm.eps == 0.0
+    chunk = torch.ones(1, 3, 32)
+    np.testing.assert_array_equal(processor.env_action(chunk), np.full((1, 3, 4), -0.5, np.float32))
+
+
+def test_an_imported_processor_without_cameras_takes_the_datasets_and_refuses_frames_before(
+    openpi_processor, dataset
+):
+    frames = {"front": np.zeros((1, SIZE, SIZE, 3), np.uint8)}
+    with pytest.raises(UserError, match="names no cameras .* processor_for"):
+        openpi_processor.observation(frames, np.zeros((1, 8)), ["push the red block"])
+    processor = processor_for(MINI, {"processor": openpi_processor.to_json()}, dataset)
+    assert processor.cameras == ("front", "wrist")
+    columns = dataset.read_episode(0, ["observation.state"])
+    rgb = {c: dataset.read_video(0, f"observation.images.{c}") for c in processor.cameras}
+    obs = processor.observation(rgb, columns["observation.state"], [dataset.task(0)] * 5)
+    assert obs.images.shape == (5, 3, 3, MINI.vision.image_size, MINI.vision.image_size)
+    assert obs.tokens[:, 0].eq(2).all()  # SentencePiece bos: the checkpoint's tokenizer, not a word one
+
+
+def test_a_checkpoint_whose_tokenizer_outgrows_the_models_embedding_is_refused_naming_both(openpi_processor):
+    import dataclasses
+
+    from guidedvla.processor import saved_processor
+
+    size = openpi_processor.tokenizer.vocab_size
+    with pytest.raises(UserError, match=rf"vocabulary of {size} tokens but the model embeds only 16"):
+        saved_processor(
+            dataclasses.replace(MINI, vocab_size=16), {"processor": openpi_processor.to_json()}, "ckpt"
+        )
+
+
+def test_pad_images_resizes_as_openpi_resize_with_pad_black_bars_and_all(openpi_processor):
+    import dataclasses
+
+    from guidedvla.processor import resize_frames
+
+    white = np.full((1, 32, 64, 3), 255, np.uint8)  # 2:1 frames: openpi pads top and bottom with black
+    processor = dataclasses.replace(openpi_processor, cameras=("front",), image_size=56)
+    images, _ = processor.images({"front": white})
+    expected = resize_frames(white, 56, pad=True)[0].transpose(2, 0, 1).astype(np.float32) / 127.5 - 1
+    np.testing.assert_allclose(images[0, 0].numpy(), expected, rtol=0, atol=1e-6)
+    assert images[0, 0, :, 0].eq(-1).all() and images[0, 0, :, 28].eq(1).all()
+    stretched, _ = dataclasses.replace(processor, pad_images=False).images({"front": white})
+    assert stretched[0, 0].eq(1).all()

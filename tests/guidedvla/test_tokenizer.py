@@ -1,0 +1,103 @@
+"""Tokenisers (guidedvla.tokenizer): the SentencePiece one tokenises as openpi's PaligemmaTokenizer does for pi0,
+survives the checkpoint round trip without its file, and bad files or vocabularies are one sentence."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import sentencepiece
+import torch
+
+from guidedvla.errors import UserError
+from guidedvla.tokenizer import (
+    SentencePieceTokenizer,
+    WordTokenizer,
+    check_vocab,
+    load_sentencepiece,
+    tokenizer_from_json,
+)
+from tests.helpers import sentencepiece_model
+
+
+@pytest.fixture(scope="module")
+def proto() -> bytes:
+    return sentencepiece_model()
+
+
+def openpi_ids(proto: bytes, prompt: str) -> list[int]:
+    """openpi PaligemmaTokenizer.tokenize for pi0, before padding, written out with sentencepiece directly."""
+    sp = sentencepiece.SentencePieceProcessor(model_proto=proto)
+    cleaned = prompt.strip().replace("_", " ").replace("\n", " ")
+    return sp.encode(cleaned, add_bos=True) + sp.encode("\n")
+
+
+def test_the_tiny_model_has_paligemmas_special_ids_and_a_single_newline_piece(proto):
+    sp = sentencepiece.SentencePieceProcessor(model_proto=proto)
+    assert (sp.pad_id(), sp.eos_id(), sp.bos_id(), sp.unk_id()) == (0, 1, 2, 3)
+    assert len(sp.encode("\n")) == 1 and sp.vocab_size() <= 64
+
+
+def test_sentencepiece_prompts_are_bos_first_the_newline_piece_last_and_zero_padded(proto):
+    tokenizer = SentencePieceTokenizer(proto)
+    prompt = "pick up the black bowl and place it in the plate"
+    ids = openpi_ids(proto, prompt)
+    tokens, masks = tokenizer([prompt, "open the milk"], max_len=len(ids) + 5)
+    newline = sentencepiece.SentencePieceProcessor(model_proto=proto).piece_to_id("\n")
+    assert tokens[0, : len(ids)].tolist() == ids and ids[0] == 2 and ids[-1] == newline
+    assert tokens[0, len(ids) :].eq(0).all() and masks[0].tolist() == [True] * len(ids) + [False] * 5
+    assert tokens.dtype == torch.long and masks.dtype == torch.bool
+    short = openpi_ids(proto, "open the milk")
+    assert tokens[1, : len(short)].tolist() == short and int(masks[1].sum()) == len(short)
+
+
+def test_sentencepiece_prompts_are_cleaned_as_openpi_cleans_them(proto):
+    tokenizer = SentencePieceTokenizer(proto)
+    assert tokenizer.encode("  pick_up the\nbutter ") == tokenizer.encode("pick up the butter")
+    assert tokenizer.encode("  pick_up the\nbutter ") == openpi_ids(proto, "  pick_up the\nbutter ")
+
+
+def test_an_overlong_sentencepiece_prompt_is_cut_at_max_len_newline_included_every_mask_true(proto):
+    tokenizer = SentencePieceTokenizer(proto)
+    prompt = "turn on the ketchup and place it in the tomato sauce"
+    ids = openpi_ids(proto, prompt)
+    tokens, masks = tokenizer([prompt], max_len=len(ids) - 2)
+    assert tokens[0].tolist() == ids[: len(ids) - 2] and masks.all()
+
+
+def test_a_sentencepiece_tokenizer_survives_json_without_its_file(proto, tmp_path):
+    tokenizer = load_sentencepiece(_write(tmp_path / "tokenizer.model", proto))
+    again = tokenizer_from_json(tokenizer.to_json())
+    assert (
+        isinstance(again, SentencePieceTokenizer)
+        and json.loads(tokenizer.to_json())["type"] == "sentencepiece"
+    )
+    prompts = ["put the plate and place it in the milk", "close the butter"]
+    for a, b in zip(tokenizer(prompts, 24), again(prompts, 24), strict=True):
+        assert torch.equal(a, b)
+    word = WordTokenizer.from_texts(["push the block"])
+    assert tokenizer_from_json(word.to_json()).vocab == word.vocab  # the same entry point for both kinds
+
+
+def test_a_tokenizer_json_of_an_unknown_type_is_refused_in_one_sentence():
+    with pytest.raises(UserError, match="type 'bpe'"):
+        tokenizer_from_json(json.dumps({"type": "bpe"}))
+
+
+def test_a_missing_or_non_sentencepiece_tokenizer_file_is_one_sentence_naming_it(tmp_path):
+    with pytest.raises(UserError, match=r"nowhere\.model does not exist"):
+        load_sentencepiece(tmp_path / "nowhere.model")
+    with pytest.raises(UserError, match=r"junk\.model is not a SentencePiece model"):
+        load_sentencepiece(_write(tmp_path / "junk.model", b"not a protobuf at all \x00\xff"))
+
+
+def test_a_tokenizer_larger_than_the_models_embedding_is_refused_naming_both_sizes(proto):
+    tokenizer = SentencePieceTokenizer(proto)
+    check_vocab(tokenizer, tokenizer.vocab_size, "tokenizer.model")  # fits exactly: accepted
+    with pytest.raises(UserError, match=rf"vocabulary of {tokenizer.vocab_size} tokens .* only 16"):
+        check_vocab(tokenizer, 16, "tokenizer.model")
+
+
+def _write(path, data: bytes):
+    path.write_bytes(data)
+    return path
