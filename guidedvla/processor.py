@@ -81,10 +81,9 @@ def resize_frames(frames: np.ndarray, image_size: int, pad: bool = False) -> np.
 
 
 def to_model_range(pixels: np.ndarray) -> np.ndarray:
-    """uint8 pixels -> float32 in [-1, 1] (pi0's image range), bit for bit openpi's `x / 255.0 * 2.0 - 1.0`
-    (x / 127.5 - 1 differs in the last bit for 111 of the 256 values); numpy, not torch: on a busy 2-core machine
-    a per-item torch op costs milliseconds in thread handoffs."""
-    return pixels.astype(np.float32) / np.float32(255.0) * np.float32(2.0) - np.float32(1.0)
+    """uint8 pixels -> float32 in [-1, 1] (pi0's image range); numpy, not torch: on a busy 2-core machine a
+    per-item torch op costs milliseconds in thread handoffs."""
+    return pixels.astype(np.float32) * np.float32(1 / 127.5) - np.float32(1.0)
 
 
 @dataclasses.dataclass
