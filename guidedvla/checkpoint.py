@@ -21,11 +21,13 @@ import torch
 from safetensors import SafetensorError, safe_open
 
 from guidedvla import config as _config
+from guidedvla import official
 from guidedvla.atomic import save_tensors
 from guidedvla.config import GemmaConfig, Pi0Config, SiglipConfig
 from guidedvla.errors import UserError
 from guidedvla.model import Pi0Model
 from guidedvla.observation import require_finite
+from guidedvla.processor import PROCESSOR_KEY
 
 FORMAT_KEY, CONFIG_KEY = "guidedvla.format", "guidedvla.config"
 PALI = "paligemma_with_expert.paligemma."
@@ -62,6 +64,15 @@ def read_safetensors(path: Path, what: str = "checkpoint") -> tuple[dict[str, to
     for key, tensor in tensors.items():  # NaN weights would only show up as all-NaN actions
         require_finite(tensor, f"{what} {path} tensor {key}", "the file is corrupt or from a diverged run")
     return tensors, meta
+
+
+def _is_official_file(path: Path) -> bool:
+    """Whether a safetensors file's keys are in the official GuidedVLA layout (reads the header only)."""
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            return official.is_official(dict.fromkeys(f.keys()))
+    except (SafetensorError, OSError, ValueError):
+        return False  # read_safetensors says what is wrong with it
 
 
 def _load_into(model: Pi0Model, state: dict[str, torch.Tensor], source: Path) -> Pi0Model:
@@ -112,12 +123,14 @@ def infer_config(
 
     def gemma(prefix: str, width: int) -> GemmaConfig:
         layer0 = prefix + "layers.0."
-        head_dim = state[layer0 + "self_attn.k_proj.weight"].shape[0]
+        # an official GuidedVLA expert layer keeps the pretrained attention under self_attn.origin
+        attn = layer0 + ("self_attn.origin." if layer0 + "self_attn.origin.k_proj.weight" in state else "self_attn.")
+        head_dim = state[attn + "k_proj.weight"].shape[0]
         return GemmaConfig(
             width=width,
             depth=_count(state, prefix + "layers."),
             mlp_dim=state[layer0 + "mlp.gate_proj.weight"].shape[0],
-            num_heads=state[layer0 + "self_attn.o_proj.weight"].shape[1] // head_dim,
+            num_heads=state[attn + "o_proj.weight"].shape[1] // head_dim,
             num_kv_heads=1,
             head_dim=head_dim,
         )
@@ -214,16 +227,84 @@ def import_pi0(
     return _load_into(Pi0Model(config), state, path)
 
 
-def load_checkpoint(path: str | Path) -> tuple[Pi0Model, dict[str, str]]:
-    """Our checkpoint -> (model, extras); an openpi / lerobot pi0 checkpoint -> (plain pi0 model, {}).
-    `demo:pi0` / `demo:guidedvla` name the shipped demo checkpoints."""
+def import_official(
+    folder: str | Path, tokenizer: str | Path | None = None
+) -> tuple[Pi0Model, dict[str, str]]:
+    """An official GuidedVLA checkpoint folder -> (model, extras) (`guidedvla.official` says how the config is
+    inferred). extras hold the serving processor (openpi norm stats, LIBERO delta actions, the PaliGemma
+    SentencePiece tokenizer from `tokenizer` or beside the weights) when the folder has norm stats and a
+    tokenizer is found; without them the model loads for inspection and the data-reading commands say what is
+    missing."""
+    folder = Path(folder)
+    weights = folder / "model.safetensors"
+    state, _ = read_safetensors(weights)
+    state = official.drop_unused(state)
+    _fill_tied(state)
+    config, guidance = official_config(state, weights, official.official_hints(folder))
+    model = _load_into(Pi0Model(config, guidance), state, weights)
+    extras = {official.SOURCE_KEY: "official"}
+    processor = official_processor(folder, config, tokenizer)
+    if processor is not None:
+        extras[PROCESSOR_KEY] = processor.to_json()
+    return model, extras
+
+
+def official_config(
+    state: dict[str, torch.Tensor], path: Path, hints: dict | None = None
+) -> tuple[Pi0Config, _config.GuidanceConfig]:
+    """The (model, guidance) configs of an official state dict (any device, meta included), `hints` as
+    `official.official_hints`; UserError naming `path` and the keys when they cannot be mapped."""
+    hints = hints or {}
+    try:
+        config = infer_config(state, vision_heads=hints.get("vision_heads"))
+    except KeyError as err:
+        raise UserError(f"official checkpoint {path} lacks the pi0 tensor {err.args[0]}") from None
+    config = official.base_config(config, hints)
+    ex = config.expert
+    return config, official.guidance_from_keys(state, ex.depth, ex.num_heads, ex.head_dim, path, hints)
+
+
+def official_processor(folder: Path, config: Pi0Config, tokenizer: str | Path | None):
+    """The official serving pipeline of a checkpoint folder, or None when it has no norm stats and no tokenizer
+    is found (a tokenizer given explicitly must exist)."""
+    from guidedvla.openpi_assets import read_norm_stats
+    from guidedvla.processor import Processor
+    from guidedvla.tokenizer import check_vocab, load_sentencepiece
+
+    path = official.find_tokenizer(folder, tokenizer)
+    if tokenizer is None and (path is None or not (folder / "assets").is_dir()):
+        return None
+    sp = load_sentencepiece(path)
+    check_vocab(sp, config.vocab_size, f"tokenizer {path}")
+    state_norm, action_norm = read_norm_stats(folder)
+    return Processor.openpi(
+        sp,
+        state_norm,
+        action_norm,
+        num_views=config.num_cameras,
+        max_token_len=config.max_token_len,
+        image_size=config.vision.image_size,
+    )
+
+
+def load_checkpoint(
+    path: str | Path, tokenizer: str | Path | None = None
+) -> tuple[Pi0Model, dict[str, str]]:
+    """Our checkpoint -> (model, extras); an official GuidedVLA folder -> (model, extras with its processor,
+    `import_official`); an openpi / lerobot pi0 checkpoint -> (plain pi0 model, {}). `demo:pi0` /
+    `demo:guidedvla` name the shipped demo checkpoints. `tokenizer`: a SentencePiece model file for an
+    official checkpoint (default: one beside its weights)."""
     from guidedvla.demo import resolve
 
     path = resolve(path)
     if path.is_dir():
+        if (path / "model.safetensors").exists() and _is_official_file(path / "model.safetensors"):
+            return import_official(path, tokenizer)
         return import_pi0(path), {}
     state, meta = read_safetensors(path)
     if meta.get(FORMAT_KEY) != "1":
+        if official.is_official(state):
+            return import_official(path.parent, tokenizer)
         return import_pi0(path), {}
     try:
         model_cfg, guidance = _config.loads(meta[CONFIG_KEY])

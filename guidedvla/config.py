@@ -14,6 +14,12 @@ from typing import Any, Literal, get_args
 HEAD_GROUPS = ("object", "skill", "depth", "free")
 Variant = Literal["pi0", "object", "skill", "depth", "all", "mixture"]
 Fusion = Literal["zero_linear", "tanh_gate", "add"]
+Reads = Literal["branch", "origin"]  # which attention of a guided layer a factor reads and supervises
+ControlLayers = Literal["guided", "all"]  # which expert layers carry the factor (control) branch
+BranchInit = Literal["copy", "random"]
+DepthSource = Literal["tiny", "da3"]
+# "official": as DepthAnything3.forward, bf16 autocast on a bf16 CUDA GPU, else fp16 autocast (also on a CPU)
+DepthPrecision = Literal["official", "float16_autocast", "bfloat16_autocast", "float32"]
 ObjectLoss = Literal["nll", "clamped", "gaussian_kl"]
 OBJECT_LOSSES: tuple[str, ...] = get_args(ObjectLoss)
 
@@ -135,6 +141,22 @@ class GuidanceConfig:
       view's mask centroid; the paper does not give its std).
     skill_control_gamma: if set, adds the soft-accuracy control loss (target gamma, beta=0.02) with weight
       skill_control_weight (paper appendix, factor-quality ablation).
+
+    Where the factors live (the public GuidedVLA code's switches; `OFFICIAL` is its released config):
+    object_reads / skill_reads: "branch" (this project's variants: the factor branch's heads are supervised) or
+      "origin" (the official `object_use_control=False` / `skill_use_control=False`: the pretrained attention's
+      heads are supervised). Depth heads are always in the branch (official `depth_use_control=True`).
+    control_layers: "guided" (a branch only in the guided layers) or "all" (every expert layer carries one, as
+      the official `enable_control_attention` with no layer list); depth enters only in the guided layers.
+    branch_init: "copy" (the branch starts as a copy of the pretrained attention, gate logits 0) or "random"
+      (the official: N(0, 0.02^2) projections, gate rows included). The zero_linear fusion starts at 0 either way.
+    depth_source: "tiny" (one TinyDepthNet feature map, a pooled merger per guided layer, projector without
+      bias) or "da3" (Depth Anything 3 features of `da3.out_layers`, one per guided layer, one shared
+      TokenMerging2D conv, projector with bias: the official depth path).
+    depth_token_dim: width of the merged depth tokens (None: the expert width; official 1024).
+    depth_precision: how the DA3 encoder runs: "official" (as the public code: bf16 autocast where a bf16 CUDA
+      GPU is present, else fp16 autocast, also on a CPU), "float16_autocast", "bfloat16_autocast" or "float32"
+      (features within ~3e-3 of fp16, 4.5x faster on a CPU).
     """
 
     variant: Variant = "all"
@@ -155,6 +177,14 @@ class GuidanceConfig:
     skill_control_weight: float = 1.0
     depth_grid: int = 4
     depth_feature_dim: int = 64
+    object_reads: Reads = "branch"
+    skill_reads: Reads = "branch"
+    control_layers: ControlLayers = "guided"
+    branch_init: BranchInit = "copy"
+    depth_source: DepthSource = "tiny"
+    depth_token_dim: int | None = None
+    depth_precision: DepthPrecision = "official"
+    da3: DA3Config | None = None
 
     def __post_init__(self):
         sets = [set(self.object_heads), set(self.depth_heads), set(self.skill_heads)]
@@ -164,6 +194,22 @@ class GuidanceConfig:
             raise ValueError(f"unknown object_loss {self.object_loss!r}; expected one of {OBJECT_LOSSES}")
         if not self.object_sigma > 0:
             raise ValueError(f"object_sigma must be > 0 (patches), got {self.object_sigma}")
+        for name, allowed in (
+            ("object_reads", Reads),
+            ("skill_reads", Reads),
+            ("control_layers", ControlLayers),
+            ("branch_init", BranchInit),
+            ("depth_source", DepthSource),
+            ("depth_precision", DepthPrecision),
+        ):
+            if getattr(self, name) not in get_args(allowed):
+                raise ValueError(f"unknown {name} {getattr(self, name)!r}; expected one of {get_args(allowed)}")
+        if self.variant == "mixture" and "origin" in (self.object_reads, self.skill_reads):
+            raise ValueError("the mixture control puts every factor on the branch; object/skill_reads must be 'branch'")
+        if isinstance(self.da3, dict):
+            object.__setattr__(self, "da3", DA3Config(**self.da3))
+        if self.depth_source == "da3" and self.da3 is None:
+            raise ValueError("depth_source 'da3' needs a da3 config (DA3Config.small() for Depth Anything 3 Small)")
         if self.guided_layers is not None:
             object.__setattr__(self, "guided_layers", tuple(self.guided_layers))
         for f in ("object_heads", "depth_heads", "skill_heads"):
@@ -194,6 +240,31 @@ class GuidanceConfig:
             raise ValueError(f"guided layers {bad} are outside the expert's {depth} layers")
         return tuple(layers)
 
+    def control_layer_indices(self, depth: int) -> tuple[int, ...]:
+        """The expert layers that carry a factor branch."""
+        if not self.enabled:
+            return ()
+        return tuple(range(depth)) if self.control_layers == "all" else self.layers(depth)
+
+    def reads(self, group: str) -> Literal["attn", "branch"]:
+        """The place kind of a guided layer where a head group's factor lives: "attn" (the pretrained, origin
+        attention) or "branch". Free heads are read where the object factor is (the heads beside it)."""
+        if group not in HEAD_GROUPS:
+            raise ValueError(f"unknown head group {group!r}; expected one of {HEAD_GROUPS}")
+        where = {"object": self.object_reads, "skill": self.skill_reads, "depth": "branch"}
+        kind = where.get(group, self.object_reads)
+        return "attn" if kind == "origin" else "branch"
+
+    def head_reads(self, num_heads: int) -> tuple[Literal["attn", "branch"], ...]:
+        """Per head of a guided layer, the place kind its factor lives in (`reads` of its group)."""
+        out = []
+        for h in range(num_heads):
+            group = next(
+                (g for g in ("object", "skill", "depth") if h in getattr(self, f"{g}_heads")), "free"
+            )
+            out.append(self.reads("object" if self.variant == "mixture" else group))
+        return tuple(out)
+
     def heads(self, group: str, num_heads: int) -> tuple[int, ...]:
         """Head indices of a group. In the mixture control every factor uses every head."""
         if group not in HEAD_GROUPS:
@@ -211,6 +282,79 @@ class GuidanceConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> GuidanceConfig:
         return cls(**d)
+
+
+@dataclasses.dataclass(frozen=True)
+class DA3Config:
+    """Sizes and topology of the DA3 ViT backbone; `small()` is the released DA3-Small (`vits`).
+
+    A `*_start` of None disables that feature (DA3's -1)."""
+
+    embed_dim: int = 384
+    depth: int = 12
+    num_heads: int = 6
+    mlp_ratio: float = 4.0
+    patch_size: int = 14
+    pos_img_size: int = 518  # pos_embed covers (518 // 14)^2 patches, interpolated to the input grid
+    camera_tokens: int = 2  # reference-view and source-view camera tokens; one view uses the first
+    # blocks whose outputs GuidedVLA reads (DA3-Small's out_layers)
+    feature_layers: tuple[int, ...] = (5, 7, 9, 11)
+    alt_start: int | None = 4
+    qknorm_start: int | None = 4
+    rope_start: int | None = 4
+    rope_frequency: float = 100.0
+    layer_scale: bool = True
+
+    def __post_init__(self):
+        object.__setattr__(self, "feature_layers", tuple(self.feature_layers))  # a list from JSON
+        if self.embed_dim % self.num_heads:
+            raise ValueError(f"embed_dim {self.embed_dim} is not divisible by num_heads {self.num_heads}")
+        if self.rope_start is not None and self.head_dim % 4:
+            raise ValueError(f"2D RoPE needs a head dim divisible by 4, got {self.head_dim}")
+        if not self.feature_layers or not all(0 <= i < self.depth for i in self.feature_layers):
+            raise ValueError(f"feature_layers {self.feature_layers} must be blocks of 0..{self.depth - 1}")
+        if self.alt_start is not None and self.camera_tokens < 1:
+            raise ValueError("alternating attention needs at least one camera token")
+
+    @classmethod
+    def small(cls) -> DA3Config:
+        return cls()
+
+    @property
+    def head_dim(self) -> int:
+        return self.embed_dim // self.num_heads
+
+    @property
+    def mlp_dim(self) -> int:
+        return int(self.embed_dim * self.mlp_ratio)
+
+    @property
+    def pos_grid(self) -> int:
+        return self.pos_img_size // self.patch_size
+
+
+# The released GuidedVLA config `pi0_libero_object_depth_skill` (notes/guidedvla-official.md) on pi0 sizes.
+OFFICIAL_GUIDANCE = GuidanceConfig(
+    variant="all",
+    guided_layers=(9, 10, 11, 12),
+    object_heads=(0, 1),
+    depth_heads=(4, 5),
+    skill_heads=(6, 7),
+    skill_num_classes=4,
+    object_weight=0.001,
+    skill_weight=0.001,
+    fusion="zero_linear",
+    headwise_gate=True,
+    object_reads="origin",
+    skill_reads="origin",
+    control_layers="all",
+    branch_init="random",
+    depth_source="da3",
+    depth_token_dim=1024,
+    depth_grid=4,
+    depth_precision="official",
+    da3=DA3Config(),
+)
 
 
 PRESETS: dict[str, Pi0Config] = {

@@ -1,9 +1,14 @@
-"""Parity with the reference pi0 (lerobot 0.6.1 / openpi PyTorch) on stored test vectors.
+"""Parity with the reference implementations on stored test vectors.
 
-`check(fixture_dir)` rebuilds the model from any directory in the format of `fixtures/pi0_reference`
-(config.json with the dimensions, weights.safetensors with openpi key names, io.safetensors with inputs and
-outputs), runs it on the stored inputs and returns the max abs difference of every stored output. Nothing about a
-particular fixture (sizes, cameras, batch, masks) is assumed.
+`check(fixture_dir)` accepts a directory in either reference format, runs our model on its stored inputs and
+returns the max abs difference of every stored output:
+  pi0 (lerobot 0.6.1 / openpi PyTorch), `fixtures/pi0_reference`: config.json with the dimensions,
+    weights.safetensors with openpi key names, io.safetensors with inputs and outputs;
+  the official GuidedVLA code, `fixtures/guidedvla_official_a`: an official checkpoint folder (model.safetensors,
+    config.json with the official Pi0Config fields and sizes) with inputs.safetensors, outputs.safetensors and
+    scalars.json; the model is loaded by the importer (`guidedvla.checkpoint.import_official`), so the check
+    also covers the config inference.
+Nothing about a particular fixture (sizes, cameras, batch, masks, layers) is assumed.
 """
 
 from __future__ import annotations
@@ -91,8 +96,124 @@ def run(model: Pi0Model, io: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]
     }
 
 
+def is_official_fixture(root: Path) -> bool:
+    return (root / "outputs.safetensors").exists() and (root / "model.safetensors").exists()
+
+
+def load_official_fixture(root: str | Path):
+    """(model, inputs, outputs, scalars) of a fixture written by the official GuidedVLA code."""
+    from guidedvla.checkpoint import import_official
+
+    root = Path(root)
+    model, _ = import_official(root)
+    # .clone(): tensors from load_file can be unaligned, which changes GEMM rounding
+    inputs = {k: v.clone() for k, v in load_file(root / "inputs.safetensors").items()}
+    outputs = {k: v.clone() for k, v in load_file(root / "outputs.safetensors").items()}
+    return model.eval(), inputs, outputs, json.loads((root / "scalars.json").read_text())
+
+
+@torch.no_grad()
+def run_official(model: Pi0Model, inputs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Our values of every output the official fixture stores (its README names them), same axes."""
+    from guidedvla.losses import object_grounding_loss, object_key_mask, skill_kl_loss
+    from guidedvla.model.depth import split_layer_features
+
+    obs = Observation(
+        images=inputs["images"],
+        image_masks=inputs["image_masks"],
+        tokens=inputs["tokenized_prompt"],
+        token_masks=inputs["tokenized_prompt_mask"],
+        state=inputs["state"],
+    )
+    g, layers = model.guidance, list(model.guided_layers)
+    N = model.config.expert.num_heads
+    obj, skill, depth = (g.heads(k, N) for k in ("object", "skill", "depth"))
+    q0 = model.key_layout().actions.start - model.key_layout().prefix_len
+    every = Capture(layers=layers, heads="all", path="auto", head_outputs=True)
+    out = model.forward(
+        obs, inputs["actions"], inputs["noise"], inputs["time"], capture=every, guidance_losses=True
+    )
+    layout = model.key_layout()
+    key_mask = object_key_mask(inputs["object_maps"], inputs["object_masks"], layout.num_keys)
+    per_layer = torch.stack([object_grounding_loss(out.object_probs[i], key_mask, layout) for i in layers])
+
+    def heads_of(rec, kind: str, field: str, heads) -> torch.Tensor:  # [L, B, n, ...] for `heads`
+        rows = []
+        for i in layers:
+            name = f"expert.{i}.{kind}"
+            have = rec.heads[f"{name}.{field}"]
+            rows.append(rec.get(name, field)[:, [have.index(h) for h in heads]])
+        return torch.stack(rows)
+
+    result = {
+        "v_train": out.v_t,
+        "loss_main": out.loss.mean(),
+        "object_loss_per_layer": per_layer,
+        "loss_object": per_layer.mean(),
+        "skill_logits": out.skill_logits,
+        "loss_skill": skill_kl_loss(out.skill_logits, inputs["skill_soft"]),
+        "skill_features_pooled": heads_of(out.record, g.reads("skill"), "head_out", skill)[:, :, :, q0:].mean(
+            (2, 3)
+        ),
+        "origin_probs_train": heads_of(out.record, g.reads("object"), "pattern", obj),
+        "depth_probs_train": heads_of(out.record, "branch", "depth_pattern", depth),
+        "depth_out_train": heads_of(out.record, "branch", "head_out", depth),
+        "prefix_embs": model.embed_prefix(obs)[0],
+        "prefix_pad_masks": model.embed_prefix(obs)[1],
+    }
+    infer = model.forward(
+        obs,
+        torch.zeros_like(inputs["actions"]),
+        torch.zeros_like(inputs["noise"]),
+        torch.full_like(inputs["time"], SKILL_INFER_TIME),
+        capture=Capture(layers=layers, heads="skill", path="auto", patterns=False, depth_patterns=False),
+    )
+    result["skill_logits_infer"] = infer.skill_logits
+    first = Capture(layers=layers, heads="all", path="auto", head_outputs=True, steps="first")
+    steps = inputs["v_sample_steps"].shape[0] if "v_sample_steps" in inputs else model.config.num_steps
+    cache = model.encode_prefix(obs)
+    x, dt, velocities = inputs["sample_noise"], -1.0 / steps, []
+    for k in range(steps):
+        time = torch.tensor(1.0 + k * dt, dtype=torch.float32).expand(obs.batch_size)
+        v, rec = model.denoise_step(obs.state, cache, x, time, first if k == 0 else None)
+        if k == 0:
+            result["origin_probs_sample0"] = heads_of(rec, g.reads("object"), "pattern", obj)
+            result["depth_probs_sample0"] = heads_of(rec, "branch", "depth_pattern", depth)
+            result["depth_out_sample0"] = heads_of(rec, "branch", "head_out", depth)
+        velocities.append(v)
+        x = x + dt * v
+    result["v_sample_steps"] = torch.stack(velocities)
+    result["sampled_actions"] = x
+    if model.uses_da3:
+        feats = model.depth_module.features(obs.images[:, 0])
+        result["da3_features"] = torch.stack(feats)
+        tokens = model.depth_module.merge(split_layer_features(model.depth_features(obs), len(layers)))
+        result["depth_tokens_merged"] = torch.stack(tokens)
+        kv = model.depth_kv(obs)
+        result["depth_k"] = torch.stack([k for k, _ in kv])
+        result["depth_v"] = torch.stack([v for _, v in kv])
+    return result
+
+
+SKILL_INFER_TIME = 0.001  # the official compute_skill_logits_for_infer: t = 0.001, x_t = 0
+
+
 def check(fixture_dir: str | Path, attn_impl: str = "sdpa") -> dict[str, float]:
-    """Max abs difference between our outputs and every output stored in the fixture."""
+    """Max abs difference between our outputs and every output stored in the fixture (for the official
+    fixture its scalars too: loss_main, loss_object, loss_skill)."""
+    root = Path(fixture_dir)
+    if is_official_fixture(root):
+        model, inputs, outputs, scalars = load_official_fixture(root)
+        model.attn_impl = attn_impl
+        ours = run_official(model, inputs)
+        stored = dict(outputs) | {k: torch.tensor(v) for k, v in scalars.items() if isinstance(v, float)}
+        # a camera masked in the whole batch is not encoded (its tokens are never attended; the official code
+        # runs SigLIP on its pixels anyway): prefix embeddings compare on the valid tokens
+        valid = stored["prefix_pad_masks"][..., None]
+        ours["prefix_embs"], stored["prefix_embs"] = ours["prefix_embs"] * valid, stored["prefix_embs"] * valid
+        return {
+            k: float((ours[k].float() - stored[k].float()).abs().max()) for k in ours if k in stored
+        }
     model, io = load_fixture(fixture_dir)
     model.attn_impl = attn_impl
     ours = run(model, io)

@@ -19,9 +19,11 @@ step = record.at("first")         # the StepRecord every probe reads: attn [T, L
 
 Axes (said once, here): T frames of the episode, K captured denoising steps (k=0 is t=1, pure noise), L expert
 layers (all of them, in order), N heads, V camera slots, P patches per camera (raster order), A action queries,
-D raw action dims, H head dim, Td depth tokens, C skill classes. At a guided layer the record is the factor branch
-(`expert.{l}.branch`, where GuidedVLA's heads live), elsewhere the pretrained attention (`expert.{l}.attn`):
-`EpisodeRecord.places` names them. The noise of frame t of episode e is a pure function of (seed, e, t).
+D raw action dims, H head dim, Td depth tokens, C skill classes. At a guided layer each head is recorded where its
+factor lives (`GuidanceConfig.head_reads`: this project's variants put every factor in the branch
+`expert.{l}.branch`; the official config reads object and skill heads in the origin `expert.{l}.attn` and depth
+heads in the branch), elsewhere the pretrained attention (`expert.{l}.attn`): `EpisodeRecord.places` names the
+place of every head. The noise of frame t of episode e is a pure function of (seed, e, t).
 """
 
 from __future__ import annotations
@@ -39,7 +41,16 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from guidedvla.capture import SKILL, Capture, ClampObjectMass, Intervention, MixDepth, Record, place
+from guidedvla.capture import (
+    LAYER_KINDS,
+    SKILL,
+    Capture,
+    ClampObjectMass,
+    Intervention,
+    MixDepth,
+    Record,
+    place,
+)
 from guidedvla.checkpoint import load_checkpoint, save_checkpoint
 from guidedvla.data.batches import Collate, FrameDataset, TrainingBatch, mask_key
 from guidedvla.demo import resolve
@@ -50,7 +61,7 @@ from guidedvla.processor import Processor, processor_for
 from sessions import Session, check_no_nan
 
 NAMESPACE = "episode-record"
-SCHEMA = 2  # bump when EpisodeRecord's arrays change (2: num_layers, layer subsets)
+SCHEMA = 3  # bump when EpisodeRecord's arrays change (2: num_layers, layer subsets; 3: a place per head)
 SKILL_KEY = "observation.skill_id"
 
 
@@ -108,7 +119,7 @@ class StepRecord:
     step: str | int  # "first", "mean" or a step index
     num_layers: int  # the model's expert layers (the record may hold a subset of them: `layers`)
     layers: list[int]  # [L] expert layer indices
-    places: list[str]  # [L] canonical place of each layer's record
+    places: list[list[str]]  # [L][N] the place each head's record was read from (where its factor lives)
     attn: np.ndarray  # [T, L, N, V, P] float16: attention over image patches, mean over action queries
     attn_heads: np.ndarray  # [L, N] bool: the head attends the joint keys at that layer (depth heads do not)
     argmax: np.ndarray  # [T, S, L, N, A] int16: per step s read and action query, the image key v*P + p it
@@ -153,7 +164,7 @@ class EpisodeRecord:
     task: str
     num_layers: int  # the model's expert layers
     layers: list[int]  # [L] the recorded ones
-    places: list[str]  # [L]
+    places: list[list[str]]  # [L][N]
     attn: np.ndarray  # [T, K, L, N, V, P] float16
     attn_heads: np.ndarray  # [L, N] bool
     argmax: np.ndarray  # [T, K, L, N, A] int16
@@ -235,7 +246,7 @@ class EpisodeRecord:
             task=meta["task"],
             num_layers=int(meta["num_layers"]),
             layers=list(meta["layers"]),
-            places=list(meta["places"]),
+            places=[list(p) for p in meta["places"]],
             **{k: arrays.get(k) for k in names - {"episode", "task", "num_layers", "layers", "places"}},
         )
 
@@ -372,26 +383,28 @@ def _reduce(model: Pi0Model, rec: Record, layers: list[int]) -> dict[str, torch.
     attn_heads = torch.zeros(len(layers), N, dtype=torch.bool)
     depth, depth_heads = None, torch.zeros(len(layers), N, dtype=torch.bool)
     for i, layer in enumerate(layers):
-        where = rec.place_for(layer, "head_out")
-        fields = rec.places[where]
-        out_heads = list(rec.heads[f"{where}.head_out"])
-        ho = fields["head_out"][:, :, q0:].float().mean(2)  # [B, n, H]
-        if heads_out is None:
-            heads_out = torch.zeros(B, len(layers), N, ho.shape[-1])
-        heads_out[:, i, out_heads] = ho
-        if "pattern" in fields:
-            hs = list(rec.heads[f"{where}.pattern"])
-            image = fields["pattern"][:, :, q0:, layout.images].float()  # [B, n, A, V*P]
-            attn[:, i, hs] = image.mean(2)
-            argmax[:, i, hs] = image.argmax(-1).to(torch.int16)
-            attn_heads[i, hs] = True
-        if "depth_pattern" in fields:
-            hs = list(rec.heads[f"{where}.depth_pattern"])
-            dp = fields["depth_pattern"][:, :, q0:].float().mean(2)  # [B, n, Td]
-            if depth is None:
-                depth = torch.zeros(B, len(layers), N, dp.shape[-1])
-            depth[:, i, hs] = dp
-            depth_heads[i, hs] = True
+        # each head from the place its factor lives in (official: object and skill heads in the origin)
+        for where in (place(layer, kind) for kind in LAYER_KINDS):
+            fields = rec.places.get(where, {})
+            if "head_out" in fields:
+                out_heads = list(rec.heads[f"{where}.head_out"])
+                ho = fields["head_out"][:, :, q0:].float().mean(2)  # [B, n, H]
+                if heads_out is None:
+                    heads_out = torch.zeros(B, len(layers), N, ho.shape[-1])
+                heads_out[:, i, out_heads] = ho
+            if "pattern" in fields:
+                hs = list(rec.heads[f"{where}.pattern"])
+                image = fields["pattern"][:, :, q0:, layout.images].float()  # [B, n, A, V*P]
+                attn[:, i, hs] = image.mean(2)
+                argmax[:, i, hs] = image.argmax(-1).to(torch.int16)
+                attn_heads[i, hs] = True
+            if "depth_pattern" in fields:
+                hs = list(rec.heads[f"{where}.depth_pattern"])
+                dp = fields["depth_pattern"][:, :, q0:].float().mean(2)  # [B, n, Td]
+                if depth is None:
+                    depth = torch.zeros(B, len(layers), N, dp.shape[-1])
+                depth[:, i, hs] = dp
+                depth_heads[i, hs] = True
     out = {
         "attn": attn.reshape(B, len(layers), N, V, P),
         "argmax": argmax,
@@ -403,6 +416,13 @@ def _reduce(model: Pi0Model, rec: Record, layers: list[int]) -> dict[str, torch.
     if SKILL in rec.places:
         out["skill_logits"] = rec.get(SKILL, "logits").float()
     return out
+
+
+def head_places(model: Pi0Model, layers: Sequence[int]) -> list[list[str]]:
+    """[L][N] the place each head of each layer is read from: in a guided layer where its factor lives
+    (`GuidanceConfig.head_reads`), elsewhere the main attention."""
+    reads = model.guidance.head_reads(model.config.expert.num_heads)
+    return [[place(i, r if i in model.guided_layers else "attn") for r in reads] for i in layers]
 
 
 def recorded_layers(model: Pi0Model, spec: ExtractSpec) -> list[int]:
@@ -547,7 +567,7 @@ def _compute_episode(
     processor = frames_processor(frames)
     cfg = model.config
     layers = recorded_layers(model, spec)
-    places = [place(i, "branch" if i in model.guided_layers else "attn") for i in layers]
+    places = head_places(model, layers)
     meta = {
         "episode": episode,
         "task": frames.source.task(episode),

@@ -104,7 +104,7 @@ def grounding(records: Sequence[StepRecord], guidance: GuidanceConfig) -> dict:
             "layer": int(layer),
             "head": h,
             "group": groups[h],
-            "place": first.places[i],
+            "place": first.places[i][h],
             "mass": float(mass[:, i, h].mean()),
             "hit": float(hit[:, i, h].mean()),
         }
@@ -119,7 +119,7 @@ def grounding(records: Sequence[StepRecord], guidance: GuidanceConfig) -> dict:
         per_layer.append(
             {
                 "layer": int(layer),
-                "place": first.places[i],
+                "places": sorted(set(first.places[i])),
                 "mass": float(mass[:, i, hs].mean()),
                 "hit": float(hit[:, i, hs].mean()),
             }

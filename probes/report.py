@@ -69,9 +69,17 @@ def head_heatmaps(records: Sequence[StepRecord], table: dict, label: str, out: P
     for ax, (k, title) in zip(axes, (("mass", "mass inside mask m"), ("hit", "argmax-hit")), strict=True):
         im = ax.imshow(grids[k], vmin=0, vmax=1, cmap="viridis", aspect="auto")
         ax.set(title=f"{label}: {title}", xlabel="head", ylabel="layer", xticks=range(N), yticks=range(L))
-        ax.set_yticklabels(["{}.{}".format(*parse_place(p)) for p in records[0].places], fontsize=7)
+        ax.set_yticklabels([layer_label(heads) for heads in records[0].places], fontsize=7)
         fig.colorbar(im, ax=ax, fraction=0.046)
     return _save(fig, out, f"{label}_heads")
+
+
+def layer_label(head_places: list[str]) -> str:
+    """A layer's tick label from the places its heads were read from: "9.attn", or "9.attn+branch" where the
+    factors live in both (the official config: object and skill in the origin, depth in the branch)."""
+    parsed = [parse_place(p) for p in head_places]
+    kinds = "+".join(dict.fromkeys(kind for _, kind in parsed))
+    return f"{parsed[0][0]}.{kinds}"
 
 
 def embedding_figure(dec: dict, label: str, out: Path) -> str:

@@ -25,13 +25,13 @@ Axes: B batch, T tokens (1 + P), P patches (h * w), C embed dim, N heads, H head
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Mapping
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from guidedvla.config import DA3Config
 from guidedvla.errors import UserError
 
 DEPTH_MODULE_PREFIX = "depth_module."
@@ -55,116 +55,69 @@ _BLOCK_LN_EPS = 1e-6  # dinov2 Block norm1/norm2; qk-norm and the final norm use
 _POS_INTERPOLATE_OFFSET = 0.1  # dinov2's interpolate_offset: bicubic scale (grid + 0.1) / pos_grid
 
 
-@dataclasses.dataclass(frozen=True)
-class DA3Config:
-    """Sizes and topology of the DA3 ViT backbone; `small()` is the released DA3-Small (`vits`).
+def da3_config_from_state(
+    tensors: Mapping[str, torch.Tensor],
+    prefix: str = BACKBONE_PREFIX,
+    num_heads: int | None = None,
+    source: str = "the checkpoint",
+) -> DA3Config:
+    """The config whose backbone has exactly the shapes under `prefix`.
 
-    A `*_start` of None disables that feature (DA3's -1)."""
+    Shapes give the widths, the block count, the patch and pos-embed grids, whether camera tokens, qk-norm
+    and layer scale exist, and the head dim wherever qk-norm is on (its LayerNorm is over the head dim).
+    `num_heads` must then agree; without qk-norm it defaults to embed_dim // 64 (DinoV2's 64-d heads).
+    What shapes cannot show (alt_start, rope_start, RoPE frequency, feature layers) is DA3-Small's."""
 
-    embed_dim: int = 384
-    depth: int = 12
-    num_heads: int = 6
-    mlp_ratio: float = 4.0
-    patch_size: int = 14
-    pos_img_size: int = 518  # pos_embed covers (518 // 14)^2 patches, interpolated to the input grid
-    camera_tokens: int = 2  # reference-view and source-view camera tokens; one view uses the first
-    # blocks whose outputs GuidedVLA reads (DA3-Small's out_layers)
-    feature_layers: tuple[int, ...] = (5, 7, 9, 11)
-    alt_start: int | None = 4
-    qknorm_start: int | None = 4
-    rope_start: int | None = 4
-    rope_frequency: float = 100.0
-    layer_scale: bool = True
+    def shape(name: str) -> tuple[int, ...]:
+        if prefix + name not in tensors:
+            raise UserError(f"{source} lacks the DA3 backbone tensor {prefix + name}.")
+        return tuple(tensors[prefix + name].shape)
 
-    def __post_init__(self):
-        if self.embed_dim % self.num_heads:
-            raise ValueError(f"embed_dim {self.embed_dim} is not divisible by num_heads {self.num_heads}")
-        if self.rope_start is not None and self.head_dim % 4:
-            raise ValueError(f"2D RoPE needs a head dim divisible by 4, got {self.head_dim}")
-        if not self.feature_layers or not all(0 <= i < self.depth for i in self.feature_layers):
-            raise ValueError(f"feature_layers {self.feature_layers} must be blocks of 0..{self.depth - 1}")
-        if self.alt_start is not None and self.camera_tokens < 1:
-            raise ValueError("alternating attention needs at least one camera token")
+    embed_dim, _, patch_size, _ = shape("patch_embed.proj.weight")
+    depth = 0
+    while prefix + f"blocks.{depth}.norm1.weight" in tensors:
+        depth += 1
+    qk_blocks = [i for i in range(depth) if prefix + f"blocks.{i}.attn.q_norm.weight" in tensors]
+    if qk_blocks:
+        head_dim = shape(f"blocks.{qk_blocks[0]}.attn.q_norm.weight")[0]
+        if num_heads is not None and num_heads * head_dim != embed_dim:
+            raise UserError(
+                f"num_heads {num_heads} disagrees with the DA3 head dim {head_dim} (width {embed_dim}) "
+                f"in {source}; pass {embed_dim // head_dim} or leave it out."
+            )
+        num_heads = embed_dim // head_dim
+    elif num_heads is None:
+        if embed_dim % 64:
+            raise UserError(
+                f"the DA3 backbone in {source} (width {embed_dim}, not a multiple of 64) has no qk-norm "
+                "to read the head dim from; pass num_heads."
+            )
+        num_heads = embed_dim // 64
+    pos_tokens = shape("pos_embed")[1] - 1
+    pos_grid = round(pos_tokens**0.5)
+    small = DA3Config.small()
+    has_camera = prefix + "camera_token" in tensors
+    fields = dict(
+        embed_dim=embed_dim,
+        depth=depth,
+        num_heads=num_heads,
+        mlp_ratio=shape("blocks.0.mlp.fc1.weight")[0] / embed_dim,
+        patch_size=patch_size,
+        pos_img_size=pos_grid * patch_size,
+        camera_tokens=shape("camera_token")[1] if has_camera else 0,
+        feature_layers=small.feature_layers,
+        alt_start=small.alt_start if has_camera else None,
+        qknorm_start=qk_blocks[0] if qk_blocks else None,
+        rope_start=small.rope_start,
+        rope_frequency=small.rope_frequency,
+        layer_scale=prefix + "blocks.0.ls1.gamma" in tensors,
+    )
+    try:
+        return DA3Config(**fields)
+    except ValueError as e:  # e.g. fewer blocks than DA3-Small's feature layers need
+        raise UserError(f"the DA3 backbone in {source} does not fit GuidedVLA: {e}.") from None
 
-    @classmethod
-    def small(cls) -> DA3Config:
-        return cls()
 
-    @property
-    def head_dim(self) -> int:
-        return self.embed_dim // self.num_heads
-
-    @property
-    def mlp_dim(self) -> int:
-        return int(self.embed_dim * self.mlp_ratio)
-
-    @property
-    def pos_grid(self) -> int:
-        return self.pos_img_size // self.patch_size
-
-    @classmethod
-    def from_state_dict(
-        cls,
-        tensors: Mapping[str, torch.Tensor],
-        prefix: str = BACKBONE_PREFIX,
-        num_heads: int | None = None,
-        source: str = "the checkpoint",
-    ) -> DA3Config:
-        """The config whose backbone has exactly the shapes under `prefix`.
-
-        Shapes give the widths, the block count, the patch and pos-embed grids, whether camera tokens, qk-norm
-        and layer scale exist, and the head dim wherever qk-norm is on (its LayerNorm is over the head dim).
-        `num_heads` must then agree; without qk-norm it defaults to embed_dim // 64 (DinoV2's 64-d heads).
-        What shapes cannot show (alt_start, rope_start, RoPE frequency, feature layers) is DA3-Small's."""
-
-        def shape(name: str) -> tuple[int, ...]:
-            if prefix + name not in tensors:
-                raise UserError(f"{source} lacks the DA3 backbone tensor {prefix + name}.")
-            return tuple(tensors[prefix + name].shape)
-
-        embed_dim, _, patch_size, _ = shape("patch_embed.proj.weight")
-        depth = 0
-        while prefix + f"blocks.{depth}.norm1.weight" in tensors:
-            depth += 1
-        qk_blocks = [i for i in range(depth) if prefix + f"blocks.{i}.attn.q_norm.weight" in tensors]
-        if qk_blocks:
-            head_dim = shape(f"blocks.{qk_blocks[0]}.attn.q_norm.weight")[0]
-            if num_heads is not None and num_heads * head_dim != embed_dim:
-                raise UserError(
-                    f"num_heads {num_heads} disagrees with the DA3 head dim {head_dim} (width {embed_dim}) "
-                    f"in {source}; pass {embed_dim // head_dim} or leave it out."
-                )
-            num_heads = embed_dim // head_dim
-        elif num_heads is None:
-            if embed_dim % 64:
-                raise UserError(
-                    f"the DA3 backbone in {source} (width {embed_dim}, not a multiple of 64) has no qk-norm "
-                    "to read the head dim from; pass num_heads."
-                )
-            num_heads = embed_dim // 64
-        pos_tokens = shape("pos_embed")[1] - 1
-        pos_grid = round(pos_tokens**0.5)
-        small = cls.small()
-        has_camera = prefix + "camera_token" in tensors
-        fields = dict(
-            embed_dim=embed_dim,
-            depth=depth,
-            num_heads=num_heads,
-            mlp_ratio=shape("blocks.0.mlp.fc1.weight")[0] / embed_dim,
-            patch_size=patch_size,
-            pos_img_size=pos_grid * patch_size,
-            camera_tokens=shape("camera_token")[1] if has_camera else 0,
-            feature_layers=small.feature_layers,
-            alt_start=small.alt_start if has_camera else None,
-            qknorm_start=qk_blocks[0] if qk_blocks else None,
-            rope_start=small.rope_start,
-            rope_frequency=small.rope_frequency,
-            layer_scale=prefix + "blocks.0.ls1.gamma" in tensors,
-        )
-        try:
-            return cls(**fields)
-        except ValueError as e:  # e.g. fewer blocks than DA3-Small's feature layers need
-            raise UserError(f"the DA3 backbone in {source} does not fit GuidedVLA: {e}.") from None
 
 
 def _rope_angles(positions: torch.Tensor, head_dim: int, frequency: float) -> torch.Tensor:
@@ -390,7 +343,7 @@ class DA3DepthEncoder(nn.Module):
         precision: str = "official",
     ) -> DA3DepthEncoder:
         """The encoder an official checkpoint's `depth_module.*` tensors describe, with them loaded."""
-        cfg = DA3Config.from_state_dict(tensors, num_heads=num_heads, source=source)
+        cfg = da3_config_from_state(tensors, num_heads=num_heads, source=source)
         merge_key = DEPTH_MODULE_PREFIX + "token_merging_model.merge.weight"
         if merge_key not in tensors:
             raise UserError(f"{source} lacks {merge_key}; it is not a GuidedVLA checkpoint with depth.")

@@ -4,7 +4,9 @@ keys/values that the depth heads attend to exclusively (paper eq. depth head, ap
 the paper uses a frozen Depth Anything 3 small and 4 x (B, 16, 1024) tokens).
 
 Any `nn.Module` with `feature_dim` and `features(images [B, 3, H, W] in [-1, 1]) -> [B, C, h, w]` can serve as
-the encoder. `TinyDepthNet` is the built-in CPU-sized one; its training on the suite
+the encoder. The official depth path (Depth Anything 3 features of four layers, a shared TokenMerging2D conv, a
+biased projector) is `guidedvla.model.da3` with `DepthKVProjector(bias=True)`. `TinyDepthNet` is the built-in
+CPU-sized one; its training on the suite
 (RGB -> metric depth) belongs to the training recipe, after which it is frozen and shipped.
 """
 
@@ -68,21 +70,24 @@ class TokenMerging2D(nn.Module):
 
 
 class DepthKVProjector(nn.Module):
-    """One RMSNorm, then per-guided-layer `k_projectors[g]` / `v_projectors[g]` (width -> N*H, xavier init),
-    giving per-head depth keys/values [B, N, Td, H] (public GuidedVLA `DepthTokenKVProjector`)."""
+    """One RMSNorm, then per-guided-layer `k_projectors[g]` / `v_projectors[g]` (width -> N*H, xavier init; with
+    bias in the official model), giving per-head depth keys/values [B, N, Td, H] (public GuidedVLA
+    `DepthTokenKVProjector`)."""
 
-    def __init__(self, width: int, num_layers: int, num_heads: int, head_dim: int):
+    def __init__(self, width: int, num_layers: int, num_heads: int, head_dim: int, bias: bool = False):
         super().__init__()
         self.num_heads, self.head_dim = num_heads, head_dim
         self.norm = RMSNorm(width)
         self.k_projectors = nn.ModuleList(
-            nn.Linear(width, num_heads * head_dim, bias=False) for _ in range(num_layers)
+            nn.Linear(width, num_heads * head_dim, bias=bias) for _ in range(num_layers)
         )
         self.v_projectors = nn.ModuleList(
-            nn.Linear(width, num_heads * head_dim, bias=False) for _ in range(num_layers)
+            nn.Linear(width, num_heads * head_dim, bias=bias) for _ in range(num_layers)
         )
         for lin in [*self.k_projectors, *self.v_projectors]:
             nn.init.xavier_uniform_(lin.weight)
+            if bias:
+                nn.init.zeros_(lin.bias)
 
     def forward(self, tokens: torch.Tensor, g: int) -> tuple[torch.Tensor, torch.Tensor]:
         B, T, _ = tokens.shape
@@ -105,6 +110,20 @@ class DepthBranch(nn.Module):
     def forward(self, feats: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Depth features [B, C, h, w] -> per guided layer (k, v), each [B, N, Td, H]."""
         return [self.kv(merge(feats), g) for g, merge in enumerate(self.mergers)]
+
+
+def stack_layer_features(feats: list[torch.Tensor]) -> torch.Tensor:
+    """Per-layer token features, G x [B, P, C] on a square patch grid, as one map [B, G*C, g, g]: channels of
+    layer i are i*C..(i+1)*C-1, so per-channel statistics and noise mixing treat every layer's channels apart."""
+    B, P, C = feats[0].shape
+    g = int(round(P**0.5))
+    return torch.cat([f.transpose(1, 2).reshape(B, C, g, g) for f in feats], 1)
+
+
+def split_layer_features(stacked: torch.Tensor, groups: int) -> list[torch.Tensor]:
+    """Inverse of `stack_layer_features`: [B, G*C, g, g] -> G x [B, g*g, C] (patch = row * g + col)."""
+    B, GC, g, _ = stacked.shape
+    return [x.reshape(B, GC // groups, g * g).transpose(1, 2) for x in stacked.chunk(groups, 1)]
 
 
 def channel_stats(feats: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

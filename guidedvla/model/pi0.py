@@ -22,7 +22,15 @@ from torch import nn
 from guidedvla.capture import SKILL, Capture, Intervention, KeyLayout, MixDepth, Record, Trace
 from guidedvla.config import GuidanceConfig, Pi0Config
 from guidedvla.model.attention import attend, attend_depth_heads_apart, attend_joint_and_depth
-from guidedvla.model.depth import DepthBranch, TinyDepthNet, mix_with_noise
+from guidedvla.model.da3 import DA3DepthEncoder
+from guidedvla.model.depth import (
+    DepthBranch,
+    DepthKVProjector,
+    TinyDepthNet,
+    mix_with_noise,
+    split_layer_features,
+    stack_layer_features,
+)
 from guidedvla.model.gemma import (
     MASK_VALUE,
     GemmaForCausalLM,
@@ -162,20 +170,37 @@ class Pi0Model(nn.Module):
     def expert_layers(self) -> nn.ModuleList:
         return self.paligemma_with_expert.gemma_expert.model.layers
 
+    @property
+    def control_layers(self) -> tuple[int, ...]:
+        """The expert layers carrying a factor branch (the guided ones, or all with `control_layers="all"`)."""
+        return self.guidance.control_layer_indices(self.config.expert.depth)
+
+    @property
+    def uses_da3(self) -> bool:
+        return self.guidance.uses_depth and self.guidance.depth_source == "da3"
+
     def _add_guidance(self, depth_encoder: nn.Module | None) -> None:
         g, ex = self.guidance, self.config.expert
-        for layer_idx in self.guided_layers:
+        for layer_idx in self.control_layers:
             layer = self.expert_layers[layer_idx]
-            layer.self_attn = ControlAttention(layer.self_attn, ex, g.fusion, g.headwise_gate)
+            layer.self_attn = ControlAttention(layer.self_attn, ex, g.fusion, g.headwise_gate, g.branch_init)
         if g.uses_skill:
             self.skill_head = nn.Linear(ex.head_dim, g.skill_num_classes)
-        if g.uses_depth:
+        if g.uses_depth and g.depth_source == "da3":
+            # the official names: depth_module (frozen DA3 + its token merger), depth_token_proj (K/V projector)
+            token_dim = g.depth_token_dim or ex.width
+            self.depth_module = depth_encoder or DA3DepthEncoder(g.da3, token_dim, precision=g.depth_precision)
+            self.depth_module.da3_model.requires_grad_(False).eval()
+            self.depth_token_proj = DepthKVProjector(
+                token_dim, len(self.guided_layers), ex.num_heads, ex.head_dim, bias=True
+            )
+        elif g.uses_depth:
             if depth_encoder is None:
                 depth_encoder = TinyDepthNet(g.depth_feature_dim)
             self.depth_encoder = depth_encoder.requires_grad_(False).eval()  # frozen, like the paper's DA3
             self.depth_branch = DepthBranch(
                 depth_encoder.feature_dim,
-                ex.width,
+                g.depth_token_dim or ex.width,
                 len(self.guided_layers),
                 ex.num_heads,
                 ex.head_dim,
@@ -200,6 +225,8 @@ class Pi0Model(nn.Module):
         super().train(mode)
         if hasattr(self, "depth_encoder"):
             self.depth_encoder.eval()  # stays frozen in eval mode
+        if hasattr(self, "depth_module"):
+            self.depth_module.da3_model.eval()
         return self
 
     def key_layout(self) -> KeyLayout:
@@ -247,8 +274,12 @@ class Pi0Model(nn.Module):
         return PrefixCache(kv=kv, pad=pad, depth_kv=self.depth_kv(obs, intervene))
 
     def depth_features(self, obs: Observation) -> torch.Tensor:
-        """Frozen depth encoder on the primary camera (camera 0): [B, C, h, w]."""
+        """Frozen depth encoder on the primary camera (camera 0): [B, C, h, w]. DA3's per-layer features are
+        stacked on the channel axis (`stack_layer_features`), so the noise mixing and its per-channel
+        statistics work on them unchanged."""
         with torch.no_grad():
+            if self.uses_da3:
+                return stack_layer_features(self.depth_module.features(obs.images[:, 0]))
             return self.depth_encoder.features(obs.images[:, 0])
 
     def depth_kv(self, obs: Observation, intervene: Sequence[Intervention] = ()):
@@ -258,6 +289,9 @@ class Pi0Model(nn.Module):
         mix = next((i for i in intervene if isinstance(i, MixDepth)), None)
         if mix is not None:
             feats = mix_with_noise(feats, mix.delta, mix.seed, mix.mean, mix.std)
+        if self.uses_da3:
+            tokens = self.depth_module.merge(split_layer_features(feats, len(self.guided_layers)))
+            return [self.depth_token_proj(t, g) for g, t in enumerate(tokens)]
         return self.depth_branch(feats)
 
     # --- suffix --------------------------------------------------------------------------------------------
@@ -302,8 +336,8 @@ class Pi0Model(nn.Module):
         all_heads = tuple(range(cfg.num_heads))
         k_pre, v_pre = cache.kv[layer_idx]
         attn = layer.self_attn
-        guided = isinstance(attn, ControlAttention)
-        main = attn.origin if guided else attn
+        control = isinstance(attn, ControlAttention)
+        main = attn.origin if control else attn
 
         q, k, v, _ = main.qkv(h, rope)
         site = tap.site(layer_idx, "attn")
@@ -313,14 +347,14 @@ class Pi0Model(nn.Module):
         if site is not None:
             heads_out = site.finish_heads(heads_out)
         out = main.out(heads_out)
-        if not guided or layer_idx in tap.control_off:
+        if not control or layer_idx in tap.control_off:
             return out
 
         branch = attn.object_branch
         bq, bk, bv, gate_logits = branch.qkv(h, rope)
         bk, bv = torch.cat([k_pre, bk], 2), torch.cat([v_pre, bv], 2)
         bsite = tap.site(layer_idx, "branch")
-        if cache.depth_kv is None:
+        if cache.depth_kv is None or layer_idx not in self.guided_layers:
             bheads = attend(bq, bk, bv, mask, scale, bsite, all_heads, eager)
         else:
             depth_kv = cache.depth_kv[self.guided_layers.index(layer_idx)]
@@ -352,6 +386,7 @@ class Pi0Model(nn.Module):
             intervene=intervene,
             loss_object_heads=g.heads("object", N) if (training_losses and g.uses_object) else (),
             loss_skill_heads=g.heads("skill", N) if want_skill else (),
+            control_layers=self.control_layers,
         )
 
     def _skill_logits(self, tap: Tap) -> torch.Tensor | None:

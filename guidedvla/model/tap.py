@@ -43,10 +43,17 @@ def _layers_match(layers: Sequence[int] | None, layer: int, default: Sequence[in
     return layer in (default if layers is None else tuple(layers))
 
 
-def _path_match(path: Path, kind: LayerKind, guided: bool) -> bool:
+def heads_at(
+    path: Path, kind: LayerKind, guided: bool, heads: tuple[int, ...], reads: tuple[LayerKind, ...]
+) -> tuple[int, ...]:
+    """The heads among `heads` that a selection with `path` takes from the `kind` place of a layer. "auto": in
+    a guided layer each head where its factor lives (`GuidanceConfig.head_reads`, `reads`), elsewhere the
+    main attention."""
     if path == "auto":
-        return kind == ("branch" if guided else "attn")
-    return path == kind
+        if guided:
+            return tuple(h for h in heads if reads[h] == kind)
+        return heads if kind == "attn" else ()
+    return heads if path == kind else ()
 
 
 @dataclasses.dataclass
@@ -168,20 +175,23 @@ class Tap:
         intervene: Sequence[Intervention] = (),
         loss_object_heads: tuple[int, ...] = (),
         loss_skill_heads: tuple[int, ...] = (),
+        control_layers: tuple[int, ...] | None = None,
     ):
         self.layout, self.guidance, self.guided_layers = layout, guidance, guided_layers
         self.num_heads = num_heads
+        self.reads = guidance.head_reads(num_heads)
         self.capture = capture
         self.record = Record(layout) if self.capture is not None else None
         self.interventions = list(intervene)
         self.sites: dict[str, Site] = {}
         default_layers = guided_layers if guided_layers else tuple(range(num_layers))
         self._default_layers = default_layers
+        branches = guided_layers if control_layers is None else control_layers
         self.control_off = {
             layer
             for i in self.interventions
             if isinstance(i, ControlOff)
-            for layer in (guided_layers if i.layers is None else i.layers)
+            for layer in (branches if i.layers is None else i.layers)
         }
         self._loss_object_heads, self._loss_skill_heads = loss_object_heads, loss_skill_heads
         # an uninstrumented forward: no Site anywhere, every place runs the plain fused path
@@ -192,6 +202,9 @@ class Tap:
             if not isinstance(i, ScaleHeads | ClampObjectMass | MixDepth | ControlOff):
                 raise TypeError(f"unknown intervention {i!r}")
 
+    def _heads_at(self, path: Path, kind: LayerKind, guided: bool, sel: HeadSel) -> tuple[int, ...]:
+        return heads_at(path, kind, guided, resolve_heads(sel, self.guidance, self.num_heads), self.reads)
+
     def site(self, layer: int, kind: LayerKind) -> Site | None:
         """The Site of expert layer `layer`'s `kind` place, or None when it has nothing to do."""
         if self._plain:
@@ -199,27 +212,28 @@ class Tap:
         guided = layer in self.guided_layers
         s = Site(layer=layer, kind=kind, layout=self.layout, record=self.record)
         c = self.capture
-        if (
-            c is not None
-            and _layers_match(c.layers, layer, self._default_layers)
-            and _path_match(c.path, kind, guided)
-        ):
-            heads = resolve_heads(c.heads, self.guidance, self.num_heads)
-            s.capture_heads = heads
-            s.record_patterns, s.record_depth = c.patterns, c.depth_patterns
-            s.head_out_heads = heads if c.head_outputs else ()
+        if c is not None and _layers_match(c.layers, layer, self._default_layers):
+            heads = self._heads_at(c.path, kind, guided, c.heads)
+            if heads:
+                s.capture_heads = heads
+                s.record_patterns, s.record_depth = c.patterns, c.depth_patterns
+                s.head_out_heads = heads if c.head_outputs else ()
         for i in self.interventions:
-            if isinstance(i, ScaleHeads | ClampObjectMass) and not (
-                _layers_match(i.layers, layer, self._default_layers) and _path_match(i.path, kind, guided)
+            if not isinstance(i, ScaleHeads | ClampObjectMass) or not _layers_match(
+                i.layers, layer, self._default_layers
             ):
                 continue
+            heads = self._heads_at(i.path, kind, guided, i.heads)
+            if not heads:
+                continue
             if isinstance(i, ScaleHeads):
-                s.scales.append((resolve_heads(i.heads, self.guidance, self.num_heads), float(i.scale)))
-            elif isinstance(i, ClampObjectMass):
-                s.clamps.append((resolve_heads(i.heads, self.guidance, self.num_heads), i))
-        if guided and kind == "branch":
-            s.loss_heads = self._loss_object_heads
-            s.skill_heads = self._loss_skill_heads
+                s.scales.append((heads, float(i.scale)))
+            else:
+                s.clamps.append((heads, i))
+        if guided:
+            # the losses read the heads where the config puts their factor (official: the origin)
+            s.loss_heads = heads_at("auto", kind, True, self._loss_object_heads, self.reads)
+            s.skill_heads = heads_at("auto", kind, True, self._loss_skill_heads, self.reads)
         active = (s.record_patterns or s.record_depth) and s.capture_heads
         if not (active or s.head_out_heads or s.clamps or s.scales or s.loss_heads or s.skill_heads):
             return None

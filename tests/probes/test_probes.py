@@ -139,7 +139,7 @@ def test_episode_record_has_the_documented_axes_and_is_cached(model, data, sessi
     assert record.actions.shape == (T, A, 4)  # the sampled chunk in the dataset's 4 action dims
     step = record.at("first")
     assert step.attn.shape == (T, L, N, V, P) and step.argmax.shape == (T, 1, L, N, A)
-    assert record.places[4] == "expert.4.branch" and record.places[0] == "expert.0.attn"
+    assert record.places[4] == ["expert.4.branch"] * N and record.places[0] == ["expert.0.attn"] * N
     # depth heads of the guided layers attend only the depth tokens
     assert not record.attn_heads[4, 4] and record.depth_heads[4, 4] and record.attn_heads[0, 4]
     assert record.skill_logits.shape == (T, K, 4) and record.skill_id.tolist() == [1, 1, 1, 2, 2, 2, 3, 3]
@@ -187,7 +187,7 @@ def test_plain_pi0_is_ranked_over_every_head_of_every_layer(data, session):
     records = extract(pi0, open_frames(data, pi0), session, episodes=[0], progress=False)
     table = grounding(records, pi0.guidance)
     L, N = pi0.config.expert.depth, pi0.config.expert.num_heads
-    assert len(table["per_head"]) == L * N and records[0].places == [f"expert.{i}.attn" for i in range(L)]
+    assert len(table["per_head"]) == L * N and records[0].places == [[f"expert.{i}.attn"] * N for i in range(L)]
     masses = [r["mass"] for r in table["per_head"]]
     assert masses == sorted(masses, reverse=True)
     assert table["object"]["layers"] == [4, 5] and table["object"]["heads"] == [0, 1]

@@ -7,13 +7,14 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from guidedvla.config import DA3Config
 from guidedvla.errors import UserError
 from guidedvla.model.da3 import (
     BACKBONE_PREFIX,
     DEPTH_MODULE_PREFIX,
     UNUSED_DEPTH_PREFIXES,
-    DA3Config,
     DA3DepthEncoder,
+    da3_config_from_state,
     load_official_depth_module,
 )
 
@@ -85,7 +86,7 @@ def test_official_precision_is_float16_autocast_without_a_bf16_gpu(official_tens
 
 
 def test_config_inferred_from_the_fixture_has_its_reduced_sizes_and_small_topology(official_tensors):
-    cfg = DA3Config.from_state_dict(official_tensors["model"])
+    cfg = da3_config_from_state(official_tensors["model"])
     small = DA3Config.small()
     # num_heads read from the qk-norm width
     assert (cfg.embed_dim, cfg.num_heads, cfg.head_dim) == (40, 2, 20)
@@ -100,13 +101,13 @@ def test_config_inferred_from_the_fixture_has_its_reduced_sizes_and_small_topolo
 
 def test_config_inference_refuses_num_heads_that_contradict_the_head_dim(official_tensors):
     with pytest.raises(UserError, match="num_heads 4 disagrees"):
-        DA3Config.from_state_dict(official_tensors["model"], num_heads=4)
+        da3_config_from_state(official_tensors["model"], num_heads=4)
 
 
 def test_config_inference_refuses_a_backbone_too_shallow_for_the_feature_layers(official_tensors):
     shallow = {k: v for k, v in official_tensors["model"].items() if ".blocks.11." not in k}
     with pytest.raises(UserError, match=r"ckpt\.safetensors does not fit GuidedVLA: feature_layers"):
-        DA3Config.from_state_dict(shallow, source="ckpt.safetensors")
+        da3_config_from_state(shallow, source="ckpt.safetensors")
 
 
 def _full_size_shapes(official: Path) -> dict[str, tuple[int, ...]]:
@@ -132,7 +133,7 @@ def test_small_depth_encoder_has_the_official_full_size_keys_and_shapes(official
 
 def test_small_config_is_inferred_from_the_full_size_checkpoint_shapes(official):
     tensors = {k: torch.empty(s, device="meta") for k, s in _full_size_shapes(official).items()}
-    assert DA3Config.from_state_dict(tensors) == DA3Config.small()
+    assert da3_config_from_state(tensors) == DA3Config.small()
     # and the depth_module of the released checkpoint maps completely (head / cam_enc / cam_dec skipped)
     enc = DA3DepthEncoder.from_official(tensors, "released")
     assert enc.backbone.cfg == DA3Config.small()

@@ -1,0 +1,150 @@
+"""Official GuidedVLA checkpoints: parity with the official code's fixture, the importer's config inference on the
+full released key list, and one-sentence refusals."""
+
+import dataclasses
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file, save_file
+
+from guidedvla import reference
+from guidedvla.capture import Capture, ClampObjectMass
+from guidedvla.checkpoint import _fill_tied, load_checkpoint, official_config, save_checkpoint
+from guidedvla.config import OFFICIAL_GUIDANCE, preset
+from guidedvla.errors import UserError
+from guidedvla.model import Pi0Model
+from guidedvla.official import UNUSED_DEPTH_PREFIXES, drop_unused
+from guidedvla.observation import Observation
+
+OFFICIAL = "guidedvla_official_a"
+F32_EPS = float(np.finfo(np.float32).eps)
+
+
+@pytest.fixture(scope="module")
+def official_diffs(fixtures_dir):
+    return reference.check(fixtures_dir / OFFICIAL)
+
+
+def test_reproduces_every_output_of_the_official_guidedvla_code(fixtures_dir, official_diffs):
+    outputs = load_file(fixtures_dir / OFFICIAL / "outputs.safetensors")
+    scalars = json.loads((fixtures_dir / OFFICIAL / "scalars.json").read_text())
+    stored = set(outputs) | {k for k, v in scalars.items() if isinstance(v, float)}
+    # every stored tensor is compared except the README's diagnostic (DA3 without autocast: test_da3 covers it)
+    assert stored - set(official_diffs) == {"da3_features_fp32_noautocast", "loss_total_with_official_weights"}
+    for name in ("origin_probs_train", "origin_probs_sample0", "depth_probs_train", "depth_probs_sample0"):
+        assert official_diffs[name] <= 1e-5, (name, official_diffs[name])
+    # everything else within 16 float32 ulps of the largest magnitude stored
+    for name, diff in official_diffs.items():
+        if "probs" in name or name == "prefix_pad_masks":
+            continue
+        scale = float(outputs[name].abs().max()) if name in outputs else abs(scalars[name])
+        assert diff <= 16 * F32_EPS * max(scale, 1.0), (name, diff)
+    assert official_diffs["prefix_pad_masks"] == 0.0
+
+
+def meta_state(tsv) -> dict[str, torch.Tensor]:
+    state = {}
+    for line in tsv.read_text().splitlines()[1:]:
+        key, shape, dtype = line.split("\t")
+        dims = [int(d) for d in shape.split("x")] if shape else []
+        state[key] = torch.empty(dims, device="meta", dtype=getattr(torch, dtype))
+    return state
+
+
+def test_the_full_size_released_key_list_infers_the_released_config_and_maps_one_to_one(fixtures_dir):
+    """All 1,346 keys of the released pi0_libero_object_depth_skill checkpoint at pi0 size, on the meta
+    device: the inferred config is the released one and every kept key is one of the model's."""
+    state = meta_state(fixtures_dir / OFFICIAL / "full_size_state_dict_keys.tsv")
+    assert len(state) == 1346
+    kept = drop_unused(state)
+    _fill_tied(kept)
+    config, guidance = official_config(kept, fixtures_dir / OFFICIAL)
+    assert config == preset("pi0")
+    assert guidance == OFFICIAL_GUIDANCE
+    with torch.device("meta"):
+        model = Pi0Model(config, guidance)
+    ours = {k: tuple(v.shape) for k, v in model.state_dict().items()}
+    theirs = {k: tuple(v.shape) for k, v in kept.items()}
+    # the two names we add: the tied embedding the file drops, and the expert's unused lm_head
+    assert ours == theirs
+    dropped = set(state) - set(kept)
+    assert dropped and all(k.startswith(UNUSED_DEPTH_PREFIXES) for k in dropped)
+
+
+def copy_fixture_folder(fixtures_dir, tmp_path):
+    folder = tmp_path / "official"
+    folder.mkdir()
+    for name in ("model.safetensors", "config.json"):
+        shutil.copy(fixtures_dir / OFFICIAL / name, folder / name)
+    return folder
+
+
+def test_load_checkpoint_opens_the_official_fixture_folder_with_its_official_semantics(fixtures_dir):
+    model, extras = load_checkpoint(fixtures_dir / OFFICIAL)
+    g = model.guidance
+    assert model.guided_layers == (2, 3, 4, 5) and model.control_layers == tuple(range(6))
+    assert (g.object_reads, g.skill_reads, g.depth_source, g.skill_num_classes) == ("origin", "origin", "da3", 4)
+    assert g.da3.embed_dim == 40 and g.da3.num_heads == 2 and g.depth_token_dim == 64
+    assert extras["guidedvla.source"] == "official" and "processor" not in extras  # no tokenizer, no stats
+
+
+def test_an_official_checkpoint_with_a_key_that_maps_nowhere_is_refused_naming_it(fixtures_dir, tmp_path):
+    folder = copy_fixture_folder(fixtures_dir, tmp_path)
+    state = load_file(folder / "model.safetensors")
+    state["depth_token_proj.extra_gate.weight"] = torch.zeros(3)
+    save_file(state, folder / "model.safetensors")
+    with pytest.raises(UserError, match=r"depth_token_proj\.extra_gate\.weight"):
+        load_checkpoint(folder)
+
+
+def test_guided_layers_of_a_non_released_depth_must_be_stated(fixtures_dir, tmp_path):
+    folder = copy_fixture_folder(fixtures_dir, tmp_path)
+    (folder / "config.json").write_text(json.dumps({"sizes": json.loads(
+        (fixtures_dir / OFFICIAL / "config.json").read_text())["sizes"]}))
+    with pytest.raises(UserError, match="guided_layer_indices in a config.json"):
+        load_checkpoint(folder)
+
+
+def fixture_observation(fixtures_dir) -> Observation:
+    inputs = {k: v.clone() for k, v in load_file(fixtures_dir / OFFICIAL / "inputs.safetensors").items()}
+    return Observation(
+        inputs["images"], inputs["image_masks"], inputs["tokenized_prompt"], inputs["tokenized_prompt_mask"],
+        inputs["state"],
+    ), inputs
+
+
+def test_object_heads_are_captured_and_clamped_where_the_official_loss_reads_them(fixtures_dir):
+    """Official config: object and skill heads live in the origin attention (expert.l.attn), depth heads in
+    the branch; a capture with path "auto" and a clamp of the "object" heads touch exactly those."""
+    model, _ = load_checkpoint(fixtures_dir / OFFICIAL)
+    obs, inputs = fixture_observation(fixtures_dir)
+    noise = inputs["sample_noise"]
+    _, trace = model.sample_actions(obs, noise=noise, capture=Capture(heads="all", path="auto"))
+    rec = trace.first
+    assert rec.heads["expert.2.attn.pattern"] == (0, 1, 2, 3, 6, 7)
+    assert rec.heads["expert.2.branch.depth_pattern"] == (4, 5)
+    clamp = ClampObjectMass(1.0, inputs["object_maps"])
+    _, clamped = model.sample_actions(obs, noise=noise, capture=Capture(heads="object"), intervene=[clamp])
+    probs = clamped.first.get("expert.2.attn", "pattern")  # [B, 2, Q, S]
+    image = probs[:, :, 1:, : inputs["object_maps"].shape[1] * inputs["object_maps"].shape[2]]
+    mass = (image * inputs["object_maps"].reshape(2, 1, 1, -1)).sum(-1)
+    assert torch.allclose(mass, torch.ones_like(mass), atol=1e-5)
+
+
+def test_an_imported_official_model_saved_in_our_format_reloads_to_the_same_actions(fixtures_dir, tmp_path):
+    model, extras = load_checkpoint(fixtures_dir / OFFICIAL)
+    obs, inputs = fixture_observation(fixtures_dir)
+    before = model.sample_actions(obs, noise=inputs["sample_noise"])
+    save_checkpoint(tmp_path / "ours.safetensors", model, extras)
+    again, again_extras = load_checkpoint(tmp_path / "ours.safetensors")
+    assert again.guidance == model.guidance and again_extras == extras
+    assert torch.equal(again.sample_actions(obs, noise=inputs["sample_noise"]), before)
+
+
+def test_the_project_variants_keep_their_guidance_defaults():
+    g = dataclasses.replace(OFFICIAL_GUIDANCE, object_reads="branch", skill_reads="branch")
+    assert g.head_reads(8) == ("branch",) * 8
+    assert OFFICIAL_GUIDANCE.head_reads(8) == ("attn", "attn", "attn", "attn", "branch", "branch", "attn", "attn")
