@@ -38,7 +38,6 @@ from guidedvla.model.da3 import UNUSED_DEPTH_PREFIXES, da3_config_from_state
 EXPERT_LAYERS = "paligemma_with_expert.gemma_expert.model.layers."
 ORIGIN = re.compile(re.escape(EXPERT_LAYERS) + r"(\d+)\.self_attn\.origin\.")
 DEPTH_K = re.compile(r"depth_token_proj\.k_projectors\.(\d+)\.weight")
-SOURCE_KEY = "guidedvla.source"  # checkpoint extra: "official" for an imported official checkpoint
 TOKENIZER_NAMES = ("tokenizer.model", "paligemma_tokenizer.model")
 
 

@@ -63,6 +63,7 @@ from sessions import Session, check_no_nan
 NAMESPACE = "episode-record"
 SCHEMA = 3  # bump when EpisodeRecord's arrays change (2: num_layers, layer subsets; 3: a place per head)
 SKILL_KEY = "observation.skill_id"
+STATE_KEY = "observation.state"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -534,7 +535,14 @@ def sample(
     batch = collate(frames, [items.start + int(t) for t in frame_indices])
     noise = batch_noise(model, seed, episode, frame_indices)
     actions = model.sample_actions(batch.observation, noise=noise, intervene=list(intervene))
-    return frames_processor(frames).env_action(actions)
+    return frames_processor(frames).env_action(actions, raw_states(frames, episode)[list(frame_indices)])
+
+
+def raw_states(frames: FrameDataset, episode: int) -> np.ndarray:
+    """[T, D] the episode's raw robot states (what a processor with delta actions adds back to a chunk)."""
+    items = frames.episode_items(episode)
+    column = frames.source.read_episode(episode, [STATE_KEY])[STATE_KEY]
+    return np.asarray(column, dtype=np.float32).reshape(items.stop - items.start, -1)
 
 
 def _targets(batch: TrainingBatch, model: Pi0Model) -> dict[str, torch.Tensor]:
@@ -586,13 +594,17 @@ def _compute_episode(
         return {k: v[:done] for k, v in per_frame.items()} | fixed
 
     batches = range(start, stop, spec.batch_size)
+    states = None  # the raw states, read once where the chunks need them (delta actions)
     for b0 in tqdm(batches, desc=f"episode {episode}", disable=not progress, leave=False, unit="batch"):
         batch = collate(frames, range(b0, min(b0 + spec.batch_size, stop)))
         noise = batch_noise(model, spec.seed, episode, batch.frame_index.tolist())
         maps = batch.targets.object_maps * batch.targets.object_valid[..., None]
         out = run_batch(model, batch.observation, noise, spec, maps)
         if "actions" in out:
-            out["actions"] = torch.from_numpy(processor.env_action(out["actions"]))
+            if states is None:
+                states = raw_states(frames, episode)
+            chunk_states = states[b0 - start : b0 - start + len(batch.frame_index)]
+            out["actions"] = torch.from_numpy(processor.env_action(out["actions"], chunk_states))
         lo, hi = b0 - start, min(b0 + spec.batch_size, stop) - start
         for key, value in (out | _targets(batch, model)).items():
             if key in ("attn_heads", "depth_heads"):

@@ -16,8 +16,8 @@ from guidedvla.checkpoint import _fill_tied, load_checkpoint, official_config, s
 from guidedvla.config import OFFICIAL_GUIDANCE, preset
 from guidedvla.errors import UserError
 from guidedvla.model import Pi0Model
-from guidedvla.official import UNUSED_DEPTH_PREFIXES, drop_unused
 from guidedvla.observation import Observation
+from guidedvla.official import UNUSED_DEPTH_PREFIXES, drop_unused
 
 OFFICIAL = "guidedvla_official_a"
 F32_EPS = float(np.finfo(np.float32).eps)
