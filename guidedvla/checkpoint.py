@@ -27,7 +27,7 @@ from guidedvla.config import GemmaConfig, Pi0Config, SiglipConfig
 from guidedvla.errors import UserError
 from guidedvla.model import Pi0Model
 from guidedvla.observation import require_finite
-from guidedvla.processor import PROCESSOR_KEY
+from guidedvla.processor import PROCESSOR_KEY, SOURCE_KEY
 
 FORMAT_KEY, CONFIG_KEY = "guidedvla.format", "guidedvla.config"
 PALI = "paligemma_with_expert.paligemma."
@@ -242,7 +242,7 @@ def import_official(
     _fill_tied(state)
     config, guidance = official_config(state, weights, official.official_hints(folder))
     model = _load_into(Pi0Model(config, guidance), state, weights)
-    extras = {official.SOURCE_KEY: "official"}
+    extras = {SOURCE_KEY: "official"}
     processor = official_processor(folder, config, tokenizer)
     if processor is not None:
         extras[PROCESSOR_KEY] = processor.to_json()

@@ -29,7 +29,7 @@ from tqdm import tqdm
 
 from guidedvla.atomic import atomic_write_json, save_tensors
 from guidedvla.checkpoint import load_checkpoint, read_safetensors, save_checkpoint
-from guidedvla.config import GuidanceConfig, preset
+from guidedvla.config import OFFICIAL_GUIDANCE, GuidanceConfig, preset
 from guidedvla.demo import resolve
 from guidedvla.errors import UserError
 from guidedvla.losses import LossTerms, training_loss
@@ -37,6 +37,17 @@ from guidedvla.model import Pi0Model
 from guidedvla.model.depth import TinyDepthNet
 
 VARIANTS = ("pi0", "object", "skill", "depth", "all", "mixture")
+SEMANTICS = ("project", "official")
+# the released config's semantics and defaults (config.OFFICIAL_GUIDANCE) that apply at any model size; its
+# guided layers (9..12 of 18) and its DA3 depth path (pretrained weights that cannot be fetched here) do not:
+# the guided layers stay the third quartile of the expert and depth comes from --depth-encoder
+OFFICIAL_SEMANTICS = {
+    name: getattr(OFFICIAL_GUIDANCE, name)
+    for name in (
+        "object_reads", "skill_reads", "control_layers", "branch_init", "fusion", "headwise_gate",
+        "object_heads", "depth_heads", "skill_heads", "object_weight", "skill_weight", "object_loss",
+    )
+}
 # TrainConfig's numbers by what they may be: counts of at least 1, amounts of at least 0, finite rates >= 0
 _COUNTS = ("batch_size", "val_every", "val_batches", "ckpt_every", "log_every")
 _AMOUNTS = ("stage1_steps", "stage2_steps", "warmup_steps", "augment_shift", "seed", "threads")
@@ -48,7 +59,11 @@ _OPTIONAL = ("sample_seed", "skill_num_classes")  # None, or a whole number
 class TrainConfig:
     model: str = "tiny"
     variant: str = "all"  # stage-2 guidance variant
-    guidance: dict[str, Any] = dataclasses.field(default_factory=dict)  # GuidanceConfig overrides
+    # "project": every factor on the branch of the guided layers (this project's variants); "official": the
+    # public GuidedVLA code's semantics (`OFFICIAL_SEMANTICS`: object and skill losses on the origin heads, a
+    # branch in every expert layer, random branch init, depth through the branch)
+    semantics: str = "project"
+    guidance: dict[str, Any] = dataclasses.field(default_factory=dict)  # GuidanceConfig overrides (win)
     stage1_steps: int = 3000
     stage2_steps: int = 1500
     batch_size: int = 16
@@ -82,6 +97,8 @@ class TrainConfig:
     def __post_init__(self):
         if self.variant not in VARIANTS:
             raise UserError(f"unknown variant {self.variant!r}; choose one of {', '.join(VARIANTS)}")
+        if self.semantics not in SEMANTICS:
+            raise UserError(f"unknown semantics {self.semantics!r}; choose one of {', '.join(SEMANTICS)}")
         # a config file is input like the command line: a zero batch or a NaN learning rate is refused here,
         # not found as a crash or a diverged run hours later
         for names, least, optional in ((_COUNTS, 1, False), (_AMOUNTS, 0, False), (_OPTIONAL, 0, True)):
@@ -105,8 +122,11 @@ class TrainConfig:
         return self.seed if self.sample_seed is None else self.sample_seed
 
     def guidance_config(self, skill_classes: int) -> GuidanceConfig:
+        base = OFFICIAL_SEMANTICS if self.semantics == "official" else {}
         try:
-            return GuidanceConfig(variant=self.variant, skill_num_classes=skill_classes, **self.guidance)
+            return GuidanceConfig(
+                variant=self.variant, skill_num_classes=skill_classes, **(base | self.guidance)
+            )
         except (TypeError, ValueError) as err:
             raise UserError(f"bad guidance override in the training config: {err}") from None
 

@@ -46,6 +46,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="start stage 1 from this plain checkpoint's weights (e.g. to continue on a grown dataset)",
     )
     p.add_argument("--variant", help="stage-2 guidance variant: pi0, object, skill, depth, all, mixture")
+    p.add_argument(
+        "--semantics",
+        choices=("project", "official"),
+        help="where the factors live: project (every factor on the guided layers' branch, the default) or "
+        "official (the public GuidedVLA code: object/skill losses on the origin heads, a branch in every layer)",
+    )
     p.add_argument("--stage1-steps", type=non_negative_int)
     p.add_argument("--stage2-steps", type=non_negative_int)
     p.add_argument("--batch-size", type=positive_int)
@@ -94,6 +100,7 @@ def run_train(args: argparse.Namespace) -> int:
     cfg = load_train_config(
         args.config,
         variant=args.variant,
+        semantics=args.semantics,
         stage1_steps=args.stage1_steps,
         stage2_steps=args.stage2_steps,
         batch_size=args.batch_size,

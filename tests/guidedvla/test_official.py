@@ -13,7 +13,7 @@ from safetensors.torch import load_file, save_file
 from guidedvla import reference
 from guidedvla.capture import Capture, ClampObjectMass
 from guidedvla.checkpoint import _fill_tied, load_checkpoint, official_config, save_checkpoint
-from guidedvla.config import OFFICIAL_GUIDANCE, preset
+from guidedvla.config import OFFICIAL_GUIDANCE, GuidanceConfig, preset
 from guidedvla.errors import UserError
 from guidedvla.model import Pi0Model
 from guidedvla.observation import Observation
@@ -148,3 +148,33 @@ def test_the_project_variants_keep_their_guidance_defaults():
     g = dataclasses.replace(OFFICIAL_GUIDANCE, object_reads="branch", skill_reads="branch")
     assert g.head_reads(8) == ("branch",) * 8
     assert OFFICIAL_GUIDANCE.head_reads(8) == ("attn", "attn", "attn", "attn", "branch", "branch", "attn", "attn")
+
+
+def test_official_semantics_put_the_object_and_skill_gradients_on_the_origin_heads():
+    """object_reads/skill_reads "origin": the object loss's probabilities and the skill features come from the
+    pretrained attention, so their gradients reach origin q_proj and never the branch's."""
+    from guidedvla.losses import object_grounding_loss, object_key_mask
+    from guidedvla.train import OFFICIAL_SEMANTICS
+    from tests.helpers import MINI, perturb_weights, random_observation
+
+    model = Pi0Model.from_pi0(Pi0Model(MINI), GuidanceConfig(variant="all", **OFFICIAL_SEMANTICS))
+    perturb_weights(model)
+    assert model.control_layers == tuple(range(MINI.expert.depth))
+    obs = random_observation(MINI)
+    layout = model.key_layout()
+    maps = torch.zeros(2, MINI.num_cameras, MINI.tokens_per_view)
+    maps[:, 0, :4] = 1
+    out = model.forward(obs, torch.randn(2, MINI.action_horizon, 32), guidance_losses=True)
+    # the last guided layer's branch feeds only later layers: neither loss may reach it
+    layer = model.guided_layers[-1]
+    attn = model.expert_layers[layer].self_attn
+    for loss in (
+        object_grounding_loss(out.object_probs[layer], object_key_mask(maps, torch.ones(2, 3), layout.num_keys),
+                              layout),
+        out.skill_logits.sum(),
+    ):
+        model.zero_grad()
+        loss.backward(retain_graph=True)
+        assert attn.origin.q_proj.weight.grad.abs().sum() > 0
+        branch = attn.object_branch.q_proj.weight.grad
+        assert branch is None or branch.abs().sum() == 0

@@ -284,3 +284,19 @@ def test_optional_numbers_of_a_config_file_and_nan_in_written_json_are_one_sente
     with pytest.raises(UserError, match="NaN or infinity"):
         atomic_write_json(tmp_path / "r.json", {"success": float("nan")})
     assert not list(tmp_path.iterdir())  # nothing half-written
+
+
+def test_semantics_official_trains_a_checkpoint_with_the_official_semantics(tmp_path, data, depth_encoder):
+    cfg = _cfg(variant="all", semantics="official", depth_encoder=depth_encoder)
+    path = train(cfg, data, tmp_path / "run", progress=False)
+    model, _ = load_checkpoint(path)
+    g = model.guidance
+    assert (g.object_reads, g.skill_reads, g.control_layers, g.branch_init) == ("origin", "origin", "all", "random")
+    assert model.control_layers == tuple(range(model.config.expert.depth))
+    stage2 = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert {"object", "skill"} <= set([r for r in stage2 if r.get("stage") == 2][-1])
+
+
+def test_an_unknown_semantics_is_one_sentence():
+    with pytest.raises(UserError, match="unknown semantics 'offical'"):
+        _cfg(semantics="offical")
