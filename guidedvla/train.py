@@ -688,6 +688,7 @@ def finetune(
     else:
         tuned = Pi0Model.from_pi0(model, guidance, encoder)
     _freeze_prefix(tuned)
+    tuned.depth_noise = model.depth_noise
     workdir = Path(out) if out is not None else Path(tempfile.mkdtemp(prefix="guidedvla-finetune-"))
     return run_stage(
         tuned,

@@ -6,7 +6,7 @@ factor's strength, measure the factor quality the model actually reaches, and it
 - skill: fine-tune with the soft-accuracy control loss to a target gamma (`skill_control_gamma=gamma`);
   quality = the skill head's measured soft accuracy on the labels (and the paper's linear probe on f-bar).
 - depth: mix the depth features with matched noise, f~ = delta f + (1 - delta) eps (`MixDepth(delta)`), at
-  inference only, or also while fine-tuning (fresh noise per batch, `NoisyDepthEncoder`); the fine-tuned model
+  inference only, or also while fine-tuning (fresh noise per batch, `FeatureNoise` as the model's `depth_noise`); the fine-tuned model
   is measured and rolled out with the same mixing. Quality = R^2 of a ridge probe reading the true depth of
   each depth-token cell from the depth heads' outputs (held-out episodes), beside the nominal delta, and as a
   control the same probe on as many heads that never read the depth tokens (`control_r2`).
@@ -283,19 +283,16 @@ def default_finetune(model: Pi0Model, data: str | Path, **kwargs) -> Pi0Model:
     return finetune(model, data, **kwargs)
 
 
-class NoisyDepthEncoder(torch.nn.Module):
-    """The frozen depth encoder with its features mixed with matched noise, `mix_with_noise(f, delta)`, fresh
-    noise on every call (seeded by seed + call count): what a depth cell fine-tunes on."""
+class FeatureNoise:
+    """Matched noise mixed into the depth features, `mix_with_noise(f, delta)`, fresh on every call (seeded by
+    seed + call count): what a depth cell fine-tunes on (`Pi0Model.depth_noise`, any depth encoder)."""
 
-    def __init__(self, inner: torch.nn.Module, delta: float, seed: int, depth_stats=None):
-        super().__init__()
-        self.inner, self.delta, self.seed, self.calls = inner, float(delta), int(seed), 0
-        self.feature_dim = inner.feature_dim
+    def __init__(self, delta: float, seed: int, depth_stats=None):
+        self.delta, self.seed, self.calls = float(delta), int(seed), 0
         self.mix = depth_mix(delta, seed, depth_stats)
 
-    def features(self, images: torch.Tensor) -> torch.Tensor:
+    def __call__(self, feats: torch.Tensor) -> torch.Tensor:
         self.calls += 1
-        feats = self.inner.features(images)
         return mix_with_noise(feats, self.delta, self.seed + self.calls, self.mix.mean, self.mix.std)
 
 
@@ -308,12 +305,12 @@ def _finetune(fn: FinetuneFn, model, data, config: SweepConfig, level: float, de
     }
     if config.factor != "depth":
         return fn(model, data, **kwargs)
-    # the noisy encoder goes on a copy: `model` is the process's one object for its checkpoint (the workbench
-    # may be drawing from it meanwhile)
-    clean, noisy = model.depth_encoder, copy.deepcopy(model)
-    noisy.depth_encoder = NoisyDepthEncoder(clean, level, config.seed, depth_stats)
+    # the noise goes on a copy: `model` is the process's one object for its checkpoint (the workbench may be
+    # drawing from it meanwhile)
+    noisy = copy.deepcopy(model)
+    noisy.depth_noise = FeatureNoise(level, config.seed, depth_stats)
     tuned = fn(noisy, data, **kwargs)
-    tuned.depth_encoder = clean  # the checkpoint keeps the clean encoder; measure and evaluate mix it again
+    tuned.depth_noise = None  # the checkpoint keeps the clean features; measure and evaluate mix them again
     return tuned
 
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -150,6 +150,8 @@ class Pi0Model(nn.Module):
         self.config = config
         self.guidance = guidance if guidance is not None else GuidanceConfig(variant="pi0")
         self.attn_impl = "sdpa"  # or "eager": every softmax explicit, as the reference computes it
+        # training-time corruption of the depth features (the depth sweep's fine-tuning: fresh noise per batch)
+        self.depth_noise: Callable[[torch.Tensor], torch.Tensor] | None = None
         we = config.expert.width
         self.paligemma_with_expert = PaliGemmaWithExpert(config)
         self.action_in_proj = nn.Linear(config.action_dim, we)
@@ -286,6 +288,8 @@ class Pi0Model(nn.Module):
         if not self.guidance.uses_depth:
             return None
         feats = self.depth_features(obs)
+        if self.depth_noise is not None:
+            feats = self.depth_noise(feats)
         mix = next((i for i in intervene if isinstance(i, MixDepth)), None)
         if mix is not None:
             feats = mix_with_noise(feats, mix.delta, mix.seed, mix.mean, mix.std)

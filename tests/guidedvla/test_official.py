@@ -178,3 +178,26 @@ def test_official_semantics_put_the_object_and_skill_gradients_on_the_origin_hea
         assert attn.origin.q_proj.weight.grad.abs().sum() > 0
         branch = attn.object_branch.q_proj.weight.grad
         assert branch is None or branch.abs().sum() == 0
+
+
+def test_the_depth_noise_mixing_works_on_the_da3_features_of_every_depth_layer(fixtures_dir):
+    """MixDepth mixes DA3's per-layer features (stacked on the channel axis, statistics per layer's channel):
+    delta 1 is the clean path, delta 0 carries no trace of the image, and the sampled actions move with it."""
+    from guidedvla.capture import MixDepth
+    from guidedvla.model.depth import channel_stats
+
+    model, _ = load_checkpoint(fixtures_dir / OFFICIAL)
+    obs, inputs = fixture_observation(fixtures_dir)
+    feats = model.depth_features(obs)
+    groups, width = len(model.guided_layers), model.guidance.da3.embed_dim
+    assert feats.shape == (2, groups * width, 16, 16)
+    mean, std = channel_stats(feats)
+    clean = model.depth_kv(obs)
+    assert all(torch.equal(a[0], b[0]) for a, b in zip(clean, model.depth_kv(obs, [MixDepth(1.0)]), strict=True))
+    other = Observation(obs.images.flip(0), obs.image_masks, obs.tokens, obs.token_masks, obs.state)
+    pure = [model.depth_kv(o, [MixDepth(0.0, seed=4, mean=mean, std=std)]) for o in (obs, other)]
+    assert all(torch.equal(a[0], b[0]) for a, b in zip(*pure, strict=True))  # no trace of the image
+    assert not torch.equal(pure[0][0][0], clean[0][0])
+    noise = inputs["sample_noise"]
+    mixed = model.sample_actions(obs, noise=noise, intervene=[MixDepth(0.0, seed=4, mean=mean, std=std)])
+    assert not torch.allclose(mixed, model.sample_actions(obs, noise=noise))

@@ -41,11 +41,12 @@ def fake_evaluate(model, *, extras, intervene, data, tasks, condition, episodes,
 
 
 def depth_finetune(model, data, *, guidance, steps, batch_size, seed):
-    """Records whether the features the depth heads read while fine-tuning are the clean ones."""
-    images = torch.zeros(1, 3, 56, 56)
-    CALLS["noisy_features"] = not torch.equal(
-        model.depth_encoder.features(images), model.depth_encoder.inner.features(images)
-    )
+    """Records whether the depth K/V the heads read while fine-tuning come from noise-mixed features."""
+    obs = random_observation(model.config, batch=1)
+    noisy = model.depth_kv(obs)[0][0]
+    noise, model.depth_noise = model.depth_noise, None
+    CALLS["noisy_features"] = noise is not None and not torch.equal(noisy, model.depth_kv(obs)[0][0])
+    model.depth_noise = noise
     return copy.deepcopy(model)
 
 
@@ -166,7 +167,7 @@ def test_depth_finetune_cells_train_on_mixed_features_and_keep_the_clean_encoder
     from guidedvla.checkpoint import load_checkpoint
 
     tuned, _ = load_checkpoint(saved)
-    assert type(tuned.depth_encoder).__name__ == "TinyDepthNet"
+    assert type(tuned.depth_encoder).__name__ == "TinyDepthNet" and tuned.depth_noise is None
 
 
 def test_cells_run_as_ray_tasks_on_a_local_cluster(setup):
