@@ -152,6 +152,17 @@ def positive_float(text: str) -> float:
     return value
 
 
+def add_tokenizer_argument(parser: argparse.ArgumentParser) -> None:
+    """`--tokenizer PATH`: the SentencePiece model of an official GuidedVLA checkpoint folder (its PaliGemma
+    tokenizer is not in the weights); without it a `tokenizer.model` beside the weights is used."""
+    parser.add_argument(
+        "--tokenizer",
+        type=existing_path,
+        help="SentencePiece tokenizer.model of an official GuidedVLA checkpoint (default: the one beside its "
+        "model.safetensors)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = Parser(prog="guidedvla", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")

@@ -242,6 +242,7 @@ def evaluate(
     progress: bool = True,
 ) -> EvalResult:
     """Run `episodes` closed-loop episodes per task and condition; returns every outcome and the summary."""
+    check_suite_fit(processor)
     tasks = [TASKS[t] if isinstance(t, str) else t for t in tasks]
     conditions = list(conditions) or [NONE]
     # task-major, so a worker's env serves consecutive conditions without a rebuild
@@ -431,15 +432,33 @@ class RandomChunkPolicy(torch.nn.Module):
         return torch.tanh(out).reshape(B, self.horizon, MODEL_DIM)
 
 
-def load_policy(ckpt: str | Path):
+def check_suite_fit(processor: Processor) -> None:
+    """UserError, before any env starts, unless `processor` reads the suite robot's state and writes its actions
+    (an official GuidedVLA checkpoint is a LIBERO policy: 8 state dims in, 7 action dims out)."""
+    from guidedvla.sim.collect import dataset_features
+
+    features = dataset_features()
+    state_dims, action_dims = features["observation.state"]["shape"][0], features["action"]["shape"][0]
+    reads = processor.state_norm.mean.size
+    writes = processor.action_out_dims or processor.action_norm.mean.size
+    if (reads, writes) != (state_dims, action_dims):
+        raise UserError(
+            f"the checkpoint's processor reads {reads} state dims and writes {writes} action dims, the built-in "
+            f"suite's robot has {state_dims} and {action_dims}; it cannot be rolled out here (an official "
+            "GuidedVLA checkpoint is a LIBERO policy)"
+        )
+
+
+def load_policy(ckpt: str | Path, tokenizer: str | Path | None = None):
     """(policy, processor) from a checkpoint: the model through `guidedvla.checkpoint`, the processor from the
-    checkpoint's `processor` extra (written at training time with `Processor.to_json()`)."""
+    checkpoint's `processor` extra (written at training time with `Processor.to_json()`, or an official
+    checkpoint's serving pipeline with the SentencePiece model `tokenizer`, `load_checkpoint`)."""
     from guidedvla.checkpoint import load_checkpoint
 
     path = resolve(ckpt)
     if not path.exists():
         raise UserError(f"--ckpt {path} does not exist; pass a checkpoint written by `guidedvla train`.")
-    model, extras = load_checkpoint(path)
+    model, extras = load_checkpoint(path, tokenizer)
     processor = saved_processor(model.config, extras, f"--ckpt {path}")
     model.eval()
     return model, processor

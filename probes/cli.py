@@ -15,6 +15,7 @@ import torch
 
 from guidedvla.cli import (
     Parser,
+    add_tokenizer_argument,
     dataset_path,
     dispatch,
     existing_path,
@@ -94,6 +95,7 @@ def cmd_report(args) -> int:
         keyframe_episode=args.keyframe_episode,
         tsne_method=args.tsne,
         progress=not args.quiet,
+        tokenizer=args.tokenizer,
     )
     for label, m in results["models"].items():
         obj = m["grounding"]["object"]
@@ -108,7 +110,7 @@ def cmd_report(args) -> int:
 @_sets_threads
 def cmd_extract(args) -> int:
     session = Session.open(args.session, create=True)
-    model = load_model(session, args.ckpt)
+    model = load_model(session, args.ckpt, args.tokenizer)
     frames = open_frames(args.data, model)
     records = extract(
         model, frames, session, _spec(args), episodes=_episodes(args.episodes), progress=not args.quiet
@@ -119,6 +121,7 @@ def cmd_extract(args) -> int:
 
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ckpt", required=True, type=existing_path, help="checkpoint (.safetensors, demo:NAME)")
+    add_tokenizer_argument(p)
     p.add_argument(
         "--data",
         required=True,

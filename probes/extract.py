@@ -256,26 +256,34 @@ class EpisodeRecord:
 
 # held weakly: a model stays the one object for its file while anything uses it, and is freed after (a sweep's
 # fine-tuned cells would otherwise pile up for the workbench's lifetime)
-_MODELS: weakref.WeakValueDictionary[tuple[Path, int, int], Pi0Model] = weakref.WeakValueDictionary()
+_MODELS: weakref.WeakValueDictionary[tuple[Path | int, ...], Pi0Model] = weakref.WeakValueDictionary()
 _MODELS_LOCK = threading.Lock()
 _MODEL_IDS: weakref.WeakKeyDictionary[Pi0Model, dict[Path, str]] = weakref.WeakKeyDictionary()
 _EXTRAS: weakref.WeakKeyDictionary[Pi0Model, dict[str, str]] = weakref.WeakKeyDictionary()
 _PATHS: weakref.WeakKeyDictionary[Pi0Model, Path] = weakref.WeakKeyDictionary()
 
 
-def load_model(session: Session | None, path: str | Path) -> Pi0Model:
+def _stamp(path: Path) -> tuple[Path, int, int]:
+    """(path, size, mtime) of a file or folder (-1s when it is gone): what a loaded model is cached by."""
+    stat = path.stat() if path.exists() else None
+    return path, stat.st_size if stat else -1, stat.st_mtime_ns if stat else -1
+
+
+def load_model(session: Session | None, path: str | Path, tokenizer: str | Path | None = None) -> Pi0Model:
     """The checkpoint at `path` (`demo:NAME` resolves to a shipped asset) in eval mode, loaded once per process
-    (a second call for the same unchanged file returns the same object); bound to `session` (if given) by
-    content id. Do not change its weights in place: fine-tune a copy."""
+    (a second call for the same unchanged file and `tokenizer` returns the same object); bound to `session` (if
+    given) by content id. `tokenizer`: the SentencePiece model of an official checkpoint folder
+    (`load_checkpoint`). Do not change its weights in place: fine-tune a copy."""
     path = resolve(path).expanduser().resolve()
     if path.is_file() and path.suffix != ".safetensors":
         raise UserError(f"checkpoint {path} is not a .safetensors file; checkpoints load through safetensors only")
-    stat = path.stat() if path.exists() else None
-    key = (path, stat.st_size if stat else -1, stat.st_mtime_ns if stat else -1)
+    # the tokenizer makes the processor: the same weights with another tokenizer are another model object
+    tok = Path(tokenizer).expanduser().resolve() if tokenizer is not None else None
+    key = (*_stamp(path), *(_stamp(tok) if tok is not None else ()))
     with _MODELS_LOCK:
         model = _MODELS.get(key)
         if model is None:
-            model, extras = load_checkpoint(path)
+            model, extras = load_checkpoint(path, tokenizer)
             model.eval()
             _MODELS[key] = model
             _EXTRAS[model], _PATHS[model] = extras, path

@@ -244,10 +244,12 @@ def analyse(
     keyframe_episode: int,
     tsne_method: str,
     progress: bool,
+    tokenizer: str | Path | None = None,
 ) -> dict:
-    """Every probe on one checkpoint; returns its results.json section (figure names included)."""
+    """Every probe on one checkpoint (`tokenizer`: an official checkpoint's SentencePiece model, `load_model`);
+    returns its results.json section (figure names included)."""
     path = resolve(path)
-    model = load_model(session, path)
+    model = load_model(session, path, tokenizer)
     frames = open_frames(data, model)
     num_steps = 1 if spec.steps == "first" else spec.num_steps or model.config.num_steps
     if isinstance(step, int) and not 0 <= step < num_steps:  # said before the extraction, not after it
@@ -307,9 +309,11 @@ def build_report(
     keyframe_episode: int | None = None,
     tsne_method: str = DEFAULT_TSNE,
     progress: bool = True,
+    tokenizer: str | Path | None = None,
 ) -> dict:
     """Write OUT/report.html, OUT/results.json and the figures for checkpoint A (and B with `compare`), every
-    probe read at denoising `step` of the session's records (`EpisodeRecord.at`); returns the results dict."""
+    probe read at denoising `step` of the session's records (`EpisodeRecord.at`); returns the results dict.
+    `tokenizer`: the SentencePiece model of an official GuidedVLA checkpoint among them (`load_checkpoint`)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     spec = spec or ExtractSpec()
@@ -321,7 +325,8 @@ def build_report(
     for label, path in (("A", checkpoint), ("B", compare)):
         if path is not None:
             models[label] = analyse(
-                label, path, data, session, out, spec, step, episodes, keyframe_episode, tsne_method, progress
+                label, path, data, session, out, spec, step, episodes, keyframe_episode, tsne_method, progress,
+                tokenizer,
             )
     sweeps = sweep_rows(session)
     sweep_figures = {name: sweep_figure(name, rows, out) for name, rows in sweeps.items()}

@@ -94,10 +94,13 @@ class ModelHandle:
         return f"{self.name}: {g.variant}, expert layers {list(self.layers)}"
 
 
-def load_model(path: str | Path, source: DatasetSource, name: str | None = None) -> ModelHandle:
-    """Load a safetensors checkpoint (`demo:NAME` resolves) and fit it to `source` through its processor
-    (UserError when it cannot read the dataset)."""
-    model = extract.load_model(None, path)
+def load_model(
+    path: str | Path, source: DatasetSource, name: str | None = None, tokenizer: str | Path | None = None
+) -> ModelHandle:
+    """Load a safetensors checkpoint (`demo:NAME` resolves; an official GuidedVLA folder with its SentencePiece
+    `tokenizer`, `load_checkpoint`) and fit it to `source` through its processor (UserError when it cannot read
+    the dataset)."""
+    model = extract.load_model(None, path, tokenizer)
     path = resolve(path).expanduser().resolve()
     return ModelHandle(
         name=name or path.stem, path=path, model=model, frames=extract.open_frames(source.root, model)

@@ -2,7 +2,8 @@
 skill and depth heads of the action decoder do, ask "what if", and compare two checkpoints.
 
     guidedvla-workbench --ckpt model.safetensors --data DATASET [--compare other.safetensors]
-                        [--session DIR] [--host 127.0.0.1] [--port 8080] [--allow-origin URL ...]
+                        [--tokenizer PATH] [--session DIR] [--host 127.0.0.1] [--port 8080]
+                        [--allow-origin URL ...]
     guidedvla-workbench --demo            # the shipped demo checkpoints (demo:pi0 vs demo:guidedvla) and episodes
 
 The app prints its URL and shows the first frame at once; per-episode analysis runs in the background (progress
@@ -29,7 +30,15 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from guidedvla import demo
-from guidedvla.cli import Parser, dataset_path, existing_path, output_folder, port_number, run
+from guidedvla.cli import (
+    Parser,
+    add_tokenizer_argument,
+    dataset_path,
+    existing_path,
+    output_folder,
+    port_number,
+    run,
+)
 from guidedvla.errors import UserError
 
 if TYPE_CHECKING:
@@ -50,12 +59,15 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument(
-        "--ckpt", type=existing_path, help="checkpoint (.safetensors file, lerobot folder, or demo:NAME)"
+        "--ckpt",
+        type=existing_path,
+        help="checkpoint (.safetensors file, lerobot or official GuidedVLA folder, or demo:NAME)",
     )
     parser.add_argument(
         "--data", type=dataset_path, help="LeRobot v3 dataset folder (what `guidedvla collect` writes)"
     )
     parser.add_argument("--compare", type=existing_path, help="a second checkpoint to show side by side")
+    add_tokenizer_argument(parser)
     parser.add_argument(
         "--session",
         type=output_folder,
@@ -240,9 +252,9 @@ def launch(args: argparse.Namespace):
     policy = OriginPolicy.for_host(args.host, args.allow_origin)
     ckpt, data, compare = resolve_inputs(args)
     source = DatasetSource(data)
-    models = [load_model(ckpt, source)]
+    models = [load_model(ckpt, source, tokenizer=args.tokenizer)]
     if compare is not None:
-        models.append(load_model(compare, source))
+        models.append(load_model(compare, source, tokenizer=args.tokenizer))
         if models[1].name == models[0].name:
             models[1].name += " (compare)"
     session = Session.open(args.session or DEFAULT_SESSION, create=True)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from guidedvla.cli import existing_path, non_negative_int, output_file, positive_int
+from guidedvla.cli import add_tokenizer_argument, existing_path, non_negative_int, output_file, positive_int
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -15,6 +15,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         type=existing_path,
         help="checkpoint written by `guidedvla train`, or demo:NAME",
     )
+    add_tokenizer_argument(p)
     p.add_argument("--suite", help="a named suite: mt8, grounding, multistage, geometry")
     p.add_argument("--tasks", help="comma-separated suite tasks")
     p.add_argument(
@@ -47,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
 
     tasks = resolve_tasks(args.suite, args.tasks)
     conditions = [NONE] + parse_conditions(args.perturb, all_levels_for_bare=True)
-    policy, processor = rollout.load_policy(args.ckpt)
+    policy, processor = rollout.load_policy(args.ckpt, args.tokenizer)
     result = rollout.evaluate(
         policy,
         processor,

@@ -8,7 +8,7 @@ import json
 import torch
 
 from guidedvla.capture import SKILL, Capture, Record, parse_place
-from guidedvla.cli import dataset_path, existing_path, non_negative_int
+from guidedvla.cli import add_tokenizer_argument, dataset_path, existing_path, non_negative_int
 from guidedvla.config import GuidanceConfig, Pi0Config, preset
 from guidedvla.errors import UserError
 from guidedvla.observation import Observation, require_finite
@@ -21,6 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         type=existing_path,
         help="checkpoint (.safetensors, lerobot folder, demo:NAME); default: a random model",
     )
+    add_tokenizer_argument(p)
     p.add_argument("--preset", default="tiny", help="model size when no --ckpt is given (default: tiny)")
     p.add_argument("--variant", default="all", help="guidance variant of the random model (default: all)")
     p.add_argument(
@@ -138,7 +139,7 @@ def run(args: argparse.Namespace) -> int:
     if args.ckpt:
         from guidedvla.checkpoint import load_checkpoint
 
-        model, extras = load_checkpoint(args.ckpt)
+        model, extras = load_checkpoint(args.ckpt, args.tokenizer)
         source = args.ckpt
     else:
         try:

@@ -1,11 +1,12 @@
 """Small real inputs for the workbench tests: a LeRobot v3 dataset written with the project's writer (synthetic
-frames: a red block sliding over a grey table, its mask, a depth plane, skill ids) and two safetensors
-checkpoints (a plain pi0 and a GuidedVLA "all" variant) of a model small enough to analyse a frame in
-milliseconds."""
+frames: a red block sliding over a grey table, its mask, a depth plane, skill ids; in the suite's layout or in
+LIBERO's), two safetensors checkpoints (a plain pi0 and a GuidedVLA "all" variant) of a model small enough to
+analyse a frame in milliseconds, and an official GuidedVLA checkpoint folder made from the reference fixture."""
 
 from __future__ import annotations
 
 import dataclasses
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -18,14 +19,19 @@ from guidedvla.model import Pi0Model
 from guidedvla.sim.collect import dataset_features, write_suite_meta
 from guidedvla.sim.tasks import SKILLS
 from guidedvla.tokenizer import WordTokenizer
-from tests.helpers import MINI, perturb_weights
+from tests.helpers import MINI, SP_SENTENCES, perturb_weights, sentencepiece_model, write_openpi_norm_stats
 
 SIZE = 56  # the MINI model's image size: 4 x 4 patches of 14 px, no resize
 FPS = 20
 INSTRUCTIONS = ("push the red block to the goal", "slide the red block right")
+# LIBERO's robot: state = eef position (3), axis-angle (3), gripper qpos (2); actions = 6 deltas + gripper
+LIBERO_STATE_DIM, LIBERO_ACTION_DIM, LIBERO_SKILLS = 8, 7, 4
+LIBERO_INSTRUCTIONS = SP_SENTENCES[:2]  # words the test SentencePiece model was trained on
+OFFICIAL_REPO = "physical-intelligence/libero"  # the assets/<repo> folder of the official checkpoint
 
 
-def synthetic_episode(seed: int, length: int, size: int = SIZE) -> dict[str, np.ndarray]:
+def synthetic_episode(seed: int, length: int, size: int = SIZE, libero: bool = False) -> dict[str, np.ndarray]:
+    """One episode's frames; `libero`: state, actions and skill ids in LIBERO's layout (`libero_features`)."""
     rng = np.random.default_rng(seed)
     T = length
     front = np.full((T, size, size, 3), 120, np.uint8)
@@ -46,6 +52,12 @@ def synthetic_episode(seed: int, length: int, size: int = SIZE) -> dict[str, np.
     state = np.concatenate([hand, np.ones((T, 1))], 1).astype(np.float32)
     actions = np.concatenate([np.diff(hand, axis=0, append=hand[-1:]) * 100, np.ones((T, 1))], 1)
     skill = np.where(np.arange(T) < T // 2, SKILLS.index("reach"), SKILLS.index("push"))
+    if libero:  # a slow wrist rotation and two gripper fingers; skill ids within the official head's classes
+        rot = np.stack([np.linspace(0, 0.2, T), np.zeros(T), np.full(T, 3.1)], 1)
+        state = np.concatenate([hand, rot, np.full((T, 2), 0.04)], 1).astype(np.float32)
+        deltas = np.diff(state[:, :6], axis=0, append=state[-1:, :6]) * 50
+        actions = np.concatenate([deltas, -np.ones((T, 1))], 1)
+        skill = np.minimum(np.arange(T) * LIBERO_SKILLS // T, LIBERO_SKILLS - 1)
     return {
         "observation.images.front": front,
         "observation.images.wrist": wrist,
@@ -58,14 +70,33 @@ def synthetic_episode(seed: int, length: int, size: int = SIZE) -> dict[str, np.
     }
 
 
-def synthetic_dataset(root: Path, episodes: int = 2, length: int = 12) -> Path:
-    """A dataset with the suite's feature table; features the synthetic scene does not make (e.g. a per-frame
-    success flag) are zeros, set on the last frame."""
-    features = dataset_features(SIZE)
+def libero_features(size: int = SIZE) -> dict[str, dict]:
+    """The suite's feature table with LIBERO's state and action vectors (what an official checkpoint reads)."""
+    features = dataset_features(size)
+    features["observation.state"] = {
+        "dtype": "float32",
+        "shape": [LIBERO_STATE_DIM],
+        "names": ["x", "y", "z", "ax", "ay", "az", "finger_left", "finger_right"],
+    }
+    features["action"] = {
+        "dtype": "float32",
+        "shape": [LIBERO_ACTION_DIM],
+        "names": ["dx", "dy", "dz", "dax", "day", "daz", "grip"],
+    }
+    return features
+
+
+def synthetic_dataset(root: Path, episodes: int = 2, length: int = 12, libero: bool = False) -> Path:
+    """A dataset with the suite's feature table (`libero`: LIBERO's state, actions and instructions, skill ids
+    0..3 and no suite vocabulary); features the synthetic scene does not make (e.g. a per-frame success flag)
+    are zeros, set on the last frame."""
+    features = libero_features(SIZE) if libero else dataset_features(SIZE)
+    instructions = LIBERO_INSTRUCTIONS if libero else INSTRUCTIONS
     with LeRobotV3Writer.open_or_create(root, fps=FPS, features=features) as writer:
-        write_suite_meta(root)
+        if not libero:
+            write_suite_meta(root)
         for e in range(episodes):
-            frames = synthetic_episode(e, length)
+            frames = synthetic_episode(e, length, libero=libero)
             for key, feature in features.items():
                 if key not in frames:
                     shape = [] if list(feature["shape"]) == [1] else list(feature["shape"])
@@ -73,12 +104,12 @@ def synthetic_dataset(root: Path, episodes: int = 2, length: int = 12) -> Path:
                     frames[key][-1] = 1
             writer.add_episode(
                 frames,
-                task=INSTRUCTIONS[e % len(INSTRUCTIONS)],
+                task=instructions[e % len(instructions)],
                 meta={
                     "task_name": "push",
                     "seed": e,
                     "perturbation": "none",
-                    "instruction": INSTRUCTIONS[e % len(INSTRUCTIONS)],
+                    "instruction": instructions[e % len(instructions)],
                     "success": True,
                 },
             )
@@ -98,3 +129,24 @@ def checkpoints(folder: Path) -> tuple[Path, Path]:
     save_checkpoint(folder / "guided.safetensors", guided, extras)
     save_checkpoint(folder / "pi0.safetensors", base, extras)
     return folder / "guided.safetensors", folder / "pi0.safetensors"
+
+
+def official_folder(folder: Path, fixture: Path, data: Path, tokenizer: bool = True) -> Path:
+    """An official GuidedVLA checkpoint folder as the public code writes it: the reference fixture's
+    `model.safetensors` and `config.json`, openpi norm stats in `assets/<repo>/norm_stats.json` from the stats
+    of the LIBERO-layout dataset `data`, and (with `tokenizer`) a SentencePiece `tokenizer.model` that fits the
+    fixture's 512-token vocabulary beside the weights."""
+    from guidedvla.data.lerobot import LeRobotV3Dataset
+
+    folder.mkdir(parents=True, exist_ok=True)
+    for name in ("model.safetensors", "config.json"):
+        shutil.copy(fixture / name, folder / name)
+    if tokenizer:
+        (folder / "tokenizer.model").write_bytes(sentencepiece_model(512))
+    stats = LeRobotV3Dataset(data).stats
+
+    def pair(key: str) -> tuple[list[float], list[float]]:
+        return stats[key]["mean"].tolist(), np.maximum(stats[key]["std"], 0.01).tolist()
+
+    write_openpi_norm_stats(folder, OFFICIAL_REPO, pair("observation.state"), pair("action"))
+    return folder
