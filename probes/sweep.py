@@ -9,7 +9,8 @@ factor's strength, measure the factor quality the model actually reaches, and it
   inference only, or also while fine-tuning (fresh noise per batch, `FeatureNoise` as the model's
   `depth_noise`); the fine-tuned model is measured and rolled out with the same mixing. Quality = R^2 of a
   ridge probe reading the true depth of each depth-token cell from the depth heads' outputs (held-out
-  episodes), beside the nominal delta, and as a control the same probe on as many heads that never read the depth tokens (`control_r2`).
+  episodes), beside the nominal delta, and as a control the same probe on as many heads that never read the
+  depth tokens (`control_r2`).
 
 Each (factor, level, mode) is a `sessions` cell (claim -> finish | fail) whose params hold everything the result
 depends on, so a finished cell is never rerun and an interrupted one (its process died) is rerun from its last
