@@ -3,9 +3,16 @@
 Places have canonical names, the same in the model, probes, session cache, UI and report, built by `place` and
 read back by `parse_place` (nowhere else):
 
-    expert.{l}.attn     the pretrained (main) attention of expert layer l
-    expert.{l}.branch   the factor branch of a guided layer l (GuidedVLA's specified heads live here)
+    expert.{l}.attn     the pretrained (main) attention of expert layer l: the one the model uses in a plain
+                        layer, the origin in a layer with a factor branch (its output = origin +
+                        zero_conv(branch))
+    expert.{l}.branch   the factor branch of layer l (guided layers; every layer with control_layers="all")
     skill               the skill head's logits
+
+Where a head group's factor lives is the model's `GuidanceConfig.reads(group)`: this project's variants put
+every factor in the branch; the official config supervises object and skill heads in the origin
+(`expert.{l}.attn`) and routes depth heads through the branch. `path="auto"` follows it head by head, so "the
+object heads" of a capture, an overlay, a clamp and the loss are the same heads at the same place.
 
 A place records, for the captured heads:
     pattern        attention probabilities of the suffix queries over the joint keys   [B, n, Q, S]
@@ -29,7 +36,8 @@ import torch
 
 HeadSel = str | Sequence[int]
 LayerKind = Literal["attn", "branch"]
-Path = Literal["auto", "attn", "branch"]  # "auto": the branch in guided layers, the main attention elsewhere
+# "auto": in a guided layer each head where its factor lives (GuidanceConfig.head_reads), elsewhere the main attention
+Path = Literal["auto", "attn", "branch"]
 LAYER_KINDS: tuple[LayerKind, ...] = ("attn", "branch")
 SKILL = "skill"  # the skill head's place: one per model, not per layer
 
@@ -60,7 +68,8 @@ class Capture:
 
     layers: expert layers (None: the guided layers of a GuidedVLA model, every layer of a plain pi0).
     heads: a head group ("object", "skill", "depth", "free", "all") or explicit indices.
-    path: "auto" = the branch in guided layers and the main attention elsewhere; or "attn" / "branch".
+    path: "auto" = in guided layers each head where its factor lives (`GuidanceConfig.head_reads`), the main
+      attention elsewhere; or "attn" / "branch" for every selected head.
     patterns / head_outputs / depth_patterns / skill: which records to keep.
     steps: for sample_actions, which denoising steps to record ("first" = t=1, "all", or indices).
     """
@@ -230,15 +239,25 @@ class Record:
                 found.add(layer)
         return sorted(found)
 
-    def place_for(self, layer: int, field: str, path: Path = "auto") -> str:
-        kinds: tuple[LayerKind, ...] = ("branch", "attn") if path == "auto" else (path,)
-        for kind in kinds:
-            name = place(layer, kind)
-            if field in self.places.get(name, {}):
-                return name
-        raise KeyError(
-            f"nothing recorded for {field} at expert layer {layer} (path {path}); have {self.names()}"
-        )
+    def at_layer(self, layer: int, field: str, path: Path = "auto") -> tuple[torch.Tensor, tuple[int, ...]]:
+        """One layer's `field` [B, n, ...] and its head indices, in head order. "auto" joins the heads of both
+        places of the layer (each head is recorded where its factor lives); "attn" / "branch" reads one."""
+        kinds: tuple[LayerKind, ...] = LAYER_KINDS if path == "auto" else (path,)
+        parts = [
+            (self.heads[f"{place(layer, k)}.{field}"], self.places[place(layer, k)][field])
+            for k in kinds
+            if field in self.places.get(place(layer, k), {})
+        ]
+        if not parts:
+            raise KeyError(
+                f"nothing recorded for {field} at expert layer {layer} (path {path}); have {self.names()}"
+            )
+        heads = tuple(h for hs, _ in parts for h in hs)
+        if len(set(heads)) != len(heads):
+            raise ValueError(f"{field} of expert layer {layer} was recorded at both places for heads {heads}")
+        order = sorted(range(len(heads)), key=heads.__getitem__)
+        joined = torch.cat([t for _, t in parts], 1)
+        return joined[:, order], tuple(heads[i] for i in order)
 
     def stack(
         self, field: str = "pattern", path: Path = "auto"
@@ -247,11 +266,11 @@ class Record:
         layers = self.layers(field, path)
         if not layers:
             raise KeyError(f"no {field} recorded; recorded: {self.names()}")
-        places = [self.place_for(layer, field, path) for layer in layers]
-        heads = {self.heads[f"{p}.{field}"] for p in places}
+        per_layer = [self.at_layer(layer, field, path) for layer in layers]
+        heads = {h for _, h in per_layer}
         if len(heads) != 1:
             raise ValueError(f"{field} was recorded with different heads per layer: {heads}")
-        return torch.stack([self.places[p][field] for p in places]), layers, heads.pop()
+        return torch.stack([t for t, _ in per_layer]), layers, heads.pop()
 
 
 @dataclasses.dataclass

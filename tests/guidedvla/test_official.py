@@ -122,10 +122,15 @@ def test_object_heads_are_captured_and_clamped_where_the_official_loss_reads_the
     model, _ = load_checkpoint(fixtures_dir / OFFICIAL)
     obs, inputs = fixture_observation(fixtures_dir)
     noise = inputs["sample_noise"]
-    _, trace = model.sample_actions(obs, noise=noise, capture=Capture(heads="all", path="auto"))
+    capture = Capture(heads="all", path="auto", head_outputs=True)
+    _, trace = model.sample_actions(obs, noise=noise, capture=capture)
     rec = trace.first
     assert rec.heads["expert.2.attn.pattern"] == (0, 1, 2, 3, 6, 7)
     assert rec.heads["expert.2.branch.depth_pattern"] == (4, 5)
+    # "auto" joins each layer's heads from both places, in head order
+    head_out, layers, heads = rec.stack("head_out")
+    assert layers == [2, 3, 4, 5] and heads == tuple(range(8)) and head_out.shape[:3] == (4, 2, 8)
+    assert torch.equal(head_out[0, :, 4:6], rec.get("expert.2.branch", "head_out"))
     clamp = ClampObjectMass(1.0, inputs["object_maps"])
     _, clamped = model.sample_actions(obs, noise=noise, capture=Capture(heads="object"), intervene=[clamp])
     probs = clamped.first.get("expert.2.attn", "pattern")  # [B, 2, Q, S]
