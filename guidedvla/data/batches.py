@@ -89,7 +89,9 @@ class FrameDataset(torch.utils.data.Dataset):
         self.cameras = list(processor.slot_keys if processor is not None else cameras)
         self.processor = processor
         self.image_size, self.patch_size, self.horizon = image_size, patch_size, horizon
-        self.num_skills, self.tau, self.pad = num_skills, tau, pad
+        # a processor's resize (openpi pads to square) wins: images and patch targets share its geometry
+        self.num_skills, self.tau = num_skills, tau
+        self.pad = processor.pad_images if processor is not None else pad
         present = [c for c in self.cameras if c in self.source.camera_keys]
         if not present:
             raise UserError(

@@ -164,3 +164,17 @@ def test_dataset_without_masks_or_skill_labels_is_refused_clearly(tmp_path):
     with pytest.raises(UserError, match="no feature 'observation.skill_id'"):
         FrameDataset(root, cameras=CAMERAS, num_skills=13, object_targets=False)
     assert FrameDataset(root, cameras=CAMERAS, horizon=4, object_targets=False)[0]["object_valid"].sum() == 0
+
+
+def test_a_processor_that_pads_fixes_how_frames_and_patch_targets_are_resized():
+    """openpi pads frames to square (`Processor.openpi`); FrameDataset follows the processor it reads through,
+    whatever its own `pad` argument says."""
+    from guidedvla.data.lerobot import LeRobotV3Dataset
+    from guidedvla.processor import Processor
+
+    stats = LeRobotV3Dataset(SAMPLE).stats
+    tokenizer = WordTokenizer.from_texts(["reach"])
+    for pad in (True, False):
+        processor = Processor.from_stats(stats, tokenizer, cameras=("front",), pad_images=pad)
+        frames = FrameDataset(SAMPLE, processor=processor, image_size=112, horizon=10, pad=not pad)
+        assert frames.pad is pad
