@@ -23,12 +23,9 @@ OFFICIAL = "guidedvla_official_a"
 F32_EPS = float(np.finfo(np.float32).eps)
 
 
-@pytest.fixture(scope="module")
-def official_diffs(fixtures_dir):
-    return reference.check(fixtures_dir / OFFICIAL)
-
-
-def test_reproduces_every_output_of_the_official_guidedvla_code(fixtures_dir, official_diffs):
+@pytest.mark.parametrize("attn_impl", ["sdpa", "eager"])
+def test_reproduces_every_output_of_the_official_guidedvla_code(fixtures_dir, attn_impl):
+    official_diffs = reference.check(fixtures_dir / OFFICIAL, attn_impl=attn_impl)
     outputs = load_file(fixtures_dir / OFFICIAL / "outputs.safetensors")
     scalars = json.loads((fixtures_dir / OFFICIAL / "scalars.json").read_text())
     stored = set(outputs) | {k for k, v in scalars.items() if isinstance(v, float)}
