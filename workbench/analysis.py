@@ -19,6 +19,7 @@ from guidedvla.config import HEAD_GROUPS
 from guidedvla.data.batches import FrameDataset
 from guidedvla.demo import resolve
 from guidedvla.model import Pi0Model
+from guidedvla.model.depth import stack_layer_features
 from guidedvla.processor import Processor
 from probes import extract
 from probes.grounding import head_groups, object_mass_by_view, probe_layers
@@ -61,9 +62,12 @@ class ModelHandle:
         checkpoint, not per drawn frame."""
         if not self.model.guidance.uses_depth:
             return None
-        S = self.image_size
+        images = torch.zeros(1, 3, self.image_size, self.image_size)
         with torch.no_grad():
-            feats = self.model.depth_encoder.features(torch.zeros(1, 3, S, S))
+            if self.model.uses_da3:  # per feature layer [B, P, C] on DA3's square patch grid
+                feats = stack_layer_features(self.model.depth_module.features(images))
+            else:
+                feats = self.model.depth_encoder.features(images)
         return int(feats.shape[-2]), int(feats.shape[-1])
 
     @property
