@@ -159,7 +159,7 @@ def add_tokenizer_argument(parser: argparse.ArgumentParser) -> None:
         "--tokenizer",
         type=existing_path,
         help="SentencePiece tokenizer.model of an official GuidedVLA checkpoint (default: the one beside its "
-        "model.safetensors)",
+        "model.safetensors); checkpoints written by this project carry their own and do not read it",
     )
 
 

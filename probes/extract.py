@@ -643,6 +643,9 @@ def _cache(model: Pi0Model, frames: FrameDataset, episode: int, session: Session
         "dataset": session.bind_dataset(frames.source.root),
         "episode": int(episode),
         "cameras": [c or "" for c in frames.cameras],
+        # what the model sees of the data: stats, tokenizer (an official checkpoint's may come from --tokenizer,
+        # outside the checkpoint's files), camera slots, resize
+        "processor": hashlib.sha256(frames_processor(frames).to_json().encode()).hexdigest()[:16],
         "capture": spec.key(),
     }
     return session.cache(NAMESPACE, key, schema=SCHEMA)

@@ -108,7 +108,7 @@ def synthetic_record(
         step="first",
         num_layers=1,
         layers=[0],
-        places=["expert.0.attn"],
+        places=[["expert.0.attn"] * N],
         attn=attn.astype(np.float16),
         attn_heads=np.ones((L, N), dtype=bool),
         argmax=argmax,
@@ -151,6 +151,25 @@ def test_episode_record_has_the_documented_axes_and_is_cached(model, data, sessi
     monkeypatch.setattr(extract_mod, "run_batch", fail)
     again = extract_episode(model, open_frames(data, model), 1, Session.open(session.root))
     assert np.array_equal(again.attn, record.attn) and np.array_equal(again.head_out, record.head_out)
+
+
+def test_a_record_is_cached_per_processor_so_another_tokenizer_or_stats_recompute(model, data, session):
+    """An official checkpoint's processor can come from outside its files (--tokenizer): the record's key holds
+    the processor, so the same weights read through another one are not served the first one's record."""
+    import dataclasses
+
+    from guidedvla.data.annotate import Normalizer
+    from guidedvla.data.batches import FrameDataset
+    from probes.extract import cached_episode, frames_processor
+
+    frames = open_frames(data, model)
+    extract_episode(model, frames, 0, session)
+    assert cached_episode(model, frames, 0, session) is not None
+    processor = frames_processor(frames)
+    shifted = Normalizer(processor.state_norm.mean + 1.0, processor.state_norm.std)
+    other = dataclasses.replace(processor, state_norm=shifted)
+    other_frames = FrameDataset.for_model(data, model.config, processor=other, object_targets=True)
+    assert cached_episode(model, other_frames, 0, session) is None
 
 
 def test_records_do_not_depend_on_batching(model, data, records, tmp_path):
