@@ -66,13 +66,16 @@ def read_safetensors(path: Path, what: str = "checkpoint") -> tuple[dict[str, to
     return tensors, meta
 
 
-def _is_official_file(path: Path) -> bool:
-    """Whether a safetensors file's keys are in the official GuidedVLA layout (reads the header only)."""
+def _file_kind(path: Path) -> str:
+    """"ours" (our format's metadata), "official" (the official GuidedVLA key layout) or "other", from the
+    header alone; "other" also for an unreadable file (read_safetensors then says what is wrong with it)."""
     try:
         with safe_open(str(path), framework="pt") as f:
-            return official.is_official(dict.fromkeys(f.keys()))
+            if (f.metadata() or {}).get(FORMAT_KEY) == "1":
+                return "ours"
+            return "official" if official.is_official(dict.fromkeys(f.keys())) else "other"
     except (SafetensorError, OSError, ValueError):
-        return False  # read_safetensors says what is wrong with it
+        return "other"
 
 
 def _load_into(model: Pi0Model, state: dict[str, torch.Tensor], source: Path) -> Pi0Model:
@@ -298,8 +301,12 @@ def load_checkpoint(
 
     path = resolve(path)
     if path.is_dir():
-        if (path / "model.safetensors").exists() and _is_official_file(path / "model.safetensors"):
+        weights = path / "model.safetensors"
+        kind = _file_kind(weights) if weights.exists() else "other"
+        if kind == "official":
             return import_official(path, tokenizer)
+        if kind == "ours":  # e.g. a training run's folder
+            return load_checkpoint(weights, tokenizer)
         return import_pi0(path), {}
     state, meta = read_safetensors(path)
     if meta.get(FORMAT_KEY) != "1":

@@ -119,3 +119,14 @@ def test_a_checkpoint_with_a_nan_weight_is_refused_naming_the_file_and_the_tenso
         UserError, match=r"nan\.safetensors tensor action_out_proj\.weight holds NaN or infinite"
     ):
         load_checkpoint(tmp_path / "nan.safetensors")
+
+
+def test_a_folder_holding_our_guided_checkpoint_opens_as_ours_not_as_an_official_import(tmp_path):
+    """Our guided layers carry the official names (self_attn.origin.*): a run folder's model.safetensors in our
+    format is read with its stored config, not re-inferred as an official checkpoint."""
+    model = guided("all")
+    perturb_weights(model)
+    save_checkpoint(tmp_path / "model.safetensors", model, extras={"tokenizer": '{"type": "word"}'})
+    loaded, extras = load_checkpoint(tmp_path)
+    assert loaded.guidance == model.guidance and extras == {"tokenizer": '{"type": "word"}'}
+    assert torch.equal(_actions(loaded), _actions(model))
