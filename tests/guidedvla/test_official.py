@@ -81,6 +81,17 @@ def copy_fixture_folder(fixtures_dir, tmp_path):
 
 def test_load_checkpoint_opens_the_official_fixture_folder_with_its_official_semantics(fixtures_dir):
     model, extras = load_checkpoint(fixtures_dir / OFFICIAL)
+    sizes = json.loads((fixtures_dir / OFFICIAL / "config.json").read_text())["sizes"]
+    for ours, theirs in ((model.config.lm, sizes["paligemma_lm"]), (model.config.expert, sizes["action_expert"])):
+        assert (ours.width, ours.depth, ours.mlp_dim, ours.num_heads, ours.num_kv_heads, ours.head_dim) == tuple(
+            theirs[k] for k in ("width", "depth", "mlp_dim", "num_heads", "num_kv_heads", "head_dim")
+        )
+    vision = sizes["siglip"]
+    assert (model.config.vision.width, model.config.vision.depth, model.config.vision.mlp_dim,
+            model.config.vision.num_heads, model.config.vision.image_size) == (
+        vision["hidden_size"], vision["num_hidden_layers"], vision["intermediate_size"],
+        vision["num_attention_heads"], vision["image_size"])
+    assert model.config.vocab_size == sizes["paligemma_lm"]["vocab_size"] and model.config.max_token_len == 48
     g = model.guidance
     assert model.guided_layers == (2, 3, 4, 5) and model.control_layers == tuple(range(6))
     assert (g.object_reads, g.skill_reads, g.depth_source, g.skill_num_classes) == ("origin", "origin", "da3", 4)
