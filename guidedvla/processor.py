@@ -37,6 +37,7 @@ from guidedvla.observation import Observation
 from guidedvla.tokenizer import Tokenizer, WordTokenizer, check_vocab, tokenizer_from_json
 
 SOURCE_KEY = "guidedvla.source"  # checkpoint extra: "official" for an imported official GuidedVLA checkpoint
+MISSING_KEY = "guidedvla.missing"  # checkpoint extra: what an imported checkpoint's serving pipeline lacks
 PROCESSOR_KEY = "processor"  # checkpoint extra holding `Processor.to_json()`
 TOKENIZER_KEY = "tokenizer"  # checkpoint extra holding a bare tokenizer (checkpoints without a processor)
 CAMERA_PREFIX = "observation.images."
@@ -335,7 +336,8 @@ def processor_for(config, extras: Mapping[str, str], dataset) -> Processor:
     if extras.get(SOURCE_KEY) == "official":
         # its tokenizer is PaliGemma's and its stats are the training data's: a dataset's own would be wrong
         raise UserError(
-            "this official GuidedVLA checkpoint was opened without its serving pipeline; put the PaliGemma "
+            extras.get(MISSING_KEY)
+            or "this official GuidedVLA checkpoint was opened without its serving pipeline; put the PaliGemma "
             "tokenizer.model beside model.safetensors or pass --tokenizer PATH, and keep its "
             "assets/<repo>/norm_stats.json"
         )
