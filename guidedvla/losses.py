@@ -19,11 +19,12 @@ from guidedvla.config import GuidanceConfig
 from guidedvla.observation import GuidanceTargets
 
 
-def object_key_mask(object_maps: torch.Tensor, object_valid: torch.Tensor, num_keys: int, eps: float = 1e-6):
-    """Target weights M [B, S] on the joint key axis: 1 on labelled object patches of valid views, 0 on every
-    other key (paper: non-object patches and non-image tokens get zero weight)."""
+def object_key_mask(object_maps: torch.Tensor, object_valid: torch.Tensor, num_keys: int) -> torch.Tensor:
+    """Target weights M [B, S] on the joint key axis: each image key's object-map value on valid views (1 on the
+    labelled patches of a binary map, the paper's M), 0 on every other key. Soft maps keep their values as
+    weights, as the official `_build_object_key_weights` does."""
     B, V, P = object_maps.shape
-    M = (object_maps > eps).to(torch.float32) * object_valid[:, :, None].to(torch.float32)
+    M = object_maps.to(torch.float32) * object_valid[:, :, None].to(torch.float32)
     keys = torch.zeros(B, num_keys, dtype=torch.float32)
     keys[:, : V * P] = M.reshape(B, V * P)
     return keys
@@ -47,7 +48,7 @@ def object_grounding_loss(
     """Paper eq. grounding_loss: -mean over valid samples and action queries of log(max(m, eps)). A sample with
     no labelled object patch (v_b = 0) does not count."""
     m = object_mass(probs, key_mask, layout)
-    valid = key_mask.sum(-1) > 0
+    valid = key_mask.amax(-1) > 0
     return _masked_mean(-torch.log(m.clamp_min(eps)), valid)
 
 
@@ -149,9 +150,7 @@ def guidance_loss(
         return terms
     total = fm
     if guidance.uses_object and out.object_probs and targets.object_maps is not None:
-        keys = object_key_mask(
-            targets.object_maps, targets.object_valid, layout.num_keys, guidance.object_eps
-        )
+        keys = object_key_mask(targets.object_maps, targets.object_valid, layout.num_keys)
         layers = sorted(out.object_probs)
         if guidance.object_loss == "clamped":
             per_layer = [

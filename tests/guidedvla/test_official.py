@@ -214,3 +214,23 @@ def test_the_depth_noise_mixing_works_on_the_da3_features_of_every_depth_layer(f
     noise = inputs["sample_noise"]
     mixed = model.sample_actions(obs, noise=noise, intervene=[MixDepth(0.0, seed=4, mean=mean, std=std)])
     assert not torch.allclose(mixed, model.sample_actions(obs, noise=noise))
+
+
+def test_soft_object_maps_weigh_the_keys_as_the_official_object_loss_does():
+    """The official loss uses the map values as key weights (w = map x view-valid): mass = sum_k mean_h p w,
+    -log(max(mass, 1e-6)) over valid (sample, action) pairs. Binary maps are the paper's M; soft ones count."""
+    from guidedvla.capture import KeyLayout
+    from guidedvla.losses import object_grounding_loss, object_key_mask
+
+    gen = torch.Generator().manual_seed(0)
+    layout = KeyLayout(num_cameras=3, tokens_per_view=4, num_language=2, action_horizon=3)
+    B, n, Q, S = 2, 2, 4, layout.num_keys
+    probs = torch.softmax(torch.randn(B, n, Q, S, generator=gen), -1)
+    maps = torch.rand(B, 3, 4, generator=gen) * 0.5
+    valid = torch.tensor([[True, True, False], [True, False, False]])
+    w = torch.zeros(B, S)
+    w[:, :12] = (maps * valid[..., None]).reshape(B, 12)
+    mass = (probs[:, :, 1:].mean(1) * w[:, None]).sum(-1)  # [B, A], the official arithmetic
+    official = (-torch.log(mass.clamp_min(1e-6))).mean()
+    ours = object_grounding_loss(probs, object_key_mask(maps, valid, S), layout)
+    assert torch.allclose(ours, official, rtol=1e-6)
