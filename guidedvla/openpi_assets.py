@@ -27,7 +27,8 @@ STATE_KEY, ACTIONS_KEY = "state", "actions"
 def norm_stats_path(checkpoint_dir: str | Path, repo: str | None = None) -> Path:
     """The `norm_stats.json` of a checkpoint folder: `assets/<repo>/norm_stats.json`, or the only one under
     `assets/` when `repo` is None. UserError when there is no `assets/` folder, no stats file, the named repo has
-    none, or several repos do and `repo` does not choose."""
+    none, or several repos do and `repo` does not choose (no command names one: the message says to keep only
+    the checkpoint's own)."""
     assets = Path(checkpoint_dir) / "assets"
     if not assets.is_dir():
         raise UserError(
@@ -46,7 +47,10 @@ def norm_stats_path(checkpoint_dir: str | Path, repo: str | None = None) -> Path
             f"{assets} holds no <repo>/{NORM_STATS_FILE}; copy the checkpoint's norm stats there from its training run"
         )
     if len(found) > 1:
-        raise UserError(f"{assets} holds norm stats for several repos {sorted(found)}; name the one to read")
+        raise UserError(
+            f"{assets} holds norm stats for several repos {sorted(found)}; keep only the assets/<repo> folder of "
+            "the data the checkpoint was trained with"
+        )
     return next(iter(found.values()))
 
 

@@ -57,13 +57,12 @@ def camera_name(key: str) -> str:
 def build_tokenizer(texts: Sequence[str], vocab_size: int, what: str) -> WordTokenizer:
     """The word tokenizer training builds over a dataset's task strings; UserError when the words do not fit the
     model's vocabulary or there are none (every instruction word would be unknown)."""
-    tokenizer = WordTokenizer.from_texts(list(texts))
     if not texts:
         raise UserError(f"{what} lists no task instructions (meta/tasks.parquet); collect it again")
-    if tokenizer.vocab_size > vocab_size:
-        raise UserError(
-            f"{what} needs a vocabulary of {tokenizer.vocab_size} words; the model has {vocab_size}"
-        )
+    tokenizer = WordTokenizer.from_texts(list(texts))
+    check_vocab(
+        tokenizer, vocab_size, f"the word tokenizer over {what}'s tasks", "use a model with a larger vocab_size"
+    )
     return tokenizer
 
 
@@ -104,6 +103,9 @@ class Processor:
     # the first n action dims are deltas to the state's first n (openpi DeltaActions / AbsoluteActions)
     delta_action_dims: int = 0
     action_out_dims: int | None = None  # raw action dims `env_action` returns; None: every dim of the stats
+    # the most dataset cameras `processor_for` fills in (None: every view slot); openpi's LiberoInputs feeds pi0
+    # base + left wrist only, the right-wrist slot is zeros with mask False
+    max_cameras: int | None = None
 
     def __post_init__(self):
         self.cameras = tuple(self.cameras)
@@ -115,6 +117,8 @@ class Processor:
                 f"delta_action_dims={self.delta_action_dims} must lie in 0..{min(action_dims, state_dims)} (the "
                 "action and state dims of the stats)"
             )
+        if self.max_cameras is not None and self.max_cameras < 1:
+            raise UserError(f"max_cameras={self.max_cameras} must be at least 1 (or None: every view slot)")
         if self.action_out_dims is not None and not 0 < self.action_out_dims <= action_dims:
             raise UserError(
                 f"action_out_dims={self.action_out_dims} must lie in 1..{action_dims} (the stats' dims)"
@@ -139,13 +143,15 @@ class Processor:
         *,
         delta_action_dims: int = 6,
         action_out_dims: int = 7,
+        max_cameras: int = 2,
         num_views: int = 3,
         max_token_len: int = 48,
         image_size: int = 224,
         cameras: Sequence[str] = (),
     ) -> Processor:
         """openpi's pi0 serving pipeline (the official LIBERO defaults: `make_bool_mask(6, -1)` deltas, 7 output
-        dims, 48 prompt tokens, 224 px padded resize); cameras () until `processor_for` names them."""
+        dims, 48 prompt tokens, 224 px padded resize, two cameras: LiberoInputs' base and left wrist); cameras ()
+        until `processor_for` names them."""
         return cls(
             tokenizer=tokenizer,
             state_norm=state_norm,
@@ -157,6 +163,7 @@ class Processor:
             pad_images=True,
             delta_action_dims=delta_action_dims,
             action_out_dims=action_out_dims,
+            max_cameras=max_cameras,
         )
 
     @property
@@ -245,6 +252,7 @@ class Processor:
                 "pad_images": self.pad_images,
                 "delta_action_dims": self.delta_action_dims,
                 "action_out_dims": self.action_out_dims,
+                "max_cameras": self.max_cameras,
             }
         )
 
@@ -271,6 +279,7 @@ class Processor:
             pad_images=bool(d.get("pad_images", False)),
             delta_action_dims=int(d.get("delta_action_dims", 0)),
             action_out_dims=d.get("action_out_dims"),
+            max_cameras=d.get("max_cameras"),
         )
 
 
@@ -317,7 +326,8 @@ def processor_for(config, extras: Mapping[str, str], dataset) -> Processor:
     `LeRobotV3Dataset`): the one training wrote into the checkpoint (`saved_processor`), else the dataset's own
     stats, the checkpoint's bare tokenizer or the word tokenizer training would build over the dataset's tasks,
     and the dataset's cameras (`dataset_cameras`); a saved processor naming no cameras (an imported checkpoint)
-    takes the dataset's. UserError when the checkpoint reads a camera the dataset lacks."""
+    takes the dataset's first ones, at most its `max_cameras`. UserError when the checkpoint reads a camera the
+    dataset lacks."""
     cameras = dataset_cameras(dataset)
     if not cameras:
         raise UserError(
@@ -326,7 +336,8 @@ def processor_for(config, extras: Mapping[str, str], dataset) -> Processor:
     if PROCESSOR_KEY in extras:
         processor = saved_processor(config, extras, "the checkpoint")
         if not processor.cameras:
-            processor.cameras = tuple(cameras[: config.num_cameras])
+            limit = min(config.num_cameras, processor.max_cameras or config.num_cameras)
+            processor.cameras = tuple(cameras[:limit])
         missing = [c for c in processor.cameras if c not in cameras]
         if missing:
             raise UserError(

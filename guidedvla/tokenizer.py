@@ -84,11 +84,22 @@ class WordTokenizer:
 class SentencePieceTokenizer:
     """A SentencePiece model (PaliGemma's `tokenizer.model` for official checkpoints) tokenising as openpi's
     `PaligemmaTokenizer` does for pi0: `encode(clean_prompt(p), add_bos=True) + encode("\\n")`, right-padded with
-    id 0, cut at max_len. The model proto travels inside `to_json`, so a re-saved checkpoint needs no file."""
+    id 0, cut at max_len. The model proto travels inside `to_json`, so a re-saved checkpoint needs no file.
+    UserError, naming `what` (the file), when the proto does not parse or is empty (no pieces: an empty file
+    parses, then fails at the first encode)."""
 
-    def __init__(self, proto: bytes):
+    def __init__(self, proto: bytes, what: str = "the SentencePiece model"):
         self.proto = bytes(proto)
-        self._sp = sentencepiece.SentencePieceProcessor(model_proto=self.proto)
+        try:
+            self._sp = sentencepiece.SentencePieceProcessor(model_proto=self.proto)
+            pieces = self._sp.vocab_size()
+        except RuntimeError:  # sentencepiece's error for a proto that does not parse
+            pieces = 0
+        if pieces == 0:  # an empty proto parses into a model of no pieces
+            raise UserError(
+                f"{what} is not a SentencePiece model (it is empty or does not parse); pass the PaliGemma "
+                "tokenizer.model with --tokenizer"
+            )
 
     @property
     def vocab_size(self) -> int:
@@ -110,7 +121,7 @@ class SentencePieceTokenizer:
         data = json.loads(text)
         if data.get("type") != "sentencepiece":
             raise ValueError(f"not a sentencepiece tokenizer: type={data.get('type')!r}")
-        return cls(base64.b64decode(data["model"]))
+        return cls(base64.b64decode(data["model"]), "the checkpoint's SentencePiece tokenizer")
 
 
 Tokenizer = WordTokenizer | SentencePieceTokenizer
@@ -131,25 +142,22 @@ def tokenizer_from_json(text: str) -> Tokenizer:
 
 
 def load_sentencepiece(path: str | Path) -> SentencePieceTokenizer:
-    """The SentencePiece model at `path` (e.g. PaliGemma's `tokenizer.model`); UserError when the file is missing
-    or is not a SentencePiece model."""
+    """The SentencePiece model at `path` (e.g. PaliGemma's `tokenizer.model`); UserError when the file is missing,
+    empty or is not a SentencePiece model."""
     path = Path(path)
     if not path.is_file():
         raise UserError(
             f"tokenizer file {path} does not exist; pass the PaliGemma tokenizer.model with --tokenizer"
         )
-    try:
-        return SentencePieceTokenizer(path.read_bytes())
-    except RuntimeError:  # sentencepiece's error for a proto that does not parse
-        raise UserError(
-            f"{path} is not a SentencePiece model; pass the PaliGemma tokenizer.model with --tokenizer"
-        ) from None
+    return SentencePieceTokenizer(path.read_bytes(), str(path))
 
 
-def check_vocab(tokenizer: Tokenizer, vocab_size: int, what: str) -> None:
-    """UserError when `tokenizer` (named `what`) can emit ids past the model's `vocab_size` embedding rows."""
+def check_vocab(
+    tokenizer: Tokenizer, vocab_size: int, what: str, fix: str = "use the tokenizer the checkpoint was trained with"
+) -> None:
+    """UserError when `tokenizer` (named `what`) can emit ids past the model's `vocab_size` embedding rows; `fix`
+    says what to do."""
     if tokenizer.vocab_size > vocab_size:
         raise UserError(
-            f"{what} has a vocabulary of {tokenizer.vocab_size} tokens but the model embeds only {vocab_size}; "
-            "use the tokenizer the checkpoint was trained with"
+            f"{what} has a vocabulary of {tokenizer.vocab_size} tokens but the model embeds only {vocab_size}; {fix}"
         )

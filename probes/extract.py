@@ -263,10 +263,19 @@ _EXTRAS: weakref.WeakKeyDictionary[Pi0Model, dict[str, str]] = weakref.WeakKeyDi
 _PATHS: weakref.WeakKeyDictionary[Pi0Model, Path] = weakref.WeakKeyDictionary()
 
 
-def _stamp(path: Path) -> tuple[Path, int, int]:
-    """(path, size, mtime) of a file or folder (-1s when it is gone): what a loaded model is cached by."""
-    stat = path.stat() if path.exists() else None
-    return path, stat.st_size if stat else -1, stat.st_mtime_ns if stat else -1
+def _stamp(path: Path) -> tuple[Path | int, ...]:
+    """What a loaded model is cached by: (path, size, mtime) of a file (-1s when it is gone); of a folder, those
+    of every file a load reads there (weights, config.json, assets/**/norm_stats.json, a tokenizer beside the
+    weights), since rewriting one in place leaves the folder's own mtime as it was."""
+    if not path.is_dir():
+        stat = path.stat() if path.exists() else None
+        return path, stat.st_size if stat else -1, stat.st_mtime_ns if stat else -1
+    from guidedvla.official import TOKENIZER_NAMES
+    from guidedvla.openpi_assets import NORM_STATS_FILE
+
+    names = ("model.safetensors", "config.json", *TOKENIZER_NAMES)
+    files = [path / n for n in names] + sorted((path / "assets").rglob(NORM_STATS_FILE))
+    return tuple(part for f in files for part in _stamp(f))
 
 
 def load_model(session: Session | None, path: str | Path, tokenizer: str | Path | None = None) -> Pi0Model:

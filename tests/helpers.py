@@ -111,3 +111,9 @@ def write_openpi_norm_stats(checkpoint_dir, repo: str, state, actions) -> Path:
         stats[key] = {"mean": list(mean), "std": list(std), "q01": low, "q99": high}
     path.write_text(json.dumps({"norm_stats": stats}, indent=2))
     return path
+
+
+# openpi norm stats of a LIBERO checkpoint, (mean, std) per key: state = eef position, axis-angle, two gripper
+# fingers (one constant, std 0: openpi divides by its eps alone); actions = 6 deltas + gripper
+LIBERO_STATE = ([0.1, -0.2, 1.5, 3.0, 0.0, -1.0, 0.02, -0.02], [0.3, 0.2, 0.1, 1.0, 0.5, 0.7, 0.01, 0.0])
+LIBERO_ACTIONS = ([0.01, 0.0, -0.03, 0.0, 0.0, 0.001, -0.2], [0.3, 0.4, 0.5, 0.03, 0.05, 0.07, 0.98])

@@ -154,11 +154,17 @@ class Normalizer:
 
     def normalize(self, x: np.ndarray) -> np.ndarray:
         """[..., d] raw -> [..., dim] float32 normalised, zero-padded; data with fewer dims than the stats uses
-        their first d (openpi cuts the stats to the data)."""
+        their first d (openpi cuts the stats to the data); UserError for data with more dims than the stats
+        (openpi's Normalize cannot broadcast them either)."""
         x = np.asarray(x, dtype=np.result_type(self.mean.dtype, np.float32))
-        d = min(x.shape[-1], self.mean.size)
+        d = x.shape[-1]
+        if d > self.mean.size:
+            raise UserError(
+                f"the data has {d} dims but the normalisation stats only {self.mean.size}; read the data the "
+                "checkpoint was trained on (the same state and action vectors)"
+            )
         out = np.zeros((*x.shape[:-1], self.dim), dtype=np.float32)
-        out[..., :d] = (x - self.mean[: x.shape[-1]]) / self.scale[: x.shape[-1]]
+        out[..., :d] = (x - self.mean[:d]) / self.scale[:d]
         return out
 
     def unnormalize(self, y):

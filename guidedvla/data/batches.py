@@ -45,12 +45,16 @@ class EpisodeArrays:
 
     images: np.ndarray  # [T, V, 3, S, S] uint8 (a missing camera is zeros)
     state: np.ndarray  # [T, 32] normalised
-    actions: np.ndarray  # [T, 32] normalised
+    actions: np.ndarray | None  # [T, 32] normalised; None when the targets are deltas to the state (raw_*)
     coverage: np.ndarray  # [T, V, P] mean mask coverage
     labelled: np.ndarray  # [V] the view has a mask feature
     skill_soft: np.ndarray | None  # [T, K]
     depth: np.ndarray | None  # [T, H, W] metres
     task: str
+    # the raw action [T, D] and state [T, Ds] columns, kept when a processor's targets are deltas to the state
+    # (delta_action_dims): each frame's chunk is made relative to the state at that frame
+    raw_actions: np.ndarray | None = None
+    raw_state: np.ndarray | None = None
 
 
 class FrameDataset(torch.utils.data.Dataset):
@@ -60,9 +64,11 @@ class FrameDataset(torch.utils.data.Dataset):
     None, is an empty slot); a checkpoint's `processor` (guidedvla.processor) sets them and the normalisation.
     Items are dicts: images [V,3,S,S] float in [-1,1], image_masks [V] (False for a camera the dataset lacks,
     filled with -1 as pi0 does), prompt (the episode's task), state [32], actions [horizon, 32] and
-    action_is_pad [horizon] (past the episode end the last action repeats and is marked pad), object_maps /
-    object_soft [V,P] and object_valid [V], skill_soft [K] (when num_skills is given), depth [H,W] metres of
-    the primary camera and depth_valid (False for every item with `depth=False`), episode_index, frame_index.
+    action_is_pad [horizon] (past the episode end the last action repeats and is marked pad; a processor with
+    `delta_action_dims` makes the chunk's first dims deltas to the state at t, `Processor.model_actions`),
+    object_maps / object_soft [V,P] and object_valid [V], skill_soft [K] (when num_skills is given), depth
+    [H,W] metres of the primary camera and depth_valid (False for every item with `depth=False`),
+    episode_index, frame_index.
     """
 
     def __init__(
@@ -191,15 +197,19 @@ class FrameDataset(torch.utils.data.Dataset):
             skill_soft = annotate.soft_skill_labels(
                 columns["observation.skill_id"], self.horizon, self.num_skills
             )
+        state, actions = columns["observation.state"], columns["action"]
+        deltas = self.processor is not None and self.processor.delta_action_dims > 0
         return EpisodeArrays(
             images=images,
-            state=self.state_norm.normalize(columns["observation.state"]),
-            actions=self.action_norm.normalize(columns["action"]),
+            state=self.state_norm.normalize(state),
+            actions=None if deltas else self.action_norm.normalize(actions),
             coverage=coverage,
             labelled=labelled,
             skill_soft=skill_soft,
             depth=columns.get(PRIMARY_DEPTH),
             task=source.task(episode),
+            raw_actions=actions if deltas else None,
+            raw_state=state if deltas else None,
         )
 
     def __getitem__(self, index: int) -> dict:
@@ -207,6 +217,10 @@ class FrameDataset(torch.utils.data.Dataset):
         arrays = self.episode_arrays(episode)
         T = len(arrays.state)
         chunk = np.minimum(np.arange(t, t + self.horizon), T - 1)  # past the end: repeat the last action
+        if arrays.raw_actions is not None:  # openpi DeltaActions on the whole chunk with the state at t
+            actions = self.processor.model_actions(arrays.raw_actions[chunk], arrays.raw_state[t])
+        else:
+            actions = arrays.actions[chunk]
         images = to_model_range(arrays.images[t])
         present = np.array([c in self.source.camera_keys for c in self.cameras])
         images[~present] = -1.0
@@ -216,7 +230,7 @@ class FrameDataset(torch.utils.data.Dataset):
             "image_masks": torch.from_numpy(present),
             "prompt": arrays.task,
             "state": torch.from_numpy(arrays.state[t]),
-            "actions": torch.from_numpy(arrays.actions[chunk]),
+            "actions": torch.from_numpy(actions),
             "action_is_pad": torch.from_numpy(np.arange(t, t + self.horizon) >= T),
             "object_maps": torch.from_numpy(object_maps.astype(np.float32)),
             "object_soft": torch.from_numpy(arrays.coverage[t]),

@@ -10,10 +10,9 @@ import pytest
 
 from guidedvla.errors import UserError
 from guidedvla.openpi_assets import read_norm_stats
+from tests.helpers import LIBERO_ACTIONS as ACTIONS
+from tests.helpers import LIBERO_STATE as STATE
 from tests.helpers import write_openpi_norm_stats
-
-STATE = ([0.1, -0.2, 1.5, 3.0, 0.0, -1.0, 0.02, -0.02], [0.3, 0.2, 0.1, 1.0, 0.5, 0.7, 0.01, 0.0])
-ACTIONS = ([0.01, 0.0, -0.03, 0.0, 0.0, 0.001, -0.2], [0.3, 0.4, 0.5, 0.03, 0.05, 0.07, 0.98])
 
 
 def test_norm_stats_give_openpis_z_score_with_eps_and_no_std_floor(tmp_path):
@@ -44,6 +43,18 @@ def test_data_with_fewer_dims_than_the_stats_uses_their_first_dims_as_openpi_cut
     )
 
 
+def test_data_with_more_dims_than_the_stats_is_one_sentence_naming_both_counts(tmp_path):
+    """openpi's Normalize cuts the stats to the data (`mean[..., : x.shape[-1]]`), so longer data cannot be
+    normalised there either."""
+    write_openpi_norm_stats(tmp_path, "libero", STATE, ACTIONS)
+    state_norm, action_norm = read_norm_stats(tmp_path)
+    with pytest.raises(UserError, match=r"the data has 9 dims but the normalisation stats only 8"):
+        state_norm.normalize(np.zeros((2, 9)))
+    with pytest.raises(UserError, match=r"the data has 8 dims but the normalisation stats only 7"):
+        action_norm.normalize(np.zeros((2, 5, 8)))
+    assert state_norm.normalize(np.zeros((2, 8))).shape == (2, 32)  # as many dims: fine
+
+
 def test_a_folder_without_assets_or_without_stats_is_one_sentence_naming_it(tmp_path):
     with pytest.raises(UserError, match="has no assets/ folder"):
         read_norm_stats(tmp_path)
@@ -52,10 +63,15 @@ def test_a_folder_without_assets_or_without_stats_is_one_sentence_naming_it(tmp_
         read_norm_stats(tmp_path)
 
 
-def test_several_repos_need_one_named_and_a_named_repo_must_exist(tmp_path):
+def test_several_repos_say_to_keep_only_the_checkpoints_own_and_a_named_repo_must_exist(tmp_path):
     write_openpi_norm_stats(tmp_path, "libero", STATE, ACTIONS)
     write_openpi_norm_stats(tmp_path, "ybwowen/libero", STATE, ACTIONS)
-    with pytest.raises(UserError, match=r"several repos \['libero', 'ybwowen/libero'\]"):
+    # no command names a repo: the remedy is one a user can carry out on the folder
+    with pytest.raises(
+        UserError,
+        match=r"several repos \['libero', 'ybwowen/libero'\]; keep only the assets/<repo> folder of the data "
+        r"the checkpoint was trained with$",
+    ):
         read_norm_stats(tmp_path)
     assert read_norm_stats(tmp_path, "ybwowen/libero")[0].mean.size == 8
     with pytest.raises(UserError, match=r"droid/norm_stats\.json does not exist"):

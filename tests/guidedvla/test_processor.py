@@ -13,7 +13,7 @@ from guidedvla.errors import UserError
 from guidedvla.processor import Processor, build_tokenizer, processor_for
 from guidedvla.tokenizer import WordTokenizer
 from tests.e2e.builders import INSTRUCTIONS, SIZE, synthetic_dataset
-from tests.helpers import MINI
+from tests.helpers import LIBERO_ACTIONS, LIBERO_STATE, MINI
 
 
 @pytest.fixture(scope="module")
@@ -68,10 +68,14 @@ def test_a_checkpoint_reading_a_camera_the_dataset_lacks_is_refused_in_one_sente
         processor_for(MINI, {"processor": trained.to_json()}, dataset)
 
 
-def test_a_tokenizer_over_no_tasks_or_too_many_words_is_refused():
+def test_a_tokenizer_over_no_tasks_or_too_many_words_is_refused_as_check_vocab_refuses_any_tokenizer():
     with pytest.raises(UserError, match="no task instructions"):
         build_tokenizer([], 512, "dataset demo")
-    with pytest.raises(UserError, match="vocabulary of"):
+    with pytest.raises(
+        UserError,
+        match=r"^the word tokenizer over dataset big's tasks has a vocabulary of 604 tokens but the model embeds "
+        r"only 512; use a model with a larger vocab_size$",
+    ):
         build_tokenizer([" ".join(f"w{i}" for i in range(600))], 512, "dataset big")
 
 
@@ -101,9 +105,6 @@ def test_a_saved_processor_is_fitted_to_the_model_it_feeds():
 
 
 # --- official (openpi) checkpoints: LIBERO transforms, imported processors --------------------------------
-
-LIBERO_STATE = ([0.1, -0.2, 1.5, 3.0, 0.0, -1.0, 0.02, -0.02], [0.3, 0.2, 0.1, 1.0, 0.5, 0.7, 0.01, 0.01])
-LIBERO_ACTIONS = ([0.01, 0.0, -0.03, 0.0, 0.0, 0.001, -0.2], [0.3, 0.4, 0.5, 0.03, 0.05, 0.07, 0.98])
 
 
 @pytest.fixture(scope="module")
@@ -172,7 +173,7 @@ def test_env_action_of_a_delta_processor_without_the_state_is_refused_in_one_sen
 def test_an_openpi_processor_survives_the_checkpoint_round_trip_exactly(openpi_processor):
     again = Processor.from_json(openpi_processor.to_json())
     assert (again.delta_action_dims, again.action_out_dims, again.pad_images) == (6, 7, True)
-    assert (again.max_token_len, again.image_size, again.cameras) == (48, 224, ())
+    assert (again.max_token_len, again.image_size, again.cameras, again.max_cameras) == (48, 224, (), 2)
     saved = (openpi_processor.state_norm, openpi_processor.action_norm)
     for a, b in zip((again.state_norm, again.action_norm), saved, strict=True):
         assert a.mean.dtype == np.float64 and a.eps == 1e-6
@@ -198,6 +199,7 @@ def test_a_processor_saved_before_the_openpi_fields_loads_as_it_did():
     }
     processor = Processor.from_json(json.dumps(old))
     assert (processor.delta_action_dims, processor.action_out_dims, processor.pad_images) == (0, None, False)
+    assert processor.max_cameras is None  # every view slot, as before
     assert processor.action_norm.mean.dtype == np.float32 and processor.action_norm.eps == 0.0
     chunk = torch.ones(1, 3, 32)
     np.testing.assert_array_equal(processor.env_action(chunk), np.full((1, 3, 4), -0.5, np.float32))
@@ -231,15 +233,52 @@ def test_a_checkpoint_whose_tokenizer_outgrows_the_models_embedding_is_refused_n
 
 
 def test_pad_images_resizes_as_openpi_resize_with_pad_black_bars_and_all(openpi_processor):
+    """openpi image_tools.resize_with_pad to 56 px: ratio max(w/56, h/56), the resized size int(h / ratio) x
+    int(w / ratio), pasted at int((56 - size) / 2): a 32x64 frame is 28x56 between 14 black rows on each side,
+    a 60x20 one 56x18 between 19 black columns on each side."""
     import dataclasses
 
-    from guidedvla.processor import resize_frames
-
-    white = np.full((1, 32, 64, 3), 255, np.uint8)  # 2:1 frames: openpi pads top and bottom with black
     processor = dataclasses.replace(openpi_processor, cameras=("front",), image_size=56)
-    images, _ = processor.images({"front": white})
-    expected = resize_frames(white, 56, pad=True)[0].transpose(2, 0, 1).astype(np.float32) / 127.5 - 1
-    np.testing.assert_allclose(images[0, 0].numpy(), expected, rtol=0, atol=1e-6)
-    assert images[0, 0, :, 0].eq(-1).all() and images[0, 0, :, 28].eq(1).all()
-    stretched, _ = dataclasses.replace(processor, pad_images=False).images({"front": white})
+    wide = np.full((1, 32, 64, 3), 255, np.uint8)
+    images, _ = processor.images({"front": wide})
+    rows = images[0, 0]  # [3, 56, 56] in [-1, 1]
+    assert rows[:, :14].eq(-1).all() and rows[:, 14:42].eq(1).all() and rows[:, 42:].eq(-1).all()
+    tall = np.full((1, 60, 20, 3), 255, np.uint8)
+    images, _ = processor.images({"front": tall})
+    cols = images[0, 0]
+    assert cols[:, :, :19].eq(-1).all() and cols[:, :, 19:37].eq(1).all() and cols[:, :, 37:].eq(-1).all()
+    stretched, _ = dataclasses.replace(processor, pad_images=False).images({"front": wide})
     assert stretched[0, 0].eq(1).all()
+
+
+def three_camera_dataset(root) -> LeRobotV3Dataset:
+    """A LIBERO-layout dataset with a third camera (`extra`), written by the project's writer."""
+    from guidedvla.data.lerobot import LeRobotV3Writer
+    from tests.e2e.builders import LIBERO_INSTRUCTIONS, libero_features, synthetic_episode
+
+    features = {
+        k: v
+        for k, v in libero_features(SIZE).items()
+        if k.startswith("observation.images.") or k in ("observation.state", "action")
+    }
+    features["observation.images.extra"] = features["observation.images.front"]
+    episode = synthetic_episode(0, 3, libero=True)
+    frames = {k: episode[k] for k in features if k in episode}
+    frames["observation.images.extra"] = episode["observation.images.front"][:, ::-1].copy()
+    with LeRobotV3Writer.open_or_create(root, fps=20, features=features) as writer:
+        writer.add_episode(frames, task=LIBERO_INSTRUCTIONS[0])
+    return LeRobotV3Dataset(root)
+
+
+def test_an_imported_processor_feeds_base_and_wrist_of_a_three_camera_dataset_and_masks_the_third_slot(
+    openpi_processor, tmp_path
+):
+    """openpi's LiberoInputs for pi0: base and left wrist images, the right wrist zeros with mask False."""
+    data = three_camera_dataset(tmp_path / "three")
+    assert [k.rsplit(".", 1)[1] for k in data.camera_keys] == ["front", "wrist", "extra"]
+    processor = processor_for(MINI, {"processor": openpi_processor.to_json()}, data)
+    assert processor.cameras == ("front", "wrist") and processor.num_views == 3
+    rgb = {c: data.read_video(0, f"observation.images.{c}") for c in ("front", "wrist", "extra")}
+    obs = processor.observation(rgb, data.read_episode(0, ["observation.state"])["observation.state"], ["x"] * 3)
+    assert obs.image_masks[:, :2].all() and not obs.image_masks[:, 2].any()
+    assert obs.images[:, 2].eq(-1).all()  # openpi's zeros image, in the model's [-1, 1]

@@ -4,6 +4,7 @@ survives the checkpoint round trip without its file, and bad files or vocabulari
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 import sentencepiece
@@ -89,6 +90,15 @@ def test_a_missing_or_non_sentencepiece_tokenizer_file_is_one_sentence_naming_it
         load_sentencepiece(tmp_path / "nowhere.model")
     with pytest.raises(UserError, match=r"junk\.model is not a SentencePiece model"):
         load_sentencepiece(_write(tmp_path / "junk.model", b"not a protobuf at all \x00\xff"))
+
+
+def test_an_empty_tokenizer_file_is_refused_naming_it_not_a_crash_at_the_first_encode(tmp_path):
+    """sentencepiece parses 0 bytes into a model of no pieces, then fails at encode with a RuntimeError."""
+    empty = _write(tmp_path / "tokenizer.model", b"")
+    with pytest.raises(UserError, match=rf"^{re.escape(str(empty))} is not a SentencePiece model \(it is empty"):
+        load_sentencepiece(empty)
+    with pytest.raises(UserError, match="the checkpoint's SentencePiece tokenizer is not a SentencePiece model"):
+        tokenizer_from_json(json.dumps({"type": "sentencepiece", "model": ""}))
 
 
 def test_a_tokenizer_larger_than_the_models_embedding_is_refused_naming_both_sizes(proto):

@@ -392,3 +392,34 @@ def test_a_record_of_some_layers_is_served_by_a_record_of_every_layer_cut_to_the
     # cut to the spec's layers: records of one spec read together (probes index every record alike)
     assert served.layers == [4, 5] and np.array_equal(served.attn, every.attn[:, :, [4, 5]])
     assert np.array_equal(served.attn_heads, every.attn_heads[[4, 5]]) and served.places == every.places[4:6]
+
+
+def test_a_folder_whose_norm_stats_tokenizer_or_config_is_rewritten_in_place_loads_as_a_new_model(
+    fixtures_dir, tmp_path
+):
+    """Rewriting a file inside a checkpoint folder leaves the folder's own mtime as it was; the cache keys on
+    the files a load reads."""
+    import json
+    import os
+
+    from probes.extract import load_model, model_extras
+    from tests.e2e.builders import OFFICIAL_REPO, official_folder, synthetic_dataset
+
+    data = synthetic_dataset(tmp_path / "data", episodes=1, length=2, libero=True)
+    folder = official_folder(tmp_path / "official", fixtures_dir / "guidedvla_official_a", data)
+    model = load_model(None, folder)
+    assert load_model(None, folder) is model
+    stats_file = folder / "assets" / OFFICIAL_REPO / "norm_stats.json"
+    folder_mtime = folder.stat().st_mtime_ns
+    stats = json.loads(stats_file.read_text())
+    stats["norm_stats"]["state"]["mean"][0] += 1.0
+    stats_file.write_text(json.dumps(stats))  # in place: same inode, the folder is not touched
+    os.utime(folder, ns=(folder_mtime, folder_mtime))  # as the filesystem leaves it
+    again = load_model(None, folder)
+    assert again is not model
+    saved = json.loads(model_extras(again)["processor"])["state"]["mean"][0]
+    assert saved == pytest.approx(stats["norm_stats"]["state"]["mean"][0])
+    tokenizer = folder / "tokenizer.model"
+    tokenizer.write_bytes(tokenizer.read_bytes())  # the same bytes, a new mtime
+    os.utime(folder, ns=(folder_mtime, folder_mtime))
+    assert load_model(None, folder) is not again

@@ -178,3 +178,29 @@ def test_a_processor_that_pads_fixes_how_frames_and_patch_targets_are_resized():
         processor = Processor.from_stats(stats, tokenizer, cameras=("front",), pad_images=pad)
         frames = FrameDataset(SAMPLE, processor=processor, image_size=112, horizon=10, pad=not pad)
         assert frames.pad is pad
+
+
+def test_a_delta_processors_action_targets_are_the_chunk_minus_the_state_at_t_then_normalised():
+    """openpi DeltaActions on the whole chunk with the frame's own state, then Normalize; past the episode end
+    the last action repeats (minus the same state) and is marked pad."""
+    from guidedvla.data.lerobot import LeRobotV3Dataset
+    from guidedvla.processor import Processor
+
+    stats = LeRobotV3Dataset(SAMPLE).stats
+    processor = Processor.from_stats(stats, WordTokenizer.from_texts(["reach"]), delta_action_dims=3)
+    frames = FrameDataset(SAMPLE, processor=processor, image_size=112, horizon=10, object_targets=False)
+    state = np.float32(EXPECTED["episodes"][0]["observation.state"])
+    action = np.float32(EXPECTED["episodes"][0]["action"])
+    mean = np.float32(stats["action"]["mean"])
+    std = np.maximum(np.float32(stats["action"]["std"]), np.float32(1e-2))
+    for t in (3, 20):
+        chunk = action[np.minimum(np.arange(t, t + 10), 24)].copy()
+        chunk[:, :3] -= state[t, :3]  # x, y, z relative to the state at t; the gripper stays absolute
+        item = frames[t]
+        np.testing.assert_allclose(item["actions"][:, :4].numpy(), (chunk - mean) / std, rtol=1e-6, atol=1e-6)
+        assert item["actions"].shape == (10, 32) and not item["actions"][:, 4:].any()
+    assert frames[20]["action_is_pad"].tolist() == [False] * 5 + [True] * 5
+    assert (frames[20]["actions"][4:] == frames[20]["actions"][4]).all()
+    # the absolute targets of the same frames differ: the deltas are not a relabelling of them
+    absolute = FrameDataset(SAMPLE, cameras=CAMERAS, image_size=112, horizon=10, object_targets=False)[3]
+    assert not torch.allclose(absolute["actions"][:, :3], frames[3]["actions"][:, :3])
