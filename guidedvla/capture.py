@@ -96,7 +96,9 @@ class Capture:
 
 @dataclasses.dataclass(frozen=True)
 class ScaleHeads:
-    """Multiply the per-head outputs (before o_proj) of a head group by `scale` (0 zeroes the heads)."""
+    """Multiply the per-head outputs (before o_proj) of a head group by `scale` (0 zeroes the heads). With path
+    "auto" each head is scaled where its factor lives: on an official model "all" scales origin heads 0-3, 6, 7
+    and branch heads 4, 5 of the guided layers (a project model: the whole branch)."""
 
     heads: HeadSel
     scale: float = 0.0
@@ -133,7 +135,8 @@ class MixDepth:
 
 @dataclasses.dataclass(frozen=True)
 class ControlOff:
-    """Switch the factor branch off: guided layers output the main attention only."""
+    """Switch the factor branch off: the layers that carry one (`layers`; default every one: the guided
+    layers, or all expert layers with control_layers="all") output the main attention only."""
 
     layers: Sequence[int] | None = None
 

@@ -27,7 +27,7 @@ from guidedvla.config import GemmaConfig, Pi0Config, SiglipConfig
 from guidedvla.errors import UserError
 from guidedvla.model import Pi0Model
 from guidedvla.observation import require_finite
-from guidedvla.processor import PROCESSOR_KEY, SOURCE_KEY
+from guidedvla.processor import MISSING_KEY, PROCESSOR_KEY, SOURCE_KEY
 
 FORMAT_KEY, CONFIG_KEY = "guidedvla.format", "guidedvla.config"
 PALI = "paligemma_with_expert.paligemma."
@@ -76,6 +76,14 @@ def _file_kind(path: Path) -> str:
             return "official" if official.is_official(dict.fromkeys(f.keys())) else "other"
     except (SafetensorError, OSError, ValueError):
         return "other"
+
+
+def is_official_checkpoint(path: str | Path) -> bool:
+    """Whether `path` (a file or a folder with model.safetensors) holds an official GuidedVLA checkpoint; reads
+    the header only."""
+    path = Path(path)
+    weights = path / "model.safetensors" if path.is_dir() else path
+    return weights.is_file() and _file_kind(weights) == "official"
 
 
 def _load_into(model: Pi0Model, state: dict[str, torch.Tensor], source: Path) -> Pi0Model:
@@ -231,24 +239,27 @@ def import_pi0(
 
 
 def import_official(
-    folder: str | Path, tokenizer: str | Path | None = None
+    folder: str | Path, tokenizer: str | Path | None = None, weights: str | Path | None = None
 ) -> tuple[Pi0Model, dict[str, str]]:
     """An official GuidedVLA checkpoint folder -> (model, extras) (`guidedvla.official` says how the config is
-    inferred). extras hold the serving processor (openpi norm stats, LIBERO delta actions, the PaliGemma
-    SentencePiece tokenizer from `tokenizer` or beside the weights) when the folder has norm stats and a
-    tokenizer is found; without them the model loads for inspection and the data-reading commands say what is
-    missing."""
+    inferred); `weights`: its safetensors file when not `folder/model.safetensors`. extras hold the serving
+    processor (openpi norm stats, LIBERO delta actions, the PaliGemma SentencePiece tokenizer from `tokenizer`
+    or beside the weights) when both are found; without them the model loads for inspection and the
+    data-reading commands say what is missing (extra `guidedvla.missing`)."""
     folder = Path(folder)
-    weights = folder / "model.safetensors"
+    weights = Path(weights) if weights is not None else folder / "model.safetensors"
     state, _ = read_safetensors(weights)
     state = official.drop_unused(state)
     _fill_tied(state)
     config, guidance = official_config(state, weights, official.official_hints(folder))
     model = _load_into(Pi0Model(config, guidance), state, weights)
+    del state
     extras = {SOURCE_KEY: "official"}
-    processor = official_processor(folder, config, tokenizer)
+    processor, missing = official_processor(folder, config, tokenizer)
     if processor is not None:
         extras[PROCESSOR_KEY] = processor.to_json()
+    else:
+        extras[MISSING_KEY] = missing
     return model, extras
 
 
@@ -264,23 +275,34 @@ def official_config(
         raise UserError(f"official checkpoint {path} lacks the pi0 tensor {err.args[0]}") from None
     config = official.base_config(config, hints)
     ex = config.expert
-    return config, official.guidance_from_keys(state, ex.depth, ex.num_heads, ex.head_dim, path, hints)
+    return config, official.guidance_from_keys(
+        state, ex.depth, ex.num_heads, ex.head_dim, path, hints, config.vision.image_size
+    )
 
 
 def official_processor(folder: Path, config: Pi0Config, tokenizer: str | Path | None):
-    """The official serving pipeline of a checkpoint folder, or None when it has no norm stats and no tokenizer
-    is found (a tokenizer given explicitly must exist)."""
+    """(the official serving pipeline of a checkpoint folder, None) or (None, one sentence saying what it
+    lacks: the tokenizer, the norm stats). A tokenizer file that is there must be a SentencePiece model that
+    fits the vocabulary (UserError otherwise)."""
     from guidedvla.openpi_assets import read_norm_stats
     from guidedvla.processor import Processor
     from guidedvla.tokenizer import check_vocab, load_sentencepiece
 
+    lacks = []
     path = official.find_tokenizer(folder, tokenizer)
-    if tokenizer is None and (path is None or not (folder / "assets").is_dir()):
-        return None
-    sp = load_sentencepiece(path)
-    check_vocab(sp, config.vocab_size, f"tokenizer {path}")
-    state_norm, action_norm = read_norm_stats(folder)
-    return Processor.openpi(
+    sp = None
+    if path is None:
+        lacks.append("no PaliGemma tokenizer.model beside model.safetensors (pass --tokenizer PATH)")
+    else:
+        sp = load_sentencepiece(path)
+        check_vocab(sp, config.vocab_size, f"tokenizer {path}")
+    try:
+        state_norm, action_norm = read_norm_stats(folder)
+    except UserError as err:
+        lacks.append(str(err).rstrip("."))
+    if lacks:
+        return None, f"official GuidedVLA checkpoint {folder} cannot read data: {'; '.join(lacks)}"
+    processor = Processor.openpi(
         sp,
         state_norm,
         action_norm,
@@ -288,6 +310,7 @@ def official_processor(folder: Path, config: Pi0Config, tokenizer: str | Path | 
         max_token_len=config.max_token_len,
         image_size=config.vision.image_size,
     )
+    return processor, None
 
 
 def load_checkpoint(
@@ -302,16 +325,15 @@ def load_checkpoint(
     path = resolve(path)
     if path.is_dir():
         weights = path / "model.safetensors"
-        kind = _file_kind(weights) if weights.exists() else "other"
-        if kind == "official":
+        if is_official_checkpoint(path):
             return import_official(path, tokenizer)
-        if kind == "ours":  # e.g. a training run's folder
+        if weights.exists() and _file_kind(weights) == "ours":  # e.g. a training run's folder
             return load_checkpoint(weights, tokenizer)
         return import_pi0(path), {}
+    if is_official_checkpoint(path):  # from the header: the weights are read once
+        return import_official(path.parent, tokenizer, weights=path)
     state, meta = read_safetensors(path)
     if meta.get(FORMAT_KEY) != "1":
-        if official.is_official(state):
-            return import_official(path.parent, tokenizer)
         return import_pi0(path), {}
     try:
         model_cfg, guidance = _config.loads(meta[CONFIG_KEY])

@@ -210,6 +210,13 @@ class GuidanceConfig:
             object.__setattr__(self, "da3", DA3Config(**self.da3))
         if self.depth_source == "da3" and self.da3 is None:
             raise ValueError("depth_source 'da3' needs a da3 config (DA3Config.small() for Depth Anything 3 Small)")
+        if self.depth_source == "da3" and self.guided_layers is not None and len(self.da3.feature_layers) != len(
+            self.guided_layers
+        ):
+            raise ValueError(
+                f"DA3 feeds one feature layer per guided layer: {len(self.da3.feature_layers)} feature layers "
+                f"{self.da3.feature_layers} for {len(self.guided_layers)} guided layers {self.guided_layers}"
+            )
         if self.guided_layers is not None:
             object.__setattr__(self, "guided_layers", tuple(self.guided_layers))
         for f in ("object_heads", "depth_heads", "skill_heads"):
@@ -257,11 +264,11 @@ class GuidanceConfig:
 
     def head_reads(self, num_heads: int) -> tuple[Literal["attn", "branch"], ...]:
         """Per head of a guided layer, the place kind its factor lives in (`reads` of its group)."""
+        # a group whose factor the variant does not use is free heads (an object-only model's heads 4, 5)
+        active = [g for g in ("object", "skill", "depth") if getattr(self, f"uses_{g}")]
         out = []
         for h in range(num_heads):
-            group = next(
-                (g for g in ("object", "skill", "depth") if h in getattr(self, f"{g}_heads")), "free"
-            )
+            group = next((g for g in active if h in getattr(self, f"{g}_heads")), "free")
             out.append(self.reads("object" if self.variant == "mixture" else group))
         return tuple(out)
 

@@ -30,7 +30,7 @@ from typing import Any
 
 import torch
 
-from guidedvla.config import OFFICIAL_GUIDANCE, DA3Config, GuidanceConfig, Pi0Config
+from guidedvla.config import OFFICIAL_GUIDANCE, GuidanceConfig, Pi0Config
 from guidedvla.errors import UserError
 from guidedvla.model.da3 import BACKBONE_PREFIX as DA3_PREFIX
 from guidedvla.model.da3 import UNUSED_DEPTH_PREFIXES, da3_config_from_state
@@ -63,7 +63,7 @@ def official_hints(folder: Path) -> dict[str, Any]:
     hints = {k: fields[k] for k in (
         "guided_layer_indices", "object_head_indices", "depth_head_indices", "skill_head_indices",
         "skill_num_classes", "max_token_len", "action_horizon", "object_use_control", "skill_use_control",
-        "depth_use_control",
+        "depth_use_control", "use_object_loss", "use_skill_loss", "use_depth",
     ) if k in fields}
     sizes = cfg.get("sizes", {}) if isinstance(cfg, dict) else {}
     if "num_attention_heads" in sizes.get("siglip", {}):
@@ -85,8 +85,10 @@ def guidance_from_keys(
     head_dim: int,
     path: Path,
     hints: dict[str, Any],
+    image_size: int = 224,
 ) -> GuidanceConfig:
-    """The GuidanceConfig of an official state dict (module docstring); `hints` as `official_hints`."""
+    """The GuidanceConfig of an official state dict (module docstring); `hints` as `official_hints`;
+    `image_size`: of the camera-0 images the depth encoder reads (the depth-token grid follows from it)."""
     branch_layers = sorted({int(m.group(1)) for k in state if (m := ORIGIN.match(k))})
     groups = sorted({int(m.group(1)) for k in state if (m := DEPTH_K.match(k))})
     guided = hints.get("guided_layer_indices")
@@ -111,7 +113,10 @@ def guidance_from_keys(
             [f"{EXPERT_LAYERS}{i}.self_attn.origin.*" for i in branch_layers],
             f"control branches in layers {branch_layers} are neither every layer nor the guided {list(guided)}",
         )
-    q_rows = state[f"{EXPERT_LAYERS}{branch_layers[0]}.self_attn.object_branch.q_proj.weight"].shape[0]
+    q_key = f"{EXPERT_LAYERS}{branch_layers[0]}.self_attn.object_branch.q_proj.weight"
+    if q_key not in state:
+        raise _refuse(path, [q_key], "a layer with self_attn.origin has no control branch")
+    q_rows = state[q_key].shape[0]
     if q_rows not in (num_heads * head_dim, num_heads * head_dim + num_heads):
         raise _refuse(
             path,
@@ -128,9 +133,20 @@ def guidance_from_keys(
         raise UserError(
             f"official checkpoint {path}: depth_use_control=False (depth heads in the origin) is not supported"
         )
-    variant = {(True, True): "all", (True, False): "depth", (False, True): "skill", (False, False): "object"}
+    # the weights show the skill head and the depth path; the object loss leaves no trace (the released config
+    # and a config.json's use_object_loss say)
+    factors = (bool(hints.get("use_object_loss", True)), has_skill, has_depth)
+    variants = {(True, True, True): "all", (True, False, False): "object", (False, True, False): "skill",
+                (False, False, True): "depth"}
+    if factors not in variants:
+        named = [f for f, on in zip(("object", "skill", "depth"), factors, strict=True) if on] or ["no factor"]
+        raise UserError(
+            f"official checkpoint {path} has the factors {' + '.join(named)} (skill_head: {has_skill}, "
+            f"depth_token_proj: {has_depth}), which no GuidanceConfig variant holds; set use_object_loss in a "
+            "config.json beside model.safetensors if the object loss was off"
+        )
     fields: dict[str, Any] = {
-        "variant": variant[(has_depth, has_skill)],
+        "variant": variants[factors],
         "guided_layers": guided,
         "control_layers": control,
         "headwise_gate": q_rows > num_heads * head_dim,
@@ -148,15 +164,20 @@ def guidance_from_keys(
         if "depth_token_proj.k_projectors.0.bias" not in state:
             raise _refuse(path, ["depth_token_proj.k_projectors.0.bias"], "the depth projector has no bias")
         fields["depth_token_dim"] = int(k0.shape[1])
-        fields["da3"] = da3_config(state, path, hints.get("da3_heads"))
+        da3 = da3_config_from_state(
+            state, DA3_PREFIX, num_heads=hints.get("da3_heads"), source=f"official checkpoint {path}"
+        )
+        merge = state.get("depth_module.token_merging_model.merge.weight")
+        if merge is None:
+            raise _refuse(path, ["depth_module.token_merging_model.merge.weight"], "the depth path has no merger")
+        fields["da3"] = da3
+        fields["depth_grid"] = image_size // da3.patch_size // merge.shape[-1]  # 224 / 14 / 4 = 4
     else:
         fields.update(depth_source="tiny", da3=None)
-    return dataclasses.replace(OFFICIAL_GUIDANCE, **fields)
-
-
-def da3_config(state: dict[str, torch.Tensor], path: Path, num_heads: int | None) -> DA3Config:
-    """DA3 backbone sizes from its tensors (the head count from the qk-norm width)."""
-    return da3_config_from_state(state, DA3_PREFIX, num_heads=num_heads, source=f"official checkpoint {path}")
+    try:
+        return dataclasses.replace(OFFICIAL_GUIDANCE, **fields)
+    except ValueError as err:
+        raise UserError(f"official checkpoint {path} (with its config.json) does not fit: {err}") from None
 
 
 def drop_unused(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:

@@ -113,8 +113,11 @@ def load_official_fixture(root: str | Path):
 
 
 @torch.no_grad()
-def run_official(model: Pi0Model, inputs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """Our values of every output the official fixture stores (its README names them), same axes."""
+def run_official(
+    model: Pi0Model, inputs: dict[str, torch.Tensor], num_steps: int | None = None
+) -> dict[str, torch.Tensor]:
+    """Our values of every output the official fixture stores (its README names them), same axes; sampling
+    with `num_steps` Euler steps (default: the config's)."""
     from guidedvla.losses import object_grounding_loss, object_key_mask, skill_kl_loss
     from guidedvla.model.depth import split_layer_features
 
@@ -170,7 +173,7 @@ def run_official(model: Pi0Model, inputs: dict[str, torch.Tensor]) -> dict[str, 
     )
     result["skill_logits_infer"] = infer.skill_logits
     first = Capture(layers=layers, heads="all", path="auto", head_outputs=True, steps="first")
-    steps = inputs["v_sample_steps"].shape[0] if "v_sample_steps" in inputs else model.config.num_steps
+    steps = num_steps or model.config.num_steps
     cache = model.encode_prefix(obs)
     x, dt, velocities = inputs["sample_noise"], -1.0 / steps, []
     for k in range(steps):
@@ -205,7 +208,8 @@ def check(fixture_dir: str | Path, attn_impl: str = "sdpa") -> dict[str, float]:
     if is_official_fixture(root):
         model, inputs, outputs, scalars = load_official_fixture(root)
         model.attn_impl = attn_impl
-        ours = run_official(model, inputs)
+        steps = outputs["v_sample_steps"].shape[0] if "v_sample_steps" in outputs else None
+        ours = run_official(model, inputs, steps)
         stored = dict(outputs) | {k: torch.tensor(v) for k, v in scalars.items() if isinstance(v, float)}
         # a camera masked in the whole batch is not encoded (its tokens are never attended; the official code
         # runs SigLIP on its pixels anyway): prefix embeddings compare on the valid tokens

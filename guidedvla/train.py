@@ -122,6 +122,16 @@ class TrainConfig:
         return self.seed if self.sample_seed is None else self.sample_seed
 
     def guidance_config(self, skill_classes: int) -> GuidanceConfig:
+        if self.semantics == "official" and self.variant == "mixture":
+            raise UserError(
+                "the mixture control puts every factor on the branch; it has no official semantics (use "
+                "--semantics project)"
+            )
+        if self.guidance.get("depth_source", "tiny") != "tiny":
+            raise UserError(
+                "training here reads its depth from --depth-encoder (depth_source 'tiny'): Depth Anything 3 "
+                "needs pretrained weights, which only an official checkpoint brings"
+            )
         base = OFFICIAL_SEMANTICS if self.semantics == "official" else {}
         try:
             return GuidanceConfig(

@@ -81,8 +81,9 @@ def _require_masks(records: Sequence[StepRecord]) -> None:
 def grounding(records: Sequence[StepRecord], guidance: GuidanceConfig) -> dict:
     """Mass inside the mask and argmax-hit accuracy over the valid frames of `records`.
 
-    Returns {"frames", "mask_fraction", "per_head": rows ranked by mass (layer, head, group, place, mass, hit),
-    "per_layer": rows (layer, place, mass, hit over the heads that attend the image), "per_group": rows (group,
+    Returns {"frames", "mask_fraction", "per_head": rows ranked by mass (layer, head, group, place: where the
+    head was read, mass, hit), "per_layer": rows (layer, places: the places its heads were read from, mass,
+    hit over the heads that attend the image), "per_group": rows (group,
     layers, heads, mass, hit over `probe_layers`), "object": the object-head row of per_group}."""
     _require_masks(records)
     masses, hits, key_fracs = [], [], []

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from guidedvla.checkpoint import save_checkpoint
+from guidedvla.checkpoint import is_official_checkpoint, save_checkpoint
 from guidedvla.config import GuidanceConfig
 from guidedvla.errors import UserError
 from guidedvla.model import Pi0Model
@@ -412,6 +412,11 @@ def run_sweep(
     checkpoint, data = str(resolve(checkpoint).resolve()), str(resolve(data).resolve())  # demo:NAME too
     if not Path(checkpoint).exists():
         raise UserError(f"checkpoint {checkpoint} does not exist; pass a .safetensors file")
+    if is_official_checkpoint(checkpoint):
+        raise UserError(
+            f"{checkpoint} is an official GuidedVLA checkpoint: the sweeps fine-tune on and roll out in the "
+            "built-in suite, whose robot and data pipeline it was not trained for"
+        )
     session = Session.open(session_dir, create=True)
     pending = [
         level

@@ -26,12 +26,13 @@ Axes: B batch, T tokens (1 + P), P patches (h * w), C embed dim, N heads, H head
 from __future__ import annotations
 
 from collections.abc import Mapping
+from typing import get_args
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from guidedvla.config import DA3Config
+from guidedvla.config import DA3Config, DepthPrecision
 from guidedvla.errors import UserError
 
 DEPTH_MODULE_PREFIX = "depth_module."
@@ -47,9 +48,9 @@ UNUSED_DEPTH_PREFIXES = tuple(
 # ImageNet statistics of the official DepthEncoder (its img_mean / img_std buffers)
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-# how the frozen backbone runs: "official" follows DepthAnything3.forward (bf16 autocast where
-# torch.cuda.is_bf16_supported(), else fp16 autocast, on the images' device), the others force one choice
-PRECISIONS = ("official", "float16_autocast", "bfloat16_autocast", "float32")
+# how the frozen backbone runs (config.DepthPrecision): "official" follows DepthAnything3.forward (bf16 autocast
+# where torch.cuda.is_bf16_supported(), else fp16 autocast, on the images' device), the others force one choice
+PRECISIONS = get_args(DepthPrecision)
 
 _BLOCK_LN_EPS = 1e-6  # dinov2 Block norm1/norm2; qk-norm and the final norm use nn.LayerNorm's 1e-5
 _POS_INTERPOLATE_OFFSET = 0.1  # dinov2's interpolate_offset: bicubic scale (grid + 0.1) / pos_grid
@@ -333,47 +334,3 @@ class DA3DepthEncoder(nn.Module):
     def merge(self, features: list[torch.Tensor]) -> list[torch.Tensor]:
         """Per layer [B, P, C] -> [B, P / size^2, out_dim] depth tokens (the merger is trainable)."""
         return [self.token_merging_model(f) for f in features]
-
-    @classmethod
-    def from_official(
-        cls,
-        tensors: Mapping[str, torch.Tensor],
-        source: str,
-        num_heads: int | None = None,
-        precision: str = "official",
-    ) -> DA3DepthEncoder:
-        """The encoder an official checkpoint's `depth_module.*` tensors describe, with them loaded."""
-        cfg = da3_config_from_state(tensors, num_heads=num_heads, source=source)
-        merge_key = DEPTH_MODULE_PREFIX + "token_merging_model.merge.weight"
-        if merge_key not in tensors:
-            raise UserError(f"{source} lacks {merge_key}; it is not a GuidedVLA checkpoint with depth.")
-        out_dim, _, merge_size, _ = tensors[merge_key].shape
-        with torch.device("meta"):
-            encoder = cls(cfg, out_dim, merge_size, precision)
-        load_official_depth_module(encoder, tensors, source)
-        return encoder
-
-
-def load_official_depth_module(
-    encoder: DA3DepthEncoder, tensors: Mapping[str, torch.Tensor], source: str
-) -> None:
-    """Load the `depth_module.*` tensors of an official checkpoint (`source` names it in errors) into
-    `encoder`: UNUSED_DEPTH_PREFIXES are skipped; any other unknown, missing or misshapen key is refused."""
-    own = encoder.state_dict()
-    state = {}
-    for key, tensor in tensors.items():
-        if not key.startswith(DEPTH_MODULE_PREFIX) or key.startswith(UNUSED_DEPTH_PREFIXES):
-            continue
-        name = key[len(DEPTH_MODULE_PREFIX) :]
-        if name not in own:
-            raise UserError(f"{source} holds {key}, which no part of the DA3 depth encoder has.")
-        if tuple(tensor.shape) != tuple(own[name].shape):
-            raise UserError(
-                f"{source} holds {key} of shape {tuple(tensor.shape)}, the encoder expects "
-                f"{tuple(own[name].shape)}."
-            )
-        state[name] = tensor
-    missing = sorted(DEPTH_MODULE_PREFIX + k for k in own.keys() - state.keys())
-    if missing:
-        raise UserError(f"{source} lacks {', '.join(missing[:3])}{' ...' if len(missing) > 3 else ''}.")
-    encoder.load_state_dict(state, strict=True, assign=any(p.is_meta for p in own.values()))

@@ -191,6 +191,13 @@ class Pi0Model(nn.Module):
         if g.uses_depth and g.depth_source == "da3":
             # the official names: depth_module (frozen DA3 + its token merger), depth_token_proj (K/V projector)
             token_dim = g.depth_token_dim or ex.width
+            if len(g.da3.feature_layers) != len(self.guided_layers):
+                raise ValueError(
+                    f"DA3 feeds one feature layer per guided layer: {len(g.da3.feature_layers)} feature layers "
+                    f"for the guided layers {self.guided_layers}"
+                )
+            if depth_encoder is not None and not isinstance(depth_encoder, DA3DepthEncoder):
+                raise ValueError(f"depth_source 'da3' reads a DA3DepthEncoder, not {type(depth_encoder).__name__}")
             self.depth_module = depth_encoder or DA3DepthEncoder(g.da3, token_dim, precision=g.depth_precision)
             self.depth_module.da3_model.requires_grad_(False).eval()
             self.depth_token_proj = DepthKVProjector(

@@ -68,7 +68,7 @@ def test_probe_report_on_an_official_folder_measures_the_object_heads_in_the_ori
     args = ["report", "--ckpt", str(bare), "--data", str(data), "--capture-steps", "first", "--quiet"]
     assert probe_main([*args, "--out", str(tmp_path / "without")]) == 2
     err = capsys.readouterr().err
-    assert err.startswith("error: this official GuidedVLA checkpoint was opened without its serving pipeline")
+    assert err.startswith(f"error: official GuidedVLA checkpoint {bare} cannot read data: no PaliGemma tokenizer")
     assert "--tokenizer PATH" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
 
     assert probe_main([*args, "--tokenizer", str(tokenizer), "--out", str(tmp_path / "report")]) == 0

@@ -1,8 +1,8 @@
 """Official GuidedVLA checkpoints: parity with the official code's fixture, the importer's config inference on the
 full released key list, and one-sentence refusals."""
 
-import dataclasses
 import json
+import re
 import shutil
 
 import numpy as np
@@ -157,10 +157,69 @@ def test_an_imported_official_model_saved_in_our_format_reloads_to_the_same_acti
     assert torch.equal(again.sample_actions(obs, noise=inputs["sample_noise"]), before)
 
 
-def test_the_project_variants_keep_their_guidance_defaults():
-    g = dataclasses.replace(OFFICIAL_GUIDANCE, object_reads="branch", skill_reads="branch")
+@pytest.mark.parametrize("variant", ["object", "skill", "depth", "all", "mixture"])
+def test_the_project_variants_keep_every_factor_on_the_guided_layers_branch(variant):
+    g = GuidanceConfig(variant=variant)
     assert g.head_reads(8) == ("branch",) * 8
-    assert OFFICIAL_GUIDANCE.head_reads(8) == ("attn", "attn", "attn", "attn", "branch", "branch", "attn", "attn")
+    assert (g.control_layers, g.branch_init, g.depth_source) == ("guided", "copy", "tiny")
+    assert g.control_layer_indices(8) == g.layers(8)
+
+
+def test_heads_of_a_factor_the_variant_does_not_use_are_free_heads_where_they_are_read():
+    """An official object-only model: heads 4, 5 are ordinary heads, read in the origin like the other free
+    heads (not in the branch, where a depth model's depth heads would be)."""
+    from guidedvla.train import OFFICIAL_SEMANTICS
+
+    assert GuidanceConfig(variant="object", **OFFICIAL_SEMANTICS).head_reads(8) == ("attn",) * 8
+    assert GuidanceConfig(variant="depth", **OFFICIAL_SEMANTICS).head_reads(8)[4:6] == ("branch", "branch")
+
+
+def test_da3_needs_one_feature_layer_per_guided_layer():
+    from guidedvla.config import DA3Config
+
+    with pytest.raises(ValueError, match="one feature layer per guided layer"):
+        GuidanceConfig(depth_source="da3", da3=DA3Config(), guided_layers=(1, 2))
+
+
+def test_official_weights_under_another_file_name_load_from_that_file(fixtures_dir, tmp_path):
+    shutil.copy(fixtures_dir / OFFICIAL / "model.safetensors", tmp_path / "step_30000.safetensors")
+    shutil.copy(fixtures_dir / OFFICIAL / "config.json", tmp_path / "config.json")
+    model, extras = load_checkpoint(tmp_path / "step_30000.safetensors")
+    assert model.guided_layers == (2, 3, 4, 5) and extras["guidedvla.source"] == "official"
+
+
+def test_a_tokenizer_without_norm_stats_opens_for_inspection_and_the_data_commands_say_what_is_missing(
+    fixtures_dir, tmp_path
+):
+    from guidedvla.data.lerobot import LeRobotV3Dataset
+    from guidedvla.processor import processor_for
+    from tests.helpers import sentencepiece_model
+
+    folder = copy_fixture_folder(fixtures_dir, tmp_path)
+    (tmp_path / "tokenizer.model").write_bytes(sentencepiece_model(200))
+    model, extras = load_checkpoint(folder, tokenizer=tmp_path / "tokenizer.model")
+    assert "processor" not in extras and "assets" in extras["guidedvla.missing"]
+    dataset = LeRobotV3Dataset(fixtures_dir / "lerobot_v3" / "sample_a")
+    with pytest.raises(UserError, match=r"cannot read data: .*assets"):
+        processor_for(model.config, extras, dataset)
+
+
+def test_an_official_checkpoint_whose_factors_no_variant_holds_is_refused(fixtures_dir, tmp_path):
+    folder = copy_fixture_folder(fixtures_dir, tmp_path)
+    state = load_file(folder / "model.safetensors")
+    save_file({k: v for k, v in state.items() if not k.startswith("skill_head.")}, folder / "model.safetensors")
+    with pytest.raises(UserError, match=r"object \+ depth .*no GuidanceConfig variant"):
+        load_checkpoint(folder)
+
+
+def test_a_layer_with_the_origin_but_no_branch_is_refused_naming_the_key(fixtures_dir, tmp_path):
+    folder = copy_fixture_folder(fixtures_dir, tmp_path)
+    state = load_file(folder / "model.safetensors")
+    key = "paligemma_with_expert.gemma_expert.model.layers.0.self_attn.object_branch.q_proj.weight"
+    del state[key]
+    save_file(state, folder / "model.safetensors")
+    with pytest.raises(UserError, match=re.escape(key)):
+        load_checkpoint(folder)
 
 
 def test_official_semantics_put_the_object_and_skill_gradients_on_the_origin_heads():

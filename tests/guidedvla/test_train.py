@@ -300,3 +300,10 @@ def test_semantics_official_trains_a_checkpoint_with_the_official_semantics(tmp_
 def test_an_unknown_semantics_is_one_sentence():
     with pytest.raises(UserError, match="unknown semantics 'offical'"):
         _cfg(semantics="offical")
+
+
+def test_official_semantics_have_no_mixture_and_training_reads_depth_from_the_depth_encoder():
+    with pytest.raises(UserError, match="mixture control .* no official semantics"):
+        _cfg(variant="mixture", semantics="official").guidance_config(13)
+    with pytest.raises(UserError, match="depth_source 'tiny'"):
+        _cfg(guidance={"depth_source": "da3"}).guidance_config(13)
