@@ -293,3 +293,11 @@ def test_soft_object_maps_weigh_the_keys_as_the_official_object_loss_does():
     official = (-torch.log(mass.clamp_min(1e-6))).mean()
     ours = object_grounding_loss(probs, object_key_mask(maps, valid, S), layout)
     assert torch.allclose(ours, official, rtol=1e-6)
+
+
+def test_the_sweeps_refuse_an_official_checkpoint_before_any_cell(fixtures_dir, tmp_path):
+    from probes.sweep import SweepConfig, run_sweep
+
+    with pytest.raises(UserError, match="official GuidedVLA checkpoint: the sweeps fine-tune"):
+        run_sweep(SweepConfig("depth", levels=(0.5,)), fixtures_dir / OFFICIAL, fixtures_dir, tmp_path / "s")
+    assert not (tmp_path / "s").exists()
