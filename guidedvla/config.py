@@ -12,6 +12,7 @@ import json
 from typing import Any, Literal, get_args
 
 HEAD_GROUPS = ("object", "skill", "depth", "free")
+Family = Literal["pi0", "pi05"]
 Variant = Literal["pi0", "object", "skill", "depth", "all", "mixture"]
 Fusion = Literal["zero_linear", "tanh_gate", "add"]
 Reads = Literal["branch", "origin"]  # which attention of a guided layer a factor reads and supervises
@@ -89,8 +90,14 @@ class Pi0Config:
     num_steps: int = 10
     min_period: float = 4e-3
     max_period: float = 4.0
+    # "pi0": a state token and the time fused into the action tokens (action_time_mlp); "pi05": no state token
+    # (the state reaches the model as discretised text in the prompt), the time conditions the expert's
+    # adaptive RMSNorms (time_mlp, adaRMS with gated residuals)
+    family: Family = "pi0"
 
     def __post_init__(self):
+        if self.family not in get_args(Family):
+            raise ValueError(f"unknown model family {self.family!r}; expected one of {get_args(Family)}")
         lm, ex = self.lm, self.expert
         # The streams share one attention per layer (openpi gemma.py asserts equal depth and head geometry).
         if (lm.depth, lm.num_heads, lm.num_kv_heads, lm.head_dim) != (
@@ -106,6 +113,11 @@ class Pi0Config:
     @property
     def tokens_per_view(self) -> int:
         return self.vision.tokens_per_view
+
+    @property
+    def state_token(self) -> bool:
+        """Whether the suffix starts with a state token (pi0) or holds the actions only (pi05)."""
+        return self.family == "pi0"
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
