@@ -18,7 +18,7 @@ A place records, for the captured heads:
     pattern        attention probabilities of the suffix queries over the joint keys   [B, n, Q, S]
     depth_pattern  depth heads' probabilities over the depth tokens                    [B, n, Q, Td]
     head_out       per-head attention outputs before o_proj                             [B, n, Q, H]
-Q = 1 + action_horizon suffix queries (row 0 is the state token, rows 1.. are the actions); S = prefix tokens +
+Q = the suffix queries (pi0: row 0 is the state token, rows 1.. the actions; pi0.5: the actions); S = prefix tokens +
 Q joint keys, addressed by name through `KeyLayout` (camera v patch p, language token i, state, action j),
 never by magic offsets. `Record.stack` gives the documented `[layer, batch, head, query, key]` view.
 
@@ -149,20 +149,26 @@ Intervention = ScaleHeads | ClampObjectMass | MixDepth | ControlOff
 
 @dataclasses.dataclass
 class KeyLayout:
-    """Names of the joint key axis [prefix | suffix] = [cam0 patches, ..., language, state, actions]."""
+    """Names of the joint key axis [prefix | suffix] = [cam0 patches, ..., language, state, actions] (pi0.5: no
+    state token, the suffix is the actions alone)."""
 
     num_cameras: int
     tokens_per_view: int
     num_language: int
     action_horizon: int
+    state_token: bool = True
 
     @property
     def prefix_len(self) -> int:
         return self.num_cameras * self.tokens_per_view + self.num_language
 
     @property
+    def suffix_len(self) -> int:
+        return int(self.state_token) + self.action_horizon
+
+    @property
     def num_keys(self) -> int:
-        return self.prefix_len + 1 + self.action_horizon
+        return self.prefix_len + self.suffix_len
 
     def camera(self, v: int) -> slice:
         if not 0 <= v < self.num_cameras:
@@ -180,21 +186,29 @@ class KeyLayout:
 
     @property
     def state(self) -> int:
+        if not self.state_token:
+            raise KeyError("this model has no state token (pi0.5 reads the state as text in the prompt)")
         return self.prefix_len
 
     @property
     def actions(self) -> slice:
-        return slice(self.prefix_len + 1, self.prefix_len + 1 + self.action_horizon)
+        start = self.prefix_len + int(self.state_token)
+        return slice(start, start + self.action_horizon)
+
+    @property
+    def action_rows(self) -> slice:
+        """The action queries' rows among the suffix queries (after the state row in pi0)."""
+        return slice(self.actions.start - self.prefix_len, self.actions.stop - self.prefix_len)
 
     def name(self, j: int) -> str:
         if j < self.num_cameras * self.tokens_per_view:
             return f"cam{j // self.tokens_per_view}/patch{j % self.tokens_per_view}"
         if j < self.prefix_len:
             return f"lang{j - self.num_cameras * self.tokens_per_view}"
-        if j == self.prefix_len:
+        if self.state_token and j == self.prefix_len:
             return "state"
         if j < self.num_keys:
-            return f"action{j - self.prefix_len - 1}"
+            return f"action{j - self.actions.start}"
         raise IndexError(f"key {j} out of range 0..{self.num_keys - 1}")
 
     def index(self, name: str) -> int:

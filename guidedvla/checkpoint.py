@@ -114,8 +114,35 @@ def _fill_tied(state: dict[str, torch.Tensor]) -> None:
     if LM_HEAD not in state and EMBED in state:
         state[LM_HEAD] = state[EMBED]
     if EXPERT + "lm_head.weight" not in state and EMBED in state:
-        width = state[EXPERT + "model.norm.weight"].shape[0]
-        state[EXPERT + "lm_head.weight"] = torch.zeros(state[EMBED].shape[0], width)
+        state[EXPERT + "lm_head.weight"] = torch.zeros(state[EMBED].shape[0], expert_width(state))
+
+
+PI05_NORM = EXPERT + "model.norm.dense.weight"  # pi0.5's adaptive final expert norm
+
+
+def is_pi05(state: dict) -> bool:
+    """Whether a state dict is a pi0.5 one (the action expert's norms are adaptive: `*.dense`)."""
+    return PI05_NORM in state
+
+
+def expert_width(state: dict) -> int:
+    """The action expert's width, from its final norm (pi0: weight [D]; pi0.5: dense [3D, D])."""
+    return state[PI05_NORM].shape[1] if is_pi05(state) else state[EXPERT + "model.norm.weight"].shape[0]
+
+
+def _family_fixups(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """lerobot's key fix-ups (`_fix_pytorch_state_dict_keys`). pi0: time_mlp_* -> action_time_mlp_*. pi0.5:
+    action_time_mlp_* -> time_mlp_*, no state_proj, and the expert norms' plain `.weight`s dropped (its norms
+    are adaptive)."""
+    if not is_pi05(state):
+        return {("action_" + k if k.startswith("time_mlp_") else k): v for k, v in state.items()}
+    norms = r"(layers\.\d+\.(input|post_attention)_layernorm|norm)\.weight$"
+    plain_norm = re.compile(re.escape(EXPERT + "model.") + norms)
+    return {
+        (k.removeprefix("action_") if k.startswith("action_time_mlp_") else k): v
+        for k, v in state.items()
+        if not k.startswith("state_proj.") and not plain_norm.match(k)
+    }
 
 
 def _count(state: dict, prefix: str) -> int:
@@ -149,7 +176,7 @@ def infer_config(
     embed = state[EMBED]
     lm = gemma(LM, embed.shape[1])
     expert_prefix = EXPERT + "model."
-    expert = gemma(expert_prefix, state[expert_prefix + "norm.weight"].shape[0])
+    expert = gemma(expert_prefix, expert_width(state))
     patch = state[VISION + "embeddings.patch_embedding.weight"]
     width = patch.shape[0]
     tokens = state[VISION + "embeddings.position_embedding.weight"].shape[0]
@@ -173,6 +200,7 @@ def infer_config(
         vocab_size=embed.shape[0],
         num_cameras=num_cameras,
         max_token_len=max_token_len,
+        family="pi05" if is_pi05(state) else "pi0",
         action_dim=state["action_in_proj.weight"].shape[1],
     )
 
@@ -203,9 +231,10 @@ def import_pi0(
     action_horizon: int | None = None,
     vision_heads: int | None = None,
 ) -> Pi0Model:
-    """Load an openpi `model.safetensors` or a lerobot pi0 checkpoint folder into a plain pi0 model. Without a
-    config, dimensions come from the shapes; cameras, token length and horizon (not in the shapes) from the
-    arguments, else the lerobot config.json, else pi0's defaults (3, 48, 50)."""
+    """Load an openpi `model.safetensors` or a lerobot pi0 / pi0.5 checkpoint folder into a plain model (the
+    family from the keys: adaptive expert norms are pi0.5). Without a config, dimensions come from the shapes;
+    cameras, token length and horizon (not in the shapes) from the arguments, else the lerobot config.json, else
+    the defaults (3 cameras, 48 tokens for pi0 / 200 for pi0.5, horizon 50)."""
     path = Path(path)
     hints = {}
     if path.is_dir():
@@ -215,24 +244,24 @@ def import_pi0(
     state, _ = read_safetensors(path)
     if state and all(k.startswith("model.") for k in state):
         state = {k[len("model.") :]: v for k, v in state.items()}  # lerobot PI0Policy prefix
-    # lerobot key fix-up for pi0: time_mlp_* -> action_time_mlp_*
-    state = {("action_" + k if k.startswith("time_mlp_") else k): v for k, v in state.items()}
+    state = _family_fixups(state)
     if EMBED not in state and LM_HEAD not in state:
         raise UserError(
             f"{path} has no pi0 language-model embedding (embed_tokens / lm_head); is it a pi0 checkpoint?"
         )
     _fill_tied(state)
     if config is None:
+        default_len = 200 if is_pi05(state) else 48  # openpi / lerobot prompt lengths of pi0.5 and pi0
         try:
             config = infer_config(
                 state,
                 num_cameras=num_cameras or hints.get("num_cameras", 3),
-                max_token_len=max_token_len or hints.get("max_token_len", 48),
+                max_token_len=max_token_len or hints.get("max_token_len", default_len),
                 vision_heads=vision_heads,
             )
         except KeyError as err:
             raise UserError(
-                f"{path} lacks the pi0 tensor {err.args[0]}; is it a pi0 (not pi05) checkpoint?"
+                f"{path} lacks the pi0 / pi0.5 tensor {err.args[0]}; is it a pi0-family checkpoint?"
             ) from None
         config = dataclasses.replace(config, action_horizon=action_horizon or hints.get("action_horizon", 50))
     return _load_into(Pi0Model(config), state, path)

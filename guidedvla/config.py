@@ -410,6 +410,12 @@ PRESETS: dict[str, Pi0Config] = {
 }
 
 
+# pi0.5: the same sizes, the pi05 family (adaptive expert norms, no state token) and openpi's 200 prompt tokens;
+# "tiny05" trains here like "tiny", with room in the prompt for the discretised state
+PRESETS["pi05"] = dataclasses.replace(PRESETS["pi0"], family="pi05", max_token_len=200)
+PRESETS["tiny05"] = dataclasses.replace(PRESETS["tiny"], family="pi05", max_token_len=48)
+
+
 def preset(name: str) -> Pi0Config:
     if name not in PRESETS:
         raise ValueError(f"unknown model preset {name!r}; choose one of {sorted(PRESETS)}")

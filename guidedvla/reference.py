@@ -22,6 +22,7 @@ from safetensors.torch import load_file
 from guidedvla.capture import Capture
 from guidedvla.config import GemmaConfig, Pi0Config, SiglipConfig
 from guidedvla.model import Pi0Model
+from guidedvla.model.pi0 import create_sinusoidal_pos_embedding
 from guidedvla.observation import Observation
 
 
@@ -59,6 +60,7 @@ def config_from_fixture(cfg: dict) -> Pi0Config:
         num_steps=cfg.get("num_inference_steps", 10),
         min_period=cfg["time_embedding"]["min_period"],
         max_period=cfg["time_embedding"]["max_period"],
+        family="pi05" if cfg["action_expert"].get("use_adarms") else "pi0",
     )
 
 
@@ -72,20 +74,25 @@ def load_fixture(fixture_dir: str | Path) -> tuple[Pi0Model, dict[str, torch.Ten
     return model.eval(), io
 
 
-@torch.no_grad()
-def run(model: Pi0Model, io: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """Our outputs for every output the fixture stores."""
-    obs = Observation(
+def fixture_observation(io: dict[str, torch.Tensor]) -> Observation:
+    """The model input a pi0 / pi0.5 reference fixture stores (pi0.5 reads `state` only through the prompt)."""
+    return Observation(
         images=io["images"],
         image_masks=io["img_masks"],
         tokens=io["lang_tokens"],
         token_masks=io["lang_masks"],
         state=io["state"],
     )
+
+
+@torch.no_grad()
+def run(model: Pi0Model, io: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Our outputs for every output the fixture stores."""
+    obs = fixture_observation(io)
     every = Capture(layers=range(model.config.expert.depth), heads="all", path="attn", skill=False)
     out = model.forward(obs, io["actions"], io["noise"], io["time"], capture=every)
     actions, trace = model.sample_actions(obs, noise=io["sample_noise"], capture=every)
-    return {
+    result = {
         "loss": out.loss,
         "v_train": out.v_t,
         "suffix_out_train": out.suffix_out,
@@ -93,6 +100,44 @@ def run(model: Pi0Model, io: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]
         "sampled_actions": actions,
         "attn_sample0": trace.first.stack("pattern", "attn")[0],
         "prefix_embs": model.embed_prefix(obs)[0],
+    }
+    if model.config.family == "pi05":
+        result |= pi05_time_conditioning(model, io)
+    return result
+
+
+def pi05_time_conditioning(model: Pi0Model, io: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """pi0.5's time path, as the pi05 fixture stores it: the sinusoidal embedding, the adaRMS condition and every
+    expert norm's modulation [scale | shift | gate] (layer norms in order, then the final norm), the action
+    tokens, and per Euler step its time, condition and velocity."""
+    cfg = model.config
+    time_emb = create_sinusoidal_pos_embedding(io["time"], cfg.expert.width, cfg.min_period, cfg.max_period)
+    _, _, cond = model.embed_suffix(None, io["actions"], io["time"])
+    expert = model.paligemma_with_expert.gemma_expert.model
+    norms = [n for layer in expert.layers for n in (layer.input_layernorm, layer.post_attention_layernorm)]
+    t = io["time"][:, None, None]
+    x_t = t * io["noise"] + (1 - t) * io["actions"]
+    out = {
+        "time_emb_train": time_emb,
+        "adarms_cond_train": cond,
+        "adarms_mod_train": torch.stack([n.dense(cond) for n in [*norms, expert.norm]]),
+        "action_emb_train": model.action_in_proj(x_t),
+    }
+    obs = fixture_observation(io)
+    cache = model.encode_prefix(obs)
+    steps = io["v_sample"].shape[0] if "v_sample" in io else cfg.num_steps
+    x, dt, times, conds, velocities = io["sample_noise"], -1.0 / steps, [], [], []
+    for k in range(steps):
+        time = torch.tensor(1.0 + k * dt, dtype=torch.float32).expand(obs.batch_size)
+        v, _ = model.denoise_step(obs.state, cache, x, time)
+        times.append(time[0])
+        conds.append(model.embed_suffix(None, x, time)[2])
+        velocities.append(v)
+        x = x + dt * v
+    return out | {
+        "sample_times": torch.stack(times),
+        "adarms_cond_sample": torch.stack(conds),
+        "v_sample": torch.stack(velocities),
     }
 
 
@@ -221,4 +266,8 @@ def check(fixture_dir: str | Path, attn_impl: str = "sdpa") -> dict[str, float]:
     model, io = load_fixture(fixture_dir)
     model.attn_impl = attn_impl
     ours = run(model, io)
-    return {k: float((ours[k].float() - io[k].float()).abs().max()) for k in ours if k in io}
+    stored = dict(io)
+    # as above: a camera masked in the whole batch is not encoded, so prefix embeddings compare on valid tokens
+    valid = model.embed_prefix(fixture_observation(io))[1][..., None]
+    ours["prefix_embs"], stored["prefix_embs"] = ours["prefix_embs"] * valid, stored["prefix_embs"] * valid
+    return {k: float((ours[k].float() - stored[k].float()).abs().max()) for k in ours if k in stored}

@@ -34,6 +34,36 @@ class RMSNorm(nn.Module):
         return (y * (1.0 + self.weight.float())).to(x.dtype)
 
 
+class AdaRMSNorm(nn.Module):
+    """pi0.5's adaptive RMSNorm of the action expert: `dense` maps the time condition [B, D] to [scale | shift |
+    gate] [B, 3D]; y = x * rsqrt(mean(x^2) + eps) * (1 + scale) + shift in float32, no learned weight; the gate
+    scales the residual branch (lerobot `PiGemmaRMSNorm`, `_gated_residual`)."""
+
+    def __init__(self, dim: int, eps: float = 1e-6):
+        super().__init__()
+        self.eps = eps
+        self.dense = nn.Linear(dim, 3 * dim)
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """x [B, T, D], cond [B, D] -> (normed x [B, T, D], gate [B, 1, D])."""
+        scale, shift, gate = self.dense(cond)[:, None].chunk(3, dim=-1)
+        xf = x.float()
+        y = xf * torch.rsqrt(xf.pow(2).mean(-1, keepdim=True) + self.eps)
+        return (y * (1.0 + scale.float()) + shift.float()).to(x.dtype), gate.to(x.dtype)
+
+
+def norm(layer_norm: nn.Module, x: torch.Tensor, cond: torch.Tensor | None):
+    """(normed x, residual gate or None): a plain RMSNorm, or pi0.5's adaptive one with the time condition."""
+    if isinstance(layer_norm, AdaRMSNorm):
+        return layer_norm(x, cond)
+    return layer_norm(x), None
+
+
+def gated_residual(x: torch.Tensor, y: torch.Tensor, gate: torch.Tensor | None) -> torch.Tensor:
+    """x + y, or x + y * gate under an adaptive norm (the gate used raw: no 1 +, no activation)."""
+    return x + y if gate is None else x + y * gate
+
+
 class GemmaMLP(nn.Module):
     def __init__(self, cfg: GemmaConfig):
         super().__init__()
@@ -76,31 +106,36 @@ class GemmaAttention(nn.Module):
         return self.o_proj(heads.transpose(1, 2).reshape(B, T, N * H))
 
 
+def _norm(cfg: GemmaConfig, adaptive: bool) -> nn.Module:
+    return AdaRMSNorm(cfg.width, cfg.rms_eps) if adaptive else RMSNorm(cfg.width, cfg.rms_eps)
+
+
 class GemmaDecoderLayer(nn.Module):
-    def __init__(self, cfg: GemmaConfig):
+    def __init__(self, cfg: GemmaConfig, adaptive: bool = False):
         super().__init__()
         self.self_attn = GemmaAttention(cfg)
         self.mlp = GemmaMLP(cfg)
-        self.input_layernorm = RMSNorm(cfg.width, cfg.rms_eps)
-        self.post_attention_layernorm = RMSNorm(cfg.width, cfg.rms_eps)
+        self.input_layernorm = _norm(cfg, adaptive)
+        self.post_attention_layernorm = _norm(cfg, adaptive)
 
 
 class GemmaModel(nn.Module):
-    """`embed_tokens` (LM only; the expert's is None as in openpi), the layers and the final norm."""
+    """`embed_tokens` (LM only; the expert's is None as in openpi), the layers and the final norm; `adaptive`:
+    every norm is pi0.5's time-conditioned AdaRMSNorm (its action expert)."""
 
-    def __init__(self, cfg: GemmaConfig, vocab_size: int | None):
+    def __init__(self, cfg: GemmaConfig, vocab_size: int | None, adaptive: bool = False):
         super().__init__()
         self.embed_tokens = nn.Embedding(vocab_size, cfg.width) if vocab_size else None
-        self.layers = nn.ModuleList(GemmaDecoderLayer(cfg) for _ in range(cfg.depth))
-        self.norm = RMSNorm(cfg.width, cfg.rms_eps)
+        self.layers = nn.ModuleList(GemmaDecoderLayer(cfg, adaptive) for _ in range(cfg.depth))
+        self.norm = _norm(cfg, adaptive)
 
 
 class GemmaForCausalLM(nn.Module):
     """State-dict container for the expert: `model.*` plus an `lm_head` that pi0 never uses but stores."""
 
-    def __init__(self, cfg: GemmaConfig, vocab_size: int):
+    def __init__(self, cfg: GemmaConfig, vocab_size: int, adaptive: bool = False):
         super().__init__()
-        self.model = GemmaModel(cfg, vocab_size=None)
+        self.model = GemmaModel(cfg, vocab_size=None, adaptive=adaptive)
         self.lm_head = nn.Linear(cfg.width, vocab_size, bias=False)
 
 

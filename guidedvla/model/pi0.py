@@ -36,7 +36,9 @@ from guidedvla.model.gemma import (
     GemmaForCausalLM,
     GemmaModel,
     embed_scale,
+    gated_residual,
     lm_prefix_forward,
+    norm,
     rope_tables,
 )
 from guidedvla.model.guidance import ControlAttention
@@ -115,7 +117,8 @@ class PaliGemmaWithExpert(nn.Module):
     def __init__(self, cfg: Pi0Config):
         super().__init__()
         self.paligemma = _PaliGemma(cfg)
-        self.gemma_expert = GemmaForCausalLM(cfg.expert, cfg.vocab_size)
+        # pi0.5: the expert's norms are adaptive (time-conditioned); the LM's stay plain
+        self.gemma_expert = GemmaForCausalLM(cfg.expert, cfg.vocab_size, adaptive=cfg.family == "pi05")
 
 
 @dataclasses.dataclass
@@ -156,9 +159,14 @@ class Pi0Model(nn.Module):
         self.paligemma_with_expert = PaliGemmaWithExpert(config)
         self.action_in_proj = nn.Linear(config.action_dim, we)
         self.action_out_proj = nn.Linear(we, config.action_dim)
-        self.state_proj = nn.Linear(config.action_dim, we)
-        self.action_time_mlp_in = nn.Linear(2 * we, we)
-        self.action_time_mlp_out = nn.Linear(we, we)
+        if config.family == "pi05":
+            # the time MLP gives the adaRMS condition; the state is text in the prompt
+            self.time_mlp_in = nn.Linear(we, we)
+            self.time_mlp_out = nn.Linear(we, we)
+        else:
+            self.state_proj = nn.Linear(config.action_dim, we)
+            self.action_time_mlp_in = nn.Linear(2 * we, we)
+            self.action_time_mlp_out = nn.Linear(we, we)
         if self.guidance.enabled:
             self._add_guidance(depth_encoder)
 
@@ -240,7 +248,9 @@ class Pi0Model(nn.Module):
 
     def key_layout(self) -> KeyLayout:
         cfg = self.config
-        return KeyLayout(cfg.num_cameras, cfg.tokens_per_view, cfg.max_token_len, cfg.action_horizon)
+        return KeyLayout(
+            cfg.num_cameras, cfg.tokens_per_view, cfg.max_token_len, cfg.action_horizon, cfg.state_token
+        )
 
     # --- prefix --------------------------------------------------------------------------------------------
 
@@ -308,24 +318,39 @@ class Pi0Model(nn.Module):
     # --- suffix --------------------------------------------------------------------------------------------
 
     def embed_suffix(self, state: torch.Tensor, x_t: torch.Tensor, time: torch.Tensor):
-        """[state token, action tokens fused with the time embedding] -> [B, Q, D] and the ar flags [Q]."""
+        """The suffix tokens [B, Q, D], their ar flags [Q] and the time condition of the expert's norms.
+
+        pi0: [state token, action tokens fused with the time embedding], condition None. pi0.5: the action
+        tokens alone (action_in_proj), condition silu(time_mlp_out(silu(time_mlp_in(time embedding)))) [B, D]."""
         cfg = self.config
-        state_emb = self.state_proj(state)[:, None]
         action_emb = self.action_in_proj(x_t)
         time_emb = create_sinusoidal_pos_embedding(time, cfg.expert.width, cfg.min_period, cfg.max_period)
-        time_emb = time_emb.to(action_emb.dtype)[:, None].expand_as(action_emb)
+        time_emb = time_emb.to(action_emb.dtype)
+        if cfg.family == "pi05":
+            cond = F.silu(self.time_mlp_out(F.silu(self.time_mlp_in(time_emb))))
+            ar = torch.zeros(cfg.action_horizon, dtype=torch.bool)
+            ar[0] = True  # the actions open one block after the prefix
+            return action_emb, ar, cond
+        state_emb = self.state_proj(state)[:, None]
+        time_emb = time_emb[:, None].expand_as(action_emb)
         action_time = self.action_time_mlp_out(
             F.silu(self.action_time_mlp_in(torch.cat([action_emb, time_emb], -1)))
         )
         # the state token and the first action token open new blocks: prefix | state | actions
         ar = torch.zeros(1 + cfg.action_horizon, dtype=torch.bool)
         ar[:2] = True
-        return torch.cat([state_emb, action_time], dim=1), ar
+        return torch.cat([state_emb, action_time], dim=1), ar, None
 
     def expert_forward(
-        self, suffix: torch.Tensor, ar: torch.Tensor, cache: PrefixCache, tap: Tap
+        self,
+        suffix: torch.Tensor,
+        ar: torch.Tensor,
+        cache: PrefixCache,
+        tap: Tap,
+        cond: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """The action expert over the suffix with the cached prefix K/V; returns its final-normed stream."""
+        """The action expert over the suffix with the cached prefix K/V; returns its final-normed stream. `cond`:
+        pi0.5's time condition of the adaptive norms (their gates scale the residual branches)."""
         cfg = self.config.expert
         B, Q, _ = suffix.shape
         mask = suffix_attention_mask(cache.pad, ar)
@@ -333,9 +358,11 @@ class Pi0Model(nn.Module):
         rope = rope_tables(positions, cfg.head_dim, cfg.rope_theta)
         x = suffix
         for layer_idx, layer in enumerate(self.expert_layers):
-            x = x + self._expert_attention(layer_idx, layer, layer.input_layernorm(x), cache, mask, rope, tap)
-            x = x + layer.mlp(layer.post_attention_layernorm(x))
-        return self.paligemma_with_expert.gemma_expert.model.norm(x)
+            h, gate = norm(layer.input_layernorm, x, cond)
+            x = gated_residual(x, self._expert_attention(layer_idx, layer, h, cache, mask, rope, tap), gate)
+            h, gate = norm(layer.post_attention_layernorm, x, cond)
+            x = gated_residual(x, layer.mlp(h), gate)
+        return norm(self.paligemma_with_expert.gemma_expert.model.norm, x, cond)[0]
 
     def _expert_attention(
         self, layer_idx, layer, h, cache: PrefixCache, mask, rope, tap: Tap
@@ -428,8 +455,8 @@ class Pi0Model(nn.Module):
         u_t = noise - actions
         cache = self.encode_prefix(obs, intervene)
         tap = self._tap(capture, intervene, training_losses=guidance_losses)
-        suffix, ar = self.embed_suffix(obs.state, x_t, time)
-        suffix_out = self.expert_forward(suffix, ar, cache, tap)
+        suffix, ar, cond = self.embed_suffix(obs.state, x_t, time)
+        suffix_out = self.expert_forward(suffix, ar, cache, tap, cond)
         v_t = self.action_out_proj(suffix_out[:, -self.config.action_horizon :].float())
         skill_logits = self._skill_logits(tap)
         if tap.record is not None and skill_logits is not None:
@@ -484,8 +511,8 @@ class Pi0Model(nn.Module):
     def denoise_step(self, state, cache: PrefixCache, x_t, time, capture=None, intervene=()):
         """One velocity evaluation v(x_t, t) against the cached prefix; returns (v [B, A, 32], Record | None)."""
         tap = self._tap(capture, intervene, training_losses=False)
-        suffix, ar = self.embed_suffix(state, x_t, time)
-        suffix_out = self.expert_forward(suffix, ar, cache, tap)
+        suffix, ar, cond = self.embed_suffix(state, x_t, time)
+        suffix_out = self.expert_forward(suffix, ar, cache, tap, cond)
         v = self.action_out_proj(suffix_out[:, -self.config.action_horizon :].float())
         if tap.record is not None:
             logits = self._skill_logits(tap)
