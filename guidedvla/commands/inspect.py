@@ -94,18 +94,19 @@ def head_table(model, record: Record) -> list[dict]:
         if layer is None:
             continue
         if "pattern" in fields:
-            probs = fields["pattern"][0, :, 1:].mean(1)  # [head, key] over action queries
+            probs = fields["pattern"][0, :, layout.action_rows].mean(1)  # [head, key] over action queries
             for i, h in enumerate(record.heads[f"{place}.pattern"]):
                 row = {"layer": layer, "path": path, "head": h, "group": groups.get(h, "-")}
                 for v in range(layout.num_cameras):
                     row[f"cam{v}"] = float(probs[i, layout.camera(v)].sum())
                 row["lang"] = float(probs[i, layout.language].sum())
-                row["state"] = float(probs[i, layout.state])
+                if layout.state_token:  # pi0.5 has none: its state is text in the prompt
+                    row["state"] = float(probs[i, layout.state])
                 row["actions"] = float(probs[i, layout.actions].sum())
                 row["entropy"] = _entropy(probs[i])
                 rows.append(row)
         if "depth_pattern" in fields:
-            probs = fields["depth_pattern"][0, :, 1:].mean(1)
+            probs = fields["depth_pattern"][0, :, layout.action_rows].mean(1)
             for i, h in enumerate(record.heads[f"{place}.depth_pattern"]):
                 rows.append(
                     {
