@@ -12,6 +12,13 @@ targets share its geometry), to [-1, 1] channels-first, camera-major in `cameras
 filled with -1 and masked out, as pi0 pads missing cameras. State and actions: mean/std normalised with the
 training data's stats and zero-padded to 32.
 
+pi0.5 (`state_in_prompt`, lerobot 0.6.1's pi05 pipeline): state and actions are quantile-normalised
+(`Normalizer` mode "quantile"), and the state reaches the model only as text: each task becomes
+`pi05_prompt(task, normalised state)` = "Task: <task>, State: <256-bin ids>;\nAction: ", tokenised as written
+(`<bos>` + its tokens, no newline appended); `Observation.state` still holds the normalised, padded state, which
+the pi0.5 model does not read. The training and probe path (`FrameDataset` with this processor, `Collate`) builds
+the same prompts through `Processor.prompts`.
+
 Official (openpi) checkpoints: `Processor.openpi` reproduces openpi's pi0 LIBERO pipeline: PaliGemma SentencePiece
 prompts, images resized with padding (`resize_with_pad`), z-score stats with eps 1e-6, and on the way out
 Unnormalize + AbsoluteActions (the first `delta_action_dims` action dims are deltas to the state's, LIBERO's
@@ -34,7 +41,7 @@ from guidedvla.data import annotate
 from guidedvla.data.annotate import Normalizer
 from guidedvla.errors import UserError
 from guidedvla.observation import Observation
-from guidedvla.tokenizer import Tokenizer, WordTokenizer, check_vocab, tokenizer_from_json
+from guidedvla.tokenizer import Tokenizer, WordTokenizer, check_vocab, clean_prompt, tokenizer_from_json
 
 SOURCE_KEY = "guidedvla.source"  # checkpoint extra: "official" for an imported official GuidedVLA checkpoint
 MISSING_KEY = "guidedvla.missing"  # checkpoint extra: what an imported checkpoint's serving pipeline lacks
@@ -42,6 +49,10 @@ PROCESSOR_KEY = "processor"  # checkpoint extra holding `Processor.to_json()`
 TOKENIZER_KEY = "tokenizer"  # checkpoint extra holding a bare tokenizer (checkpoints without a processor)
 CAMERA_PREFIX = "observation.images."
 SLOT_ORDER = ("front", "wrist", "extra")  # the suite's cameras, in the model's view slots
+# the left edges of lerobot / openpi's 256 state bins over [-1, 1): bin = digitize(x, edges) - 1, so x < -1 gives -1
+STATE_BIN_EDGES = np.linspace(-1, 1, 256 + 1)[:-1]
+# every word a pi0.5 prompt holds besides its task: the template's and each bin's ("-1" .. "255")
+PI05_PROMPT_WORDS = "Task: , State: ;\nAction: " + " ".join(str(b) for b in range(-1, 256))
 
 
 def camera_key(short: str) -> str:
@@ -54,12 +65,31 @@ def camera_name(key: str) -> str:
     return key.removeprefix(CAMERA_PREFIX)
 
 
-def build_tokenizer(texts: Sequence[str], vocab_size: int, what: str) -> WordTokenizer:
-    """The word tokenizer training builds over a dataset's task strings; UserError when the words do not fit the
-    model's vocabulary or there are none (every instruction word would be unknown)."""
+def state_bins(state: np.ndarray) -> np.ndarray:
+    """A normalised state [..., d] -> its 256-bin ids as lerobot's / openpi's pi0.5 prompt prints them: int64
+    floor((x + 1) * 128) clipped to -1..255 (x < -1 gives -1, x >= 1 gives 255), computed as their digitize."""
+    return np.digitize(np.asarray(state), STATE_BIN_EDGES).astype(np.int64) - 1
+
+
+def pi05_prompt(task: str, state: np.ndarray) -> str:
+    """The pi0.5 prompt of one frame: its task (cleaned as lerobot does: strip, '_' and newlines -> spaces) and
+    its normalised state [d] at its own dims, e.g. "Task: open the drawer, State: 102 3 138;\nAction: "."""
+    state = np.asarray(state)
+    if state.ndim != 1:
+        raise ValueError(f"pi05_prompt takes one frame's state [d], got shape {state.shape}")
+    bins = " ".join(str(int(b)) for b in state_bins(state))
+    return f"Task: {clean_prompt(task)}, State: {bins};\nAction: "
+
+
+def build_tokenizer(
+    texts: Sequence[str], vocab_size: int, what: str, state_in_prompt: bool = False
+) -> WordTokenizer:
+    """The word tokenizer training builds over a dataset's task strings, with `state_in_prompt` also every word
+    of the pi0.5 prompt template and state bins (`PI05_PROMPT_WORDS`: no bin is ever unknown); UserError when
+    the words do not fit the model's vocabulary or there are none (every instruction word would be unknown)."""
     if not texts:
         raise UserError(f"{what} lists no task instructions (meta/tasks.parquet); collect it again")
-    tokenizer = WordTokenizer.from_texts(list(texts))
+    tokenizer = WordTokenizer.from_texts(list(texts) + ([PI05_PROMPT_WORDS] if state_in_prompt else []))
     check_vocab(
         tokenizer, vocab_size, f"the word tokenizer over {what}'s tasks", "use a model with a larger vocab_size"
     )
@@ -106,12 +136,14 @@ class Processor:
     # the most dataset cameras `processor_for` fills in (None: every view slot); openpi's LiberoInputs feeds pi0
     # base + left wrist only, the right-wrist slot is zeros with mask False
     max_cameras: int | None = None
+    # pi0.5: the prompt is `pi05_prompt(task, normalised state)`, tokenised as written (module docstring)
+    state_in_prompt: bool = False
 
     def __post_init__(self):
         self.cameras = tuple(self.cameras)
         if len(self.cameras) > self.num_views:
             raise UserError(f"{len(self.cameras)} cameras do not fit the model's {self.num_views} view slots")
-        action_dims, state_dims = self.action_norm.mean.size, self.state_norm.mean.size
+        action_dims, state_dims = self.action_norm.size, self.state_norm.size
         if not 0 <= self.delta_action_dims <= min(action_dims, state_dims):
             raise UserError(
                 f"delta_action_dims={self.delta_action_dims} must lie in 0..{min(action_dims, state_dims)} (the "
@@ -125,13 +157,24 @@ class Processor:
             )
 
     @classmethod
-    def from_stats(cls, stats: Mapping, tokenizer: WordTokenizer, **kwargs) -> Processor:
-        """From a dataset's `meta/stats.json` contents (the keys `observation.state` and `action`)."""
+    def from_stats(
+        cls, stats: Mapping, tokenizer: Tokenizer, norm_mode: annotate.NormMode = "mean_std", **kwargs
+    ) -> Processor:
+        """From a dataset's `meta/stats.json` contents (the keys `observation.state` and `action`), normalising
+        both by `norm_mode` (pi0.5: "quantile")."""
         return cls(
             tokenizer=tokenizer,
-            state_norm=Normalizer.from_stats(stats, "observation.state"),
-            action_norm=Normalizer.from_stats(stats, "action"),
+            state_norm=Normalizer.from_stats(stats, "observation.state", mode=norm_mode),
+            action_norm=Normalizer.from_stats(stats, "action", mode=norm_mode),
             **kwargs,
+        )
+
+    @classmethod
+    def pi05(cls, stats: Mapping, tokenizer: Tokenizer, *, max_token_len: int = 200, **kwargs) -> Processor:
+        """lerobot 0.6.1's pi0.5 pipeline over a dataset's stats: quantile-normalised state and actions, the
+        state discretised into the prompt, 200 prompt tokens by default (PI05Config.tokenizer_max_length)."""
+        return cls.from_stats(
+            stats, tokenizer, "quantile", state_in_prompt=True, max_token_len=max_token_len, **kwargs
         )
 
     @classmethod
@@ -193,14 +236,28 @@ class Processor:
         images[:, len(self.cameras) :] = -1.0
         return images, masks
 
+    def prompts(self, tasks: Sequence[str], state: np.ndarray) -> list[str]:
+        """The model's prompt strings for B frames from their tasks and normalised states [B, d] (at the data's
+        own dims, not padded): the tasks themselves (pi0), or `pi05_prompt` of each (`state_in_prompt`). The one
+        prompt builder: `observation` and `FrameDataset` both call it."""
+        if not self.state_in_prompt:
+            return list(tasks)
+        return [pi05_prompt(task, s) for task, s in zip(tasks, np.asarray(state), strict=True)]
+
+    def tokenize(self, prompts: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Token ids and masks [B, max_token_len] of the strings `prompts` returned."""
+        return self.tokenizer(list(prompts), self.max_token_len, full_prompts=self.state_in_prompt)
+
     def observation(
         self, rgb: Mapping[str, np.ndarray], state: np.ndarray, prompts: Sequence[str]
     ) -> Observation:
-        """The model's input for B frames: RGB per camera short name [B, H, W, 3], raw state [B, D], prompts."""
+        """The model's input for B frames: RGB per camera short name [B, H, W, 3], raw state [B, D], and their
+        tasks `prompts` (pi0.5: each written into `pi05_prompt` with its frame's normalised state)."""
         images, image_masks = self.images(rgb)
-        tokens, token_masks = self.tokenizer(list(prompts), self.max_token_len)
-        state = torch.from_numpy(self.state_norm.normalize(np.asarray(state, np.float32)))
-        return Observation(images, image_masks, tokens, token_masks, state)
+        raw = np.asarray(state, np.float32)
+        normalised = self.state_norm.normalize(raw)
+        tokens, token_masks = self.tokenize(self.prompts(prompts, normalised[:, : raw.shape[-1]]))
+        return Observation(images, image_masks, tokens, token_masks, torch.from_numpy(normalised))
 
     def env_observation(self, frames: Sequence, instructions: Sequence[str]) -> Observation:
         """The input for simulator frames (`guidedvla.sim.env.Frame`: `.rgb` per camera, `.state`)."""
@@ -219,15 +276,12 @@ class Processor:
                     f"this checkpoint predicts its first {self.delta_action_dims} action dims as deltas to the "
                     "state; pass the state the chunk was predicted from to env_action"
                 )
-            n, norm = self.delta_action_dims, self.state_norm
-            state = np.asarray(state, dtype=np.result_type(norm.mean.dtype, np.float32))
+            n, state = self.delta_action_dims, np.asarray(state)
             if state.shape[-1] < n:
                 raise UserError(
                     f"the state has {state.shape[-1]} dims; this checkpoint adds the first {n} to its actions"
                 )
-            state = state[..., :n]
-            round_trip = (state - norm.mean[:n]) / norm.scale[:n] * norm.scale[:n] + norm.mean[:n]
-            actions[..., :n] += round_trip[..., None, :]
+            actions[..., :n] += self.state_norm.round_trip(state[..., :n])[..., None, :]
         return np.asarray(actions[..., : self.action_out_dims], dtype=np.float32)
 
     def model_actions(self, actions: np.ndarray, state: np.ndarray) -> np.ndarray:
@@ -253,21 +307,16 @@ class Processor:
                 "delta_action_dims": self.delta_action_dims,
                 "action_out_dims": self.action_out_dims,
                 "max_cameras": self.max_cameras,
+                "state_in_prompt": self.state_in_prompt,
             }
         )
 
     @classmethod
     def from_json(cls, text: str) -> Processor:
         d = json.loads(text)
-        # processors saved before the openpi fields load with their defaults (float32 stats, no eps, no deltas)
-        norm = {
-            k: Normalizer(
-                np.array(d[k]["mean"], d[k].get("dtype", "float32")),
-                np.array(d[k]["std"], d[k].get("dtype", "float32")),
-                eps=float(d[k].get("eps", 0.0)),
-            )
-            for k in ("state", "action")
-        }
+        # processors saved before the openpi and pi0.5 fields load with their defaults (mean/std, float32 stats,
+        # no eps, no deltas, the task as the prompt)
+        norm = {k: _norm_from_json(d[k]) for k in ("state", "action")}
         return cls(
             tokenizer=tokenizer_from_json(json.dumps(d["tokenizer"])),
             state_norm=norm["state"],
@@ -280,16 +329,27 @@ class Processor:
             delta_action_dims=int(d.get("delta_action_dims", 0)),
             action_out_dims=d.get("action_out_dims"),
             max_cameras=d.get("max_cameras"),
+            state_in_prompt=bool(d.get("state_in_prompt", False)),
         )
 
 
 def _norm_json(norm: Normalizer) -> dict:
+    arrays = ("mean", "std") if norm.mode == "mean_std" else ("q01", "q99")
     return {
-        "mean": norm.mean.tolist(),
-        "std": norm.std.tolist(),
+        "mode": norm.mode,
+        **{name: getattr(norm, name).tolist() for name in arrays},
         "eps": norm.eps,
-        "dtype": str(norm.mean.dtype),
+        "dtype": str(getattr(norm, arrays[0]).dtype),
     }
+
+
+def _norm_from_json(d: Mapping) -> Normalizer:
+    mode, dtype = d.get("mode", "mean_std"), d.get("dtype", "float32")
+    arrays = ("mean", "std") if mode == "mean_std" else ("q01", "q99")
+    values = {name: np.array(d[name], dtype) for name in arrays}
+    if mode == "mean_std":
+        return Normalizer(values["mean"], values["std"], eps=float(d.get("eps", 0.0)))
+    return Normalizer(None, None, eps=float(d["eps"]), mode=mode, **values)
 
 
 def saved_processor(config, extras: Mapping[str, str], what: str) -> Processor:
@@ -303,6 +363,12 @@ def saved_processor(config, extras: Mapping[str, str], what: str) -> Processor:
         )
     processor = Processor.from_json(extras[PROCESSOR_KEY])
     check_vocab(processor.tokenizer, config.vocab_size, f"{what}: its tokenizer")
+    if processor.state_in_prompt != (config.family == "pi05"):
+        raise UserError(
+            f"{what}: its processor {'writes' if processor.state_in_prompt else 'does not write'} the state into "
+            f"the prompt, but the model is a {config.family} (pi0.5 reads the state only from the prompt, pi0 only "
+            "from its state token); the checkpoint is inconsistent, retrain or re-save it"
+        )
     if len(processor.cameras) > config.num_cameras:
         raise UserError(
             f"{what}: its processor feeds {len(processor.cameras)} cameras to a model with "
@@ -325,9 +391,9 @@ def processor_for(config, extras: Mapping[str, str], dataset) -> Processor:
     """The processor of a checkpoint (model `config`, its string `extras`) reading `dataset` (a
     `LeRobotV3Dataset`): the one training wrote into the checkpoint (`saved_processor`), else the dataset's own
     stats, the checkpoint's bare tokenizer or the word tokenizer training would build over the dataset's tasks,
-    and the dataset's cameras (`dataset_cameras`); a saved processor naming no cameras (an imported checkpoint)
-    takes the dataset's first ones, at most its `max_cameras`. UserError when the checkpoint reads a camera the
-    dataset lacks."""
+    and the dataset's cameras (`dataset_cameras`), as lerobot's pi05 pipeline (`Processor.pi05`) for a pi0.5
+    model; a saved processor naming no cameras (an imported checkpoint) takes the dataset's first ones, at most
+    its `max_cameras`. UserError when the checkpoint reads a camera the dataset lacks."""
     cameras = dataset_cameras(dataset)
     if not cameras:
         raise UserError(
@@ -352,11 +418,12 @@ def processor_for(config, extras: Mapping[str, str], dataset) -> Processor:
             "tokenizer.model beside model.safetensors or pass --tokenizer PATH, and keep its "
             "assets/<repo>/norm_stats.json"
         )
+    pi05 = config.family == "pi05"
     if TOKENIZER_KEY in extras:
         tokenizer = tokenizer_from_json(extras[TOKENIZER_KEY])
     else:
-        tokenizer = build_tokenizer(dataset.tasks, config.vocab_size, f"dataset {Path(dataset.root)}")
-    return Processor.from_stats(
+        tokenizer = build_tokenizer(dataset.tasks, config.vocab_size, f"dataset {Path(dataset.root)}", pi05)
+    return (Processor.pi05 if pi05 else Processor.from_stats)(
         dataset.stats,
         tokenizer,
         cameras=tuple(cameras[: config.num_cameras]),

@@ -439,8 +439,8 @@ def check_suite_fit(processor: Processor) -> None:
 
     features = dataset_features()
     state_dims, action_dims = features["observation.state"]["shape"][0], features["action"]["shape"][0]
-    reads = processor.state_norm.mean.size
-    writes = processor.action_out_dims or processor.action_norm.mean.size
+    reads = processor.state_norm.size
+    writes = processor.action_out_dims or processor.action_norm.size
     if (reads, writes) != (state_dims, action_dims):
         raise UserError(
             f"the checkpoint's processor reads {reads} state dims and writes {writes} action dims, the built-in "

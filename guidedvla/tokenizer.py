@@ -5,6 +5,10 @@ to max_len, see openpi `models/tokenizer.py`): `SentencePieceTokenizer`, loaded 
 `load_sentencepiece` (official checkpoints). The built-in suite trains with `WordTokenizer`, a word-level
 tokeniser whose vocabulary is stored inside the checkpoint. Both tokenise a batch the same way (`tokens, masks =
 tokenizer(prompts, max_len)`) and serialise to JSON with a "type" that `tokenizer_from_json` dispatches on.
+
+pi0.5 prompts (`guidedvla.processor.pi05_prompt`: "Task: ..., State: ...;\nAction: ") are complete: lerobot's
+pi05 pipeline tokenises them as written, `<bos>` + their tokens with nothing cleaned or appended (`encode_prompt`,
+`tokenizer(prompts, max_len, full_prompts=True)`).
 """
 
 from __future__ import annotations
@@ -55,6 +59,12 @@ class WordTokenizer:
     def split(text: str) -> list[str]:
         return re.findall(r"[a-z0-9]+|[^\sa-z0-9]", clean_prompt(text).lower())
 
+    @staticmethod
+    def split_prompt(prompt: str) -> list[str]:
+        """The words of a complete prompt as written: `split`'s words and punctuation, a newline kept as the
+        newline token (PaliGemma's "\n" piece), nothing cleaned."""
+        return re.findall(r"[a-z0-9]+|\n|[^\sa-z0-9]", prompt.lower())
+
     @classmethod
     def from_texts(cls, texts: list[str]) -> WordTokenizer:
         return cls([w for t in texts for w in cls.split(t)])
@@ -66,9 +76,17 @@ class WordTokenizer:
     def encode(self, text: str) -> list[int]:
         return [BOS_ID] + [self._ids.get(w, UNK_ID) for w in self.split(text)] + [NEWLINE_ID]
 
-    def __call__(self, texts: list[str], max_len: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """Right-padded token ids [B, max_len] and validity masks; over-long prompts are truncated."""
-        return pad_ids([self.encode(t) for t in texts], max_len)
+    def encode_prompt(self, prompt: str) -> list[int]:
+        """A complete (pi0.5) prompt: bos + the ids of `split_prompt`, no newline appended."""
+        return [BOS_ID] + [self._ids.get(w, UNK_ID) for w in self.split_prompt(prompt)]
+
+    def __call__(
+        self, texts: list[str], max_len: int, full_prompts: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Right-padded token ids [B, max_len] and validity masks; over-long prompts are truncated. Tasks as pi0
+        reads them (`encode`), or complete pi0.5 prompts (`encode_prompt`) with `full_prompts`."""
+        encode = self.encode_prompt if full_prompts else self.encode
+        return pad_ids([encode(t) for t in texts], max_len)
 
     def to_json(self) -> str:
         return json.dumps({"type": "word", "vocab": self.vocab})
@@ -109,9 +127,18 @@ class SentencePieceTokenizer:
         # "\n" is encoded on its own: pi0's "start of answer" token after the prompt
         return list(self._sp.encode(clean_prompt(text), add_bos=True)) + list(self._sp.encode("\n"))
 
-    def __call__(self, texts: list[str], max_len: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """Right-padded token ids [B, max_len] and validity masks; over-long prompts are truncated."""
-        return pad_ids([self.encode(t) for t in texts], max_len)
+    def encode_prompt(self, prompt: str) -> list[int]:
+        """A complete (pi0.5) prompt as lerobot's TokenizerProcessorStep and openpi tokenise it: the whole string
+        with <bos>, nothing cleaned or appended."""
+        return list(self._sp.encode(prompt, add_bos=True))
+
+    def __call__(
+        self, texts: list[str], max_len: int, full_prompts: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Right-padded token ids [B, max_len] and validity masks; over-long prompts are truncated. Tasks as pi0
+        reads them (`encode`), or complete pi0.5 prompts (`encode_prompt`) with `full_prompts`."""
+        encode = self.encode_prompt if full_prompts else self.encode
+        return pad_ids([encode(t) for t in texts], max_len)
 
     def to_json(self) -> str:
         return json.dumps({"type": "sentencepiece", "model": base64.b64encode(self.proto).decode("ascii")})

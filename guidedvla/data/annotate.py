@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Mapping, Sequence
+from typing import Literal
 
 import numpy as np
 import torch
@@ -120,16 +121,40 @@ def soft_skill_labels(skill_ids: np.ndarray, horizon: int, num_classes: int) -> 
     return (counts / counts.sum(-1, keepdims=True)).astype(np.float32)
 
 
+NormMode = Literal["mean_std", "quantile"]
+# lerobot's NormalizerProcessorStep eps: in QUANTILES mode it replaces the range of a dim whose q99 == q01
+QUANTILE_EPS = 1e-8
+
+
 @dataclasses.dataclass(frozen=True)
 class Normalizer:
-    """Mean/std normalisation with a std floor and zero padding to the model's 32 dims, and its inverse.
-    `eps` is added to std (openpi's z-score: `(x - mean) / (std + 1e-6)`, no floor); the arithmetic runs in the
-    stats' precision (float64 for openpi's JSON stats, as openpi computes in numpy)."""
+    """State/action normalisation with zero padding to the model's 32 dims, and its inverse; `mode` says which:
 
-    mean: np.ndarray  # [D]
-    std: np.ndarray  # [D], already floored (from_stats); openpi stats are not, they carry eps
+    - "mean_std": `(x - mean) / (std + eps)`, std floored by `from_stats` (openpi's z-score: eps 1e-6, no
+      floor), computed in the stats' precision (float64 for openpi's JSON stats, as openpi computes in numpy);
+    - "quantile": lerobot's QUANTILES (pi0.5): `2 * (x - q01) / (q99 - q01) - 1`, not clipped; a dim with
+      q99 == q01 divides by `eps` (lerobot's 1e-8) instead; float32 stats and arithmetic, as lerobot's.
+    """
+
+    mean: np.ndarray | None  # [D] mean_std; None in quantile mode
+    std: np.ndarray | None  # [D] mean_std, already floored (from_stats); openpi stats are not, they carry eps
     dim: int = MODEL_DIM
     eps: float = 0.0
+    mode: NormMode = "mean_std"
+    q01: np.ndarray | None = None  # [D] quantile mode
+    q99: np.ndarray | None = None  # [D] quantile mode
+
+    def __post_init__(self):
+        needs = {"mean_std": ("mean", "std"), "quantile": ("q01", "q99")}.get(self.mode)
+        if needs is None or any(getattr(self, name) is None for name in needs):
+            raise ValueError(f"Normalizer mode {self.mode!r} needs its stats {needs or ('mean_std', 'quantile')}")
+
+    @classmethod
+    def quantiles(cls, q01: np.ndarray, q99: np.ndarray, dim: int = MODEL_DIM) -> Normalizer:
+        """lerobot's QUANTILES normalisation from the 1st and 99th percentiles (float32, eps 1e-8)."""
+        q01 = np.asarray(q01, dtype=np.float32).reshape(-1)
+        q99 = np.asarray(q99, dtype=np.float32).reshape(-1)
+        return cls(None, None, dim, eps=QUANTILE_EPS, mode="quantile", q01=q01, q99=q99)
 
     @classmethod
     def from_stats(
@@ -138,41 +163,82 @@ class Normalizer:
         key: str,
         dim: int = MODEL_DIM,
         std_floor: float = DEFAULT_STD_FLOOR,
+        mode: NormMode = "mean_std",
     ) -> Normalizer:
-        if key not in stats or not {"mean", "std"} <= set(stats[key]):
-            raise UserError(f"meta/stats.json has no mean/std for {key!r}; rewrite the dataset's stats.")
+        """From a dataset's stats (`meta/stats.json` as arrays): mean/std (floored) or q01/q99 by `mode`."""
+        names = ("mean", "std") if mode == "mean_std" else ("q01", "q99")
+        if key not in stats or not set(names) <= set(stats[key]):
+            raise UserError(f"meta/stats.json has no {'/'.join(names)} for {key!r}; rewrite the dataset's stats.")
+        first = np.asarray(stats[key][names[0]]).reshape(-1)
+        if first.size > dim:
+            raise UserError(f"{key!r} has {first.size} dims, more than the model's {dim}; use a larger model.")
+        if mode == "quantile":
+            return cls.quantiles(stats[key]["q01"], stats[key]["q99"], dim)
         mean = np.asarray(stats[key]["mean"], dtype=np.float32).reshape(-1)
         std = np.maximum(np.asarray(stats[key]["std"], dtype=np.float32).reshape(-1), std_floor)
-        if mean.size > dim:
-            raise UserError(f"{key!r} has {mean.size} dims, more than the model's {dim}; use a larger model.")
         return cls(mean, std, dim)
 
     @property
-    def scale(self) -> np.ndarray:
-        """The divisor of the z-score: std + eps."""
-        return self.std + self.std.dtype.type(self.eps) if self.eps else self.std
+    def size(self) -> int:
+        """The raw dims the stats cover."""
+        return (self.mean if self.mode == "mean_std" else self.q01).size
+
+    @property
+    def dtype(self) -> np.dtype:
+        """The stats' precision, in which the arithmetic runs."""
+        return np.result_type((self.mean if self.mode == "mean_std" else self.q01).dtype, np.float32)
+
+    def _affine(self, d: int) -> tuple[np.ndarray, np.ndarray]:
+        """(offset, divisor) of the first d dims: mean_std's mean and std + eps, quantile's q01 and range."""
+        if self.mode == "mean_std":
+            scale = self.std + self.std.dtype.type(self.eps) if self.eps else self.std
+            return self.mean[:d], scale[:d]
+        span = self.q99[:d] - self.q01[:d]
+        return self.q01[:d], np.where(span == 0, span.dtype.type(self.eps), span)
+
+    def _forward(self, x: np.ndarray) -> np.ndarray:
+        offset, divisor = self._affine(x.shape[-1])
+        if self.mode == "mean_std":
+            return (x - offset) / divisor
+        two, one = x.dtype.type(2), x.dtype.type(1)
+        return two * (x - offset) / divisor - one  # lerobot's order of operations, bit for bit
+
+    def _inverse(self, y, offset, divisor):
+        if self.mode == "mean_std":
+            return y * divisor + offset
+        return (y + 1) * divisor / 2 + offset
+
+    def _checked(self, x) -> np.ndarray:
+        x = np.asarray(x, dtype=self.dtype)
+        if x.shape[-1] > self.size:
+            raise UserError(
+                f"the data has {x.shape[-1]} dims but the normalisation stats only {self.size}; read the data "
+                "the checkpoint was trained on (the same state and action vectors)"
+            )
+        return x
 
     def normalize(self, x: np.ndarray) -> np.ndarray:
         """[..., d] raw -> [..., dim] float32 normalised, zero-padded; data with fewer dims than the stats uses
         their first d (openpi cuts the stats to the data); UserError for data with more dims than the stats
         (openpi's Normalize cannot broadcast them either)."""
-        x = np.asarray(x, dtype=np.result_type(self.mean.dtype, np.float32))
-        d = x.shape[-1]
-        if d > self.mean.size:
-            raise UserError(
-                f"the data has {d} dims but the normalisation stats only {self.mean.size}; read the data the "
-                "checkpoint was trained on (the same state and action vectors)"
-            )
+        x = self._checked(x)
         out = np.zeros((*x.shape[:-1], self.dim), dtype=np.float32)
-        out[..., :d] = (x - self.mean[:d]) / self.scale[:d]
+        out[..., : x.shape[-1]] = self._forward(x)
         return out
+
+    def round_trip(self, x: np.ndarray) -> np.ndarray:
+        """[..., d] raw -> normalised and back in the stats' precision (what a pipeline that unnormalises its
+        own normalised input returns: openpi's AbsoluteActions adds such a state)."""
+        x = self._checked(x)
+        return self._inverse(self._forward(x), *self._affine(x.shape[-1]))
 
     def unnormalize(self, y):
         """[..., dim] normalised (numpy or torch) -> [..., D] raw; the padding dims are dropped."""
-        head = y[..., : self.mean.size]
-        if isinstance(head, np.ndarray):
-            return head * self.scale + self.mean
-        return head * torch.as_tensor(self.scale).to(head) + torch.as_tensor(self.mean).to(head)
+        head = y[..., : self.size]
+        offset, divisor = self._affine(self.size)
+        if not isinstance(head, np.ndarray):
+            offset, divisor = torch.as_tensor(offset).to(head), torch.as_tensor(divisor).to(head)
+        return self._inverse(head, offset, divisor)
 
 
 def views_coverage(

@@ -51,6 +51,8 @@ class EpisodeArrays:
     skill_soft: np.ndarray | None  # [T, K]
     depth: np.ndarray | None  # [T, H, W] metres
     task: str
+    # the model's prompt at every step [T] (`Processor.prompts`): the task for pi0, pi0.5's with that step's state
+    prompts: list[str]
     # the raw action [T, D] and state [T, Ds] columns, kept when a processor's targets are deltas to the state
     # (delta_action_dims): each frame's chunk is made relative to the state at that frame
     raw_actions: np.ndarray | None = None
@@ -63,7 +65,9 @@ class FrameDataset(torch.utils.data.Dataset):
     `cameras` are the dataset camera keys filling the model's view slots in order (a key the dataset lacks, or
     None, is an empty slot); a checkpoint's `processor` (guidedvla.processor) sets them and the normalisation.
     Items are dicts: images [V,3,S,S] float in [-1,1], image_masks [V] (False for a camera the dataset lacks,
-    filled with -1 as pi0 does), prompt (the episode's task), state [32], actions [horizon, 32] and
+    filled with -1 as pi0 does), task (the episode's), prompt (the model's: the task, or with a pi0.5 processor
+    `pi05_prompt` with the frame's normalised state) and state_in_prompt (which of the two: how `Collate`
+    tokenises it), state [32], actions [horizon, 32] and
     action_is_pad [horizon] (past the episode end the last action repeats and is marked pad; a processor with
     `delta_action_dims` makes the chunk's first dims deltas to the state at t, `Processor.model_actions`),
     object_maps / object_soft [V,P] and object_valid [V], skill_soft [K] (when num_skills is given), depth
@@ -199,15 +203,19 @@ class FrameDataset(torch.utils.data.Dataset):
             )
         state, actions = columns["observation.state"], columns["action"]
         deltas = self.processor is not None and self.processor.delta_action_dims > 0
+        normalised, task = self.state_norm.normalize(state), source.task(episode)
+        # the processor's own prompt builder, fed what `Processor.observation` feeds it: the unpadded state
+        prompts = self.processor.prompts([task] * T, normalised[:, : state.shape[-1]]) if self.processor else [task] * T
         return EpisodeArrays(
             images=images,
-            state=self.state_norm.normalize(state),
+            state=normalised,
             actions=None if deltas else self.action_norm.normalize(actions),
             coverage=coverage,
             labelled=labelled,
             skill_soft=skill_soft,
             depth=columns.get(PRIMARY_DEPTH),
-            task=source.task(episode),
+            task=task,
+            prompts=prompts,
             raw_actions=actions if deltas else None,
             raw_state=state if deltas else None,
         )
@@ -228,7 +236,9 @@ class FrameDataset(torch.utils.data.Dataset):
         item = {
             "images": torch.from_numpy(images),
             "image_masks": torch.from_numpy(present),
-            "prompt": arrays.task,
+            "task": arrays.task,
+            "prompt": arrays.prompts[t],
+            "state_in_prompt": self.processor is not None and self.processor.state_in_prompt,
             "state": torch.from_numpy(arrays.state[t]),
             "actions": torch.from_numpy(actions),
             "action_is_pad": torch.from_numpy(np.arange(t, t + self.horizon) >= T),
@@ -269,14 +279,19 @@ class TrainingBatch:
 
 
 class Collate:
-    """Stacks FrameDataset items and tokenises the prompts (e.g. with `guidedvla.tokenizer.WordTokenizer`)."""
+    """Stacks FrameDataset items and tokenises their prompts (e.g. with `guidedvla.tokenizer.WordTokenizer`) as
+    the items say: pi0.5 prompts (`state_in_prompt`) as written, tasks as pi0 reads them; the same tokens
+    `Processor.observation` gives for the frame."""
 
     def __init__(self, tokenizer, max_token_len: int):
         self.tokenizer, self.max_token_len = tokenizer, max_token_len
 
     def __call__(self, items: list[dict]) -> TrainingBatch:
         prompts = [item["prompt"] for item in items]
-        tokens, token_masks = self.tokenizer(prompts, self.max_token_len)
+        full_prompts = {item["state_in_prompt"] for item in items}
+        if len(full_prompts) > 1:
+            raise ValueError("a batch mixes pi0 tasks and pi0.5 prompts; collate items of one FrameDataset")
+        tokens, token_masks = self.tokenizer(prompts, self.max_token_len, full_prompts=full_prompts.pop())
 
         def stack(key: str) -> torch.Tensor:  # numpy copies, unlike torch's, never wait on intra-op threads
             return torch.from_numpy(np.stack([item[key].numpy() for item in items]))

@@ -111,3 +111,29 @@ def test_a_tokenizer_larger_than_the_models_embedding_is_refused_naming_both_siz
 def _write(path, data: bytes):
     path.write_bytes(data)
     return path
+
+
+def test_a_pi05_prompt_is_sentencepiece_encoded_whole_with_bos_uncleaned_and_no_newline_appended(proto):
+    """lerobot's TokenizerProcessorStep / openpi's pi0.5 path: `encode(full_prompt, add_bos=True)`, padded."""
+    sp = sentencepiece.SentencePieceProcessor(model_proto=proto)
+    prompt = "Task: put the milk, State: 0 64 255;\nAction: "
+    ids = sp.encode(prompt, add_bos=True)
+    tokenizer = SentencePieceTokenizer(proto)
+    assert tokenizer.encode_prompt(prompt) == ids and ids[0] == 2 and ids.count(sp.piece_to_id("\n")) == 1
+    assert ids[-1] != sp.piece_to_id("\n")  # the prompt ends 'Action: '; pi0's newline step is not applied
+    tokens, masks = tokenizer([prompt], len(ids) + 3, full_prompts=True)
+    assert tokens[0].tolist() == ids + [0, 0, 0] and masks[0].tolist() == [True] * len(ids) + [False] * 3
+    cut, cut_masks = tokenizer([prompt], 5, full_prompts=True)  # truncation keeps <bos> and the first tokens
+    assert cut[0].tolist() == ids[:5] and cut_masks.all()
+
+
+def test_a_word_tokenizer_reads_a_full_prompts_newline_as_the_newline_token_and_appends_none():
+    tokenizer = WordTokenizer.from_texts(["Task: open the drawer, State: -1 3;\nAction: "])
+    ids = tokenizer.encode_prompt("Task: open the drawer, State: -1 3;\nAction: ")
+    words = [tokenizer.vocab[i] for i in ids]
+    assert words[:6] == ["<bos>", "task", ":", "open", "the", "drawer"]
+    assert words[6:] == [",", "state", ":", "-", "1", "3", ";", "\n", "action", ":"]
+    tokens, _ = tokenizer(["Task: open the drawer, State: -1 3;\nAction: "], 20, full_prompts=True)
+    assert tokens[0, : len(ids)].tolist() == ids and tokens[0, len(ids) :].eq(0).all()
+    # the pi0 path is unchanged: the task cleaned (its newline a space) and a newline appended
+    assert tokenizer.encode("open the\ndrawer")[-1] == tokenizer.vocab.index("\n")

@@ -204,3 +204,18 @@ def test_a_delta_processors_action_targets_are_the_chunk_minus_the_state_at_t_th
     # the absolute targets of the same frames differ: the deltas are not a relabelling of them
     absolute = FrameDataset(SAMPLE, cameras=CAMERAS, image_size=112, horizon=10, object_targets=False)[3]
     assert not torch.allclose(absolute["actions"][:, :3], frames[3]["actions"][:, :3])
+
+
+def test_items_without_a_pi05_processor_prompt_the_task_and_a_batch_mixing_prompt_kinds_is_refused(frames):
+    from guidedvla.config import PRESETS
+    from guidedvla.processor import processor_for
+
+    item = frames[0]
+    assert item["prompt"] == item["task"] == frames.source.task(0) and item["state_in_prompt"] is False
+    pi05 = processor_for(PRESETS["tiny05"], {}, frames.source)
+    pi05_frames = FrameDataset.for_model(SAMPLE, PRESETS["tiny05"], processor=pi05, depth=False)
+    other = pi05_frames[0]
+    assert other["state_in_prompt"] is True and other["task"] == item["task"]
+    assert other["prompt"].startswith(f"Task: {item['task']}, State: ") and other["prompt"].endswith(";\nAction: ")
+    with pytest.raises(ValueError, match="mixes pi0 tasks and pi0.5 prompts"):
+        Collate(pi05.tokenizer, 48)([item, other])
