@@ -215,39 +215,24 @@ class Batches:
 
 
 def open_data(data: str | Path, model_cfg, skill_classes: int, seed: int):
+    """The training data through the processor the checkpoint will carry (`processor_for` with no saved one:
+    the dataset's cameras in slot order and stats, the word tokenizer over its tasks; for pi0.5 quantile norms
+    and the state in the prompt): frames, train / validation items, the processor, its collate, the split."""
     from guidedvla.data.batches import Collate, FrameDataset, split_episodes
     from guidedvla.data.lerobot import LeRobotV3Dataset
-    from guidedvla.processor import build_tokenizer, camera_key, dataset_cameras
+    from guidedvla.processor import processor_for
 
-    # the dataset's cameras fill the first view slots in the order the saved processor replays them
-    present = dataset_cameras(LeRobotV3Dataset(data, cache_episodes=1))[: model_cfg.num_cameras]
-    slots = [camera_key(c) for c in present] + [None] * (model_cfg.num_cameras - len(present))
+    processor = processor_for(model_cfg, {}, LeRobotV3Dataset(data, cache_episodes=1))
     # the policy never reads the depth column (the depth heads read the frozen encoder's features of the RGB)
     frames = FrameDataset.for_model(
-        data, model_cfg, cameras=slots, num_skills=skill_classes, cache_episodes=10**6, depth=False
+        data, model_cfg, processor=processor, num_skills=skill_classes, cache_episodes=10**6, depth=False
     )
     train_eps, val_eps = split_episodes(frames.source.num_episodes, 0.07, seed)
     items = {e: np.array(frames.episode_items(e)) for e in frames.episodes}
     train_items = np.concatenate([items[e] for e in train_eps])
     val_items = np.concatenate([items[e] for e in val_eps]) if val_eps else train_items[:0]
-    tokenizer = build_tokenizer(frames.source.tasks, model_cfg.vocab_size, f"dataset {frames.source.root}")
-    collate = Collate(tokenizer, model_cfg.max_token_len)
-    return frames, train_items, val_items, tokenizer, collate, (train_eps, val_eps)
-
-
-def processor_json(frames, tokenizer, model_cfg) -> str:
-    from guidedvla.processor import Processor, camera_name
-
-    cameras = tuple(camera_name(c) for c in frames.cameras if c in frames.source.camera_keys)
-    return Processor(
-        tokenizer=tokenizer,
-        state_norm=frames.state_norm,
-        action_norm=frames.action_norm,
-        cameras=cameras,
-        num_views=model_cfg.num_cameras,
-        max_token_len=model_cfg.max_token_len,
-        image_size=model_cfg.vision.image_size,
-    ).to_json()
+    collate = Collate(processor.tokenizer, processor.max_token_len)
+    return frames, train_items, val_items, processor, collate, (train_eps, val_eps)
 
 
 # --- optimisation ----------------------------------------------------------------------------------------------
@@ -580,7 +565,7 @@ def train(
     else:
         base = None
     model_cfg = preset(cfg.model) if base is None else base.config
-    frames, train_items, val_items, tokenizer, collate, (train_eps, val_eps) = open_data(
+    frames, train_items, val_items, processor, collate, (train_eps, val_eps) = open_data(
         data, model_cfg, skill_classes, cfg.seed
     )
     frames.preload()
@@ -590,7 +575,7 @@ def train(
     val_b = Batches(frames, val_items, collate, cfg.batch_size, cfg.seed) if len(val_items) else None
     log = JsonlLog(out / "log.jsonl")
     extras = {
-        "processor": processor_json(frames, tokenizer, model_cfg),
+        "processor": processor.to_json(),
         "skills": json.dumps(list(SKILLS)[:skill_classes] if cfg.skill_num_classes is None else []),
         "train": json.dumps(
             {

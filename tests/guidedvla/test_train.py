@@ -307,3 +307,20 @@ def test_official_semantics_have_no_mixture_and_training_reads_depth_from_the_de
         _cfg(variant="mixture", semantics="official").guidance_config(13)
     with pytest.raises(UserError, match="depth_source 'tiny'"):
         _cfg(guidance={"depth_source": "da3"}).guidance_config(13)
+
+
+def test_a_tiny_pi05_trains_both_stages_and_its_checkpoint_prompts_with_the_state(tmp_path, data, depth_encoder):
+    """pi0.5 on the built-in pipeline: quantile norms, the discretised state in the prompt, guided heads."""
+    from guidedvla.data.lerobot import LeRobotV3Dataset
+    from guidedvla.processor import processor_for
+
+    path = train(_cfg(model="tiny05", variant="all", depth_encoder=depth_encoder), data, tmp_path / "run",
+                 progress=False)
+    model, extras = load_checkpoint(path)
+    assert model.config.family == "pi05" and model.guidance.variant == "all"
+    processor = processor_for(model.config, extras, LeRobotV3Dataset(data))
+    assert processor.state_in_prompt and processor.state_norm.mode == "quantile"
+    stage2 = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert {"fm", "object", "skill"} <= set([r for r in stage2 if r.get("stage") == 2][-1])
+    prompt = processor.prompts(["reach the goal"], np.zeros((1, 8), np.float32))[0]
+    assert prompt == "Task: reach the goal, State: " + " ".join(["128"] * 8) + ";\nAction: "
