@@ -342,13 +342,28 @@ def official_processor(folder: Path, config: Pi0Config, tokenizer: str | Path | 
     return processor, None
 
 
+def imported_tokenizer(folder: Path, config: Pi0Config, tokenizer: str | Path | None) -> dict[str, str]:
+    """The extras of an imported openpi / lerobot checkpoint: its PaliGemma SentencePiece tokenizer (`tokenizer`,
+    else a tokenizer.model beside the weights) as the bare `tokenizer` extra, or none."""
+    from guidedvla.processor import TOKENIZER_KEY
+    from guidedvla.tokenizer import check_vocab, load_sentencepiece
+
+    path = official.find_tokenizer(folder, tokenizer)
+    if path is None:
+        return {}
+    sp = load_sentencepiece(path)
+    check_vocab(sp, config.vocab_size, f"tokenizer {path}")
+    return {TOKENIZER_KEY: sp.to_json()}
+
+
 def load_checkpoint(
     path: str | Path, tokenizer: str | Path | None = None
 ) -> tuple[Pi0Model, dict[str, str]]:
     """Our checkpoint -> (model, extras); an official GuidedVLA folder -> (model, extras with its processor,
-    `import_official`); an openpi / lerobot pi0 checkpoint -> (plain pi0 model, {}). `demo:pi0` /
-    `demo:guidedvla` name the shipped demo checkpoints. `tokenizer`: a SentencePiece model file for an
-    official checkpoint (default: one beside its weights)."""
+    `import_official`); an openpi / lerobot pi0 or pi0.5 checkpoint -> (plain model, extras with its tokenizer
+    when one is found). `demo:pi0` / `demo:guidedvla` name the shipped demo checkpoints. `tokenizer`: the
+    PaliGemma SentencePiece model file of an imported checkpoint (default: a tokenizer.model beside its
+    weights); our own checkpoints carry theirs."""
     from guidedvla.demo import resolve
 
     path = resolve(path)
@@ -358,12 +373,14 @@ def load_checkpoint(
             return import_official(path, tokenizer)
         if weights.exists() and _file_kind(weights) == "ours":  # e.g. a training run's folder
             return load_checkpoint(weights, tokenizer)
-        return import_pi0(path), {}
+        model = import_pi0(path)
+        return model, imported_tokenizer(path, model.config, tokenizer)
     if is_official_checkpoint(path):  # from the header: the weights are read once
         return import_official(path.parent, tokenizer, weights=path)
     state, meta = read_safetensors(path)
     if meta.get(FORMAT_KEY) != "1":
-        return import_pi0(path), {}
+        model = import_pi0(path)
+        return model, imported_tokenizer(path.parent, model.config, tokenizer)
     try:
         model_cfg, guidance = _config.loads(meta[CONFIG_KEY])
     except (KeyError, ValueError, TypeError) as err:

@@ -153,13 +153,13 @@ def positive_float(text: str) -> float:
 
 
 def add_tokenizer_argument(parser: argparse.ArgumentParser) -> None:
-    """`--tokenizer PATH`: the SentencePiece model of an official GuidedVLA checkpoint folder (its PaliGemma
-    tokenizer is not in the weights); without it a `tokenizer.model` beside the weights is used."""
+    """`--tokenizer PATH`: the PaliGemma SentencePiece model of an imported checkpoint (official GuidedVLA,
+    openpi, lerobot: the tokenizer is not in the weights); without it a `tokenizer.model` beside the weights."""
     parser.add_argument(
         "--tokenizer",
         type=existing_path,
-        help="SentencePiece tokenizer.model of an official GuidedVLA checkpoint (default: the one beside its "
-        "model.safetensors); checkpoints written by this project carry their own and do not read it",
+        help="PaliGemma SentencePiece tokenizer.model of an imported checkpoint (official GuidedVLA, openpi, "
+        "lerobot; default: the one beside its weights); checkpoints written by this project carry their own",
     )
 
 

@@ -45,6 +45,7 @@ from guidedvla.tokenizer import Tokenizer, WordTokenizer, check_vocab, clean_pro
 
 SOURCE_KEY = "guidedvla.source"  # checkpoint extra: "official" for an imported official GuidedVLA checkpoint
 MISSING_KEY = "guidedvla.missing"  # checkpoint extra: what an imported checkpoint's serving pipeline lacks
+PALIGEMMA_VOCAB = 257152  # pi0 / pi0.5 at full size read prompts with PaliGemma's SentencePiece tokenizer
 PROCESSOR_KEY = "processor"  # checkpoint extra holding `Processor.to_json()`
 TOKENIZER_KEY = "tokenizer"  # checkpoint extra holding a bare tokenizer (checkpoints without a processor)
 CAMERA_PREFIX = "observation.images."
@@ -419,6 +420,12 @@ def processor_for(config, extras: Mapping[str, str], dataset) -> Processor:
             "assets/<repo>/norm_stats.json"
         )
     pi05 = config.family == "pi05"
+    if TOKENIZER_KEY not in extras and config.vocab_size == PALIGEMMA_VOCAB:
+        # a word tokenizer over the dataset's tasks would feed PaliGemma's embedding arbitrary ids
+        raise UserError(
+            "this checkpoint has PaliGemma's vocabulary and no tokenizer; put PaliGemma's tokenizer.model beside "
+            "its weights or pass --tokenizer PATH"
+        )
     if TOKENIZER_KEY in extras:
         tokenizer = tokenizer_from_json(extras[TOKENIZER_KEY])
     else:

@@ -10,8 +10,9 @@ from safetensors.torch import load_file, save_file
 
 from guidedvla import reference
 from guidedvla.capture import Capture
-from guidedvla.checkpoint import import_pi0, load_checkpoint
+from guidedvla.checkpoint import import_pi0, imported_tokenizer, load_checkpoint
 from guidedvla.config import GuidanceConfig, preset
+from guidedvla.errors import UserError
 from guidedvla.model import Pi0Model
 from tests.helpers import perturb_weights, random_observation
 
@@ -131,3 +132,42 @@ def test_the_fixture_config_names_the_pi05_family_and_its_weights_load_strictly(
     cfg = reference.config_from_fixture(json.loads((fixtures_dir / PI05 / "config.json").read_text()))
     assert cfg.family == "pi05" and cfg.state_token is False
     Pi0Model(cfg).load_state_dict(load_file(fixtures_dir / PI05 / "weights.safetensors"), strict=True)
+
+
+def test_an_imported_pi05_reads_prompts_with_the_tokenizer_beside_it_and_the_datasets_quantiles(
+    fixtures_dir, tmp_path
+):
+    """The tokenizer path as for pi0: a tokenizer.model beside an imported checkpoint (or --tokenizer) becomes
+    its tokenizer; the processor is pi0.5's (quantile norms, the state in the prompt) over the dataset's stats."""
+    from guidedvla.data.lerobot import LeRobotV3Dataset
+    from guidedvla.processor import processor_for
+    from guidedvla.tokenizer import SentencePieceTokenizer
+    from tests.helpers import sentencepiece_model
+
+    model, _ = reference.load_fixture(fixtures_dir / PI05)
+    state = {k: v.clone() for k, v in model.state_dict().items() if "embed_tokens" not in k}
+    save_file(state, tmp_path / "model.safetensors")
+    proto = sentencepiece_model(200)
+    (tmp_path / "tokenizer.model").write_bytes(proto)
+    with pytest.raises(UserError, match="SigLIP head count"):  # the fixture's SigLIP width hides its heads
+        load_checkpoint(tmp_path)
+    loaded = import_pi0(tmp_path, vision_heads=2, max_token_len=72)
+    extras = imported_tokenizer(tmp_path, loaded.config, None)
+    processor = processor_for(loaded.config, extras, LeRobotV3Dataset(fixtures_dir / "lerobot_v3" / "sample_a"))
+    assert processor.state_in_prompt and processor.state_norm.mode == "quantile"
+    assert isinstance(processor.tokenizer, SentencePieceTokenizer)
+    prompt = processor.prompts(["pick up the cube"], np.zeros((1, 3), np.float32))[0]
+    tokens, masks = processor.tokenize([prompt])
+    expected = SentencePieceTokenizer(proto).encode_prompt(prompt)
+    assert tokens[0, : len(expected)].tolist() == expected and int(masks.sum()) == len(expected)
+
+
+def test_a_paligemma_size_checkpoint_without_a_tokenizer_is_refused_before_reading_prompts(fixtures_dir):
+    import dataclasses
+
+    from guidedvla.data.lerobot import LeRobotV3Dataset
+    from guidedvla.processor import processor_for
+
+    big_vocab = dataclasses.replace(preset("tiny05"), vocab_size=257152)
+    with pytest.raises(UserError, match="PaliGemma's vocabulary and no tokenizer"):
+        processor_for(big_vocab, {}, LeRobotV3Dataset(fixtures_dir / "lerobot_v3" / "sample_a"))
