@@ -1,7 +1,8 @@
 """Small real inputs for the workbench tests: a LeRobot v3 dataset written with the project's writer (synthetic
 frames: a red block sliding over a grey table, its mask, a depth plane, skill ids; in the suite's layout or in
 LIBERO's), two safetensors checkpoints (a plain pi0 and a GuidedVLA "all" variant) of a model small enough to
-analyse a frame in milliseconds, and an official GuidedVLA checkpoint folder made from the reference fixture."""
+analyse a frame in milliseconds, an official GuidedVLA checkpoint folder made from the reference fixture, and
+tiny pi0.5 checkpoints `guidedvla train` makes in seconds on expert episodes of the built-in suite."""
 
 from __future__ import annotations
 
@@ -150,3 +151,30 @@ def official_folder(folder: Path, fixture: Path, data: Path, tokenizer: bool = T
 
     write_openpi_norm_stats(folder, OFFICIAL_REPO, pair("observation.state"), pair("action"))
     return folder
+
+
+def suite_dataset(root: Path, task: str = "push", episodes: int = 2) -> Path:
+    """`episodes` successful expert episodes of the built-in suite's `task` (real MuJoCo renders, 112 px, about 67
+    frames each), collected into a LeRobot v3 dataset at `root` as `guidedvla collect` writes it."""
+    from guidedvla.sim.collect import collect
+    from guidedvla.sim.tasks import resolve_tasks
+
+    collect(resolve_tasks(tasks=task), episodes, root, workers=1, progress=False)
+    return root
+
+
+def pi05_checkpoints(folder: Path, data: Path) -> tuple[Path, Path]:
+    """(guided, plain) tiny pi0.5 checkpoints (`tiny05`) trained by `guidedvla train` with the smoke steps on the
+    suite dataset `data`: variant "all" reading a depth encoder `guidedvla train-depth` trains in 2 steps, and the
+    plain variant, copied to folder/guided05.safetensors and folder/pi05.safetensors."""
+    from guidedvla.train import load_train_config, train, train_depth_encoder
+
+    depth = folder / "depth.safetensors"
+    train_depth_encoder(data, depth, steps=2, batch_size=4, progress=False)
+    out = {}
+    for name, variant in (("guided05", "all"), ("pi05", "pi0")):
+        cfg = load_train_config("smoke", model="tiny05", variant=variant, threads=1,
+                                depth_encoder=str(depth) if variant == "all" else None)
+        out[name] = folder / f"{name}.safetensors"
+        shutil.copy(train(cfg, data, folder / "runs" / name, progress=False), out[name])
+    return out["guided05"], out["pi05"]
