@@ -247,7 +247,7 @@ def import_pi0(
     state = _family_fixups(state)
     if EMBED not in state and LM_HEAD not in state:
         raise UserError(
-            f"{path} has no pi0 language-model embedding (embed_tokens / lm_head); is it a pi0 checkpoint?"
+            f"{path} has no pi0 language-model embedding (embed_tokens / lm_head); is it a pi0-family checkpoint?"
         )
     _fill_tied(state)
     if config is None:

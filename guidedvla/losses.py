@@ -2,7 +2,7 @@
 soft-accuracy control loss of the factor-quality ablation; `GuidanceConfig` selects among them.
 
 Total loss = L_FM + lambda_obj * L_object + lambda_skill * L_skill (paper eq. total_loss); the depth head has no
-loss (it is a structural constraint). Axes: B batch, n heads, Q suffix queries (row 0 state), S joint keys,
+loss (it is a structural constraint). Axes: B batch, n heads, Q suffix queries (pi0: row 0 the state), S joint keys,
 V cameras, P patches per camera, K skill classes.
 """
 
@@ -32,7 +32,7 @@ def object_key_mask(object_maps: torch.Tensor, object_valid: torch.Tensor, num_k
 
 def object_mass(probs: torch.Tensor, key_mask: torch.Tensor, layout: KeyLayout) -> torch.Tensor:
     """m_{b,t} = sum_k mean_h P[b,h,t,k] M[b,k] over the action queries: [B, A] (paper, object mass)."""
-    rows = slice(layout.actions.start - layout.prefix_len, layout.actions.stop - layout.prefix_len)
+    rows = layout.action_rows
     mean_heads = probs[:, :, rows, : key_mask.shape[1]].float().mean(dim=1)  # [B, A, S]
     return (mean_heads * key_mask[:, None, :]).sum(-1)
 
@@ -87,7 +87,7 @@ def object_gaussian_kl(
     probs: torch.Tensor, prior: torch.Tensor, layout: KeyLayout, eps: float = 1e-6
 ) -> torch.Tensor:
     """KL(G || A) over image keys per action query, averaged (paper appendix, object-head ablation)."""
-    rows = slice(layout.actions.start - layout.prefix_len, layout.actions.stop - layout.prefix_len)
+    rows = layout.action_rows
     B, V, P = prior.shape
     A = probs[:, :, rows, : V * P].float().mean(1)  # [B, A, V*P]
     G = prior.reshape(B, 1, V * P)

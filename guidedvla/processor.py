@@ -437,4 +437,5 @@ def processor_for(config, extras: Mapping[str, str], dataset) -> Processor:
         num_views=config.num_cameras,
         max_token_len=config.max_token_len,
         image_size=config.vision.image_size,
+        pad_images=True,  # openpi / lerobot resize_with_pad: non-square cameras keep their aspect
     )

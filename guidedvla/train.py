@@ -82,6 +82,8 @@ class TrainConfig:
     seed: int = 0
     skill_num_classes: int | None = None  # default: the suite's skill vocabulary
     depth_encoder: str | None = None  # frozen depth encoder (.safetensors from `guidedvla train-depth`)
+    # the PaliGemma SentencePiece tokenizer of an imported --init / stage1_init checkpoint (default: beside it)
+    tokenizer: str | None = None
     # stage 1 starts from this checkpoint's weights (fresh optimizer, warmup and cosine), e.g. to continue a
     # stage 1 on a grown dataset; None: from the preset's random init
     stage1_init: str | None = None
@@ -214,15 +216,16 @@ class Batches:
         return batch
 
 
-def open_data(data: str | Path, model_cfg, skill_classes: int, seed: int):
+def open_data(data: str | Path, model_cfg, skill_classes: int, seed: int, extras: dict | None = None):
     """The training data through the processor the checkpoint will carry (`processor_for` with no saved one:
-    the dataset's cameras in slot order and stats, the word tokenizer over its tasks; for pi0.5 quantile norms
-    and the state in the prompt): frames, train / validation items, the processor, its collate, the split."""
+    the dataset's cameras in slot order and stats, the word tokenizer over its tasks or the `tokenizer` extra
+    of an imported model; for pi0.5 quantile norms and the state in the prompt): frames, train / validation
+    items, the processor, its collate, the split."""
     from guidedvla.data.batches import Collate, FrameDataset, split_episodes
     from guidedvla.data.lerobot import LeRobotV3Dataset
     from guidedvla.processor import processor_for
 
-    processor = processor_for(model_cfg, {}, LeRobotV3Dataset(data, cache_episodes=1))
+    processor = processor_for(model_cfg, extras or {}, LeRobotV3Dataset(data, cache_episodes=1))
     # the policy never reads the depth column (the depth heads read the frozen encoder's features of the RGB)
     frames = FrameDataset.for_model(
         data, model_cfg, processor=processor, num_skills=skill_classes, cache_episodes=10**6, depth=False
@@ -464,18 +467,31 @@ def load_depth_encoder(path: str | Path) -> TinyDepthNet:
     return encoder.eval()
 
 
-def _plain_checkpoint(path: str | Path, flag: str) -> Pi0Model:
-    """The plain pi0 model a run starts from (`--init` for stage 2, `--stage1-init` for stage 1)."""
+def _plain_checkpoint(path: str | Path, flag: str, tokenizer: str | None = None) -> tuple[Pi0Model, dict]:
+    """The plain pi0 model a run starts from (`--init` for stage 2, `--stage1-init` for stage 1) and the
+    tokenizer extra an imported checkpoint brings (its PaliGemma tokenizer: `tokenizer` or beside it)."""
     path = resolve(path)
     if not path.exists():
         raise UserError(f"{flag} {path} does not exist; pass a model written by `guidedvla train`.")
-    model, _ = load_checkpoint(path)
+    model, extras = load_checkpoint(path, tokenizer)
     if model.guidance.enabled:
         raise UserError(
             f"{flag} {path} is a guided ({model.guidance.variant}) model; start from a plain pi0 checkpoint, "
             "such as a run's stage1/model.safetensors."
         )
-    return model
+    return model, kept_tokenizer(extras)
+
+
+def kept_tokenizer(extras: dict[str, str]) -> dict[str, str]:
+    """What a run keeps of the checkpoint it starts from: its SentencePiece tokenizer (an imported model's, or
+    one a run started from such a model carries), the tokenizer its embedding was trained with. Word
+    tokenizers and stats are rebuilt over the run's data."""
+    from guidedvla.processor import PROCESSOR_KEY, TOKENIZER_KEY
+
+    if TOKENIZER_KEY in extras:
+        return {TOKENIZER_KEY: extras[TOKENIZER_KEY]}
+    tokenizer = json.loads(extras[PROCESSOR_KEY]).get("tokenizer", {}) if PROCESSOR_KEY in extras else {}
+    return {TOKENIZER_KEY: json.dumps(tokenizer)} if tokenizer.get("type") == "sentencepiece" else {}
 
 
 RUN_FILE = "run.json"  # the settings a run folder was started with
@@ -488,7 +504,8 @@ def run_settings(cfg: TrainConfig, data: Path, init: Path | None) -> dict[str, A
     (absolute paths), as JSON values."""
     settings = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in _RUN_FREE}
     settings.update(data=str(data.resolve()), init=None if init is None else str(init.resolve()))
-    for key in ("depth_encoder", "stage1_init"):  # demo:NAME and relative paths compare as the file they name
+    # demo:NAME and relative paths compare as the file they name
+    for key in ("depth_encoder", "stage1_init", "tokenizer"):
         if settings.get(key):
             settings[key] = str(resolve(settings[key]).resolve())
     return json.loads(json.dumps(settings))
@@ -557,16 +574,17 @@ def train(
     stage1 = out / "stage1" / "model.safetensors"
     train_stage1 = init is None and not stage1.exists()
     if init is not None:
-        base = _plain_checkpoint(init, "--init")
+        base, base_extras = _plain_checkpoint(init, "--init", cfg.tokenizer)
     elif stage1.exists():  # stage 1 already done (a resumed run)
-        base, _ = load_checkpoint(stage1)
+        base, stage1_extras = load_checkpoint(stage1)
+        base_extras = kept_tokenizer(stage1_extras)
     elif cfg.stage1_init is not None:
-        base = _plain_checkpoint(cfg.stage1_init, "--stage1-init")
+        base, base_extras = _plain_checkpoint(cfg.stage1_init, "--stage1-init", cfg.tokenizer)
     else:
-        base = None
+        base, base_extras = None, {}
     model_cfg = preset(cfg.model) if base is None else base.config
     frames, train_items, val_items, processor, collate, (train_eps, val_eps) = open_data(
-        data, model_cfg, skill_classes, cfg.seed
+        data, model_cfg, skill_classes, cfg.seed, base_extras
     )
     frames.preload()
     action_dims = int(frames.source.features["action"]["shape"][0])

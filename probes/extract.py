@@ -392,7 +392,7 @@ def _reduce(model: Pi0Model, rec: Record, layers: list[int]) -> dict[str, torch.
     layout = model.key_layout()
     N = model.config.expert.num_heads
     V, P = layout.num_cameras, layout.tokens_per_view
-    q0 = layout.actions.start - layout.prefix_len  # first action query row
+    q0 = layout.action_rows.start  # first action query row
     A = layout.action_horizon
     B = next(iter(next(iter(rec.places.values())).values())).shape[0]
     attn = torch.zeros(B, len(layers), N, V * P)

@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 from guidedvla.cli import (
+    add_tokenizer_argument,
     dataset_path,
     existing_path,
     finite_float,
@@ -71,6 +72,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         type=existing_path,
         help="frozen depth encoder (.safetensors, demo:depth); the depth, all and mixture variants need one",
     )
+    add_tokenizer_argument(p)
     p.add_argument("--bf16", action="store_true", default=None, help="bf16 autocast (mixed precision)")
     p.add_argument(
         "--threads", type=positive_int, help="torch threads (1 is faster on a busy 2-core machine)"
@@ -109,6 +111,7 @@ def run_train(args: argparse.Namespace) -> int:
         sample_seed=args.sample_seed,
         augment_shift=args.augment_shift,
         depth_encoder=args.depth_encoder,
+        tokenizer=None if args.tokenizer is None else str(args.tokenizer),
         stage1_init=args.stage1_init,
         bf16=args.bf16,
         threads=args.threads,

@@ -136,6 +136,8 @@ class FrameDataset(torch.utils.data.Dataset):
         """The dataset as a model with this `Pi0Config` sees it: its camera slots, image and patch size, and
         action horizon; other FrameDataset arguments (e.g. the checkpoint's `processor`) pass through."""
         if kwargs.get("processor") is None:
+            if config.family == "pi05":  # its prompt carries the state: only its processor writes it
+                raise ValueError("a pi0.5 model reads frames through its processor; pass processor=")
             kwargs.setdefault("cameras", DEFAULT_CAMERAS[: config.num_cameras])
         return cls(
             root,
@@ -288,7 +290,7 @@ class Collate:
 
     def __call__(self, items: list[dict]) -> TrainingBatch:
         prompts = [item["prompt"] for item in items]
-        full_prompts = {item["state_in_prompt"] for item in items}
+        full_prompts = {item.get("state_in_prompt", False) for item in items}
         if len(full_prompts) > 1:
             raise ValueError("a batch mixes pi0 tasks and pi0.5 prompts; collate items of one FrameDataset")
         tokens, token_masks = self.tokenizer(prompts, self.max_token_len, full_prompts=full_prompts.pop())

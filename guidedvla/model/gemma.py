@@ -43,6 +43,7 @@ class AdaRMSNorm(nn.Module):
         super().__init__()
         self.eps = eps
         self.dense = nn.Linear(dim, 3 * dim)
+        nn.init.zeros_(self.dense.weight)  # lerobot's init: the modulation starts independent of the time
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """x [B, T, D], cond [B, D] -> (normed x [B, T, D], gate [B, 1, D])."""

@@ -120,8 +120,7 @@ class Site:
             factor[list(heads)] = scale
             heads_out = heads_out * factor[None, :, None, None]
         if self.skill_heads:
-            actions = self.layout.actions
-            rows = slice(actions.start - self.layout.prefix_len, actions.stop - self.layout.prefix_len)
+            rows = self.layout.action_rows
             self.skill_feature = heads_out[:, list(self.skill_heads), rows].mean(dim=(1, 2))  # [B, H]
         if self.record is not None and self.head_out_heads:
             self.record.put(
@@ -156,7 +155,7 @@ def clamp_mass(probs: torch.Tensor, clamp: ClampObjectMass, layout: KeyLayout, m
     )
     clamped = new_in + new_out
     rows = torch.zeros(1, 1, Q, 1, dtype=torch.bool)
-    rows[:, :, layout.actions.start - layout.prefix_len : layout.actions.stop - layout.prefix_len] = True
+    rows[:, :, layout.action_rows] = True
     has_mask = (maps.sum(-1) > 0)[:, None, None, None]
     return torch.where(rows & has_mask, clamped, probs)
 

@@ -282,3 +282,16 @@ def test_an_imported_processor_feeds_base_and_wrist_of_a_three_camera_dataset_an
     obs = processor.observation(rgb, data.read_episode(0, ["observation.state"])["observation.state"], ["x"] * 3)
     assert obs.image_masks[:, :2].all() and not obs.image_masks[:, 2].any()
     assert obs.images[:, 2].eq(-1).all()  # openpi's zeros image, in the model's [-1, 1]
+
+
+def test_a_processor_built_for_an_imported_checkpoint_pads_as_openpi_and_lerobot_resize():
+    """No saved processor (an openpi / lerobot import): frames are resized with openpi's resize_with_pad, so a
+    non-square camera keeps its aspect as the checkpoint's own preprocessing would."""
+    from guidedvla.config import preset
+    from guidedvla.data.lerobot import LeRobotV3Dataset
+    from guidedvla.processor import processor_for
+    from tests.fixture_paths import lerobot_v3_fixture
+
+    dataset = LeRobotV3Dataset(lerobot_v3_fixture() / "sample_a")
+    for name in ("tiny", "tiny05"):
+        assert processor_for(preset(name), {}, dataset).pad_images

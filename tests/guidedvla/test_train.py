@@ -324,3 +324,36 @@ def test_a_tiny_pi05_trains_both_stages_and_its_checkpoint_prompts_with_the_stat
     assert {"fm", "object", "skill"} <= set([r for r in stage2 if r.get("stage") == 2][-1])
     prompt = processor.prompts(["reach the goal"], np.zeros((1, 8), np.float32))[0]
     assert prompt == "Task: reach the goal, State: " + " ".join(["128"] * 8) + ";\nAction: "
+
+
+def test_a_run_from_an_imported_pi05_keeps_its_sentencepiece_tokenizer(tmp_path, data):
+    """--init from an imported (lerobot-layout) pi0.5 folder with its tokenizer.model beside it: the run reads
+    prompts with that tokenizer (its embedding's), not a word tokenizer over the tasks; a resumed run too."""
+    from safetensors.torch import save_file
+
+    from guidedvla.config import preset
+    from guidedvla.model import Pi0Model
+    from tests.helpers import sentencepiece_model
+
+    folder = tmp_path / "imported"
+    folder.mkdir()
+    model = Pi0Model(preset("tiny05"))
+    state = {f"model.{k}": v.clone() for k, v in model.state_dict().items() if "embed_tokens" not in k}
+    save_file(state, folder / "model.safetensors")
+    (folder / "config.json").write_text(json.dumps({"type": "pi05", "tokenizer_max_length": 48}))
+    (folder / "tokenizer.model").write_bytes(sentencepiece_model(200))
+    path = train(_cfg(variant="object"), data, tmp_path / "run", init=folder, progress=False)
+    _, extras = load_checkpoint(path)
+    processor = json.loads(extras["processor"])
+    assert processor["tokenizer"]["type"] == "sentencepiece" and processor["state_in_prompt"]
+
+
+def test_a_fresh_pi05_expert_modulation_does_not_depend_on_the_time():
+    """lerobot zero-initialises the adaRMS dense weight: before training, scale/shift/gate are the bias alone."""
+    from guidedvla.config import preset
+    from guidedvla.model import Pi0Model
+
+    model = Pi0Model(preset("tiny05"))
+    dense = model.paligemma_with_expert.gemma_expert.model.layers[0].input_layernorm.dense
+    cond = torch.randn(2, dense.in_features)
+    assert torch.equal(dense(cond)[0], dense(cond)[1])

@@ -219,3 +219,10 @@ def test_items_without_a_pi05_processor_prompt_the_task_and_a_batch_mixing_promp
     assert other["prompt"].startswith(f"Task: {item['task']}, State: ") and other["prompt"].endswith(";\nAction: ")
     with pytest.raises(ValueError, match="mixes pi0 tasks and pi0.5 prompts"):
         Collate(pi05.tokenizer, 48)([item, other])
+
+
+def test_a_pi05_model_reads_frames_only_through_its_processor():
+    from guidedvla.config import preset
+
+    with pytest.raises(ValueError, match="through its processor"):
+        FrameDataset.for_model(SAMPLE, preset("tiny05"))
