@@ -97,7 +97,7 @@ def test_config_weights_mismatch_names_the_tensor(tmp_path):
 
 def test_not_a_pi0_checkpoint(tmp_path):
     save_file({"foo": torch.zeros(2)}, tmp_path / "x.safetensors")
-    with pytest.raises(UserError, match="is it a pi0 checkpoint"):
+    with pytest.raises(UserError, match="is it a pi0-family checkpoint"):
         load_checkpoint(tmp_path / "x.safetensors")
 
 
