@@ -48,7 +48,20 @@ def pad_ids(sequences: Sequence[list[int]], max_len: int) -> tuple[torch.Tensor,
     return tokens, masks
 
 
-class WordTokenizer:
+class _Batched:
+    """The batch call both tokenizers share, over their `encode` (a pi0 task) and `encode_prompt` (a pi0.5
+    prompt)."""
+
+    def __call__(
+        self, texts: list[str], max_len: int, full_prompts: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Right-padded token ids [B, max_len] and validity masks; over-long prompts are truncated. Tasks as pi0
+        reads them (`encode`), or complete pi0.5 prompts (`encode_prompt`) with `full_prompts`."""
+        encode = self.encode_prompt if full_prompts else self.encode
+        return pad_ids([encode(t) for t in texts], max_len)
+
+
+class WordTokenizer(_Batched):
     """Lower-cased word/punctuation tokens over a fixed vocabulary; ids 0..3 are pad, unk, bos and newline."""
 
     def __init__(self, words: list[str]):
@@ -80,14 +93,6 @@ class WordTokenizer:
         """A complete (pi0.5) prompt: bos + the ids of `split_prompt`, no newline appended."""
         return [BOS_ID] + [self._ids.get(w, UNK_ID) for w in self.split_prompt(prompt)]
 
-    def __call__(
-        self, texts: list[str], max_len: int, full_prompts: bool = False
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Right-padded token ids [B, max_len] and validity masks; over-long prompts are truncated. Tasks as pi0
-        reads them (`encode`), or complete pi0.5 prompts (`encode_prompt`) with `full_prompts`."""
-        encode = self.encode_prompt if full_prompts else self.encode
-        return pad_ids([encode(t) for t in texts], max_len)
-
     def to_json(self) -> str:
         return json.dumps({"type": "word", "vocab": self.vocab})
 
@@ -99,7 +104,7 @@ class WordTokenizer:
         return cls(data["vocab"][len(_SPECIALS) :])
 
 
-class SentencePieceTokenizer:
+class SentencePieceTokenizer(_Batched):
     """A SentencePiece model (PaliGemma's `tokenizer.model` for official checkpoints) tokenising as openpi's
     `PaligemmaTokenizer` does for pi0: `encode(clean_prompt(p), add_bos=True) + encode("\\n")`, right-padded with
     id 0, cut at max_len. The model proto travels inside `to_json`, so a re-saved checkpoint needs no file.
@@ -131,14 +136,6 @@ class SentencePieceTokenizer:
         """A complete (pi0.5) prompt as lerobot's TokenizerProcessorStep and openpi tokenise it: the whole string
         with <bos>, nothing cleaned or appended."""
         return list(self._sp.encode(prompt, add_bos=True))
-
-    def __call__(
-        self, texts: list[str], max_len: int, full_prompts: bool = False
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Right-padded token ids [B, max_len] and validity masks; over-long prompts are truncated. Tasks as pi0
-        reads them (`encode`), or complete pi0.5 prompts (`encode_prompt`) with `full_prompts`."""
-        encode = self.encode_prompt if full_prompts else self.encode
-        return pad_ids([encode(t) for t in texts], max_len)
 
     def to_json(self) -> str:
         return json.dumps({"type": "sentencepiece", "model": base64.b64encode(self.proto).decode("ascii")})
