@@ -230,6 +230,7 @@ def import_pi0(
     max_token_len: int | None = None,
     action_horizon: int | None = None,
     vision_heads: int | None = None,
+    state: dict[str, torch.Tensor] | None = None,
 ) -> Pi0Model:
     """Load an openpi `model.safetensors` or a lerobot pi0 / pi0.5 checkpoint folder into a plain model (the
     family from the keys: adaptive expert norms are pi0.5). Without a config, dimensions come from the shapes;
@@ -241,7 +242,8 @@ def import_pi0(
         if (path / "config.json").exists():
             hints = _lerobot_hints(path / "config.json")
         path = path / "model.safetensors"
-    state, _ = read_safetensors(path)
+    if state is None:  # `state`: the file's tensors, when the caller has read them already
+        state, _ = read_safetensors(path)
     if state and all(k.startswith("model.") for k in state):
         state = {k[len("model.") :]: v for k, v in state.items()}  # lerobot PI0Policy prefix
     state = _family_fixups(state)
@@ -379,7 +381,7 @@ def load_checkpoint(
         return import_official(path.parent, tokenizer, weights=path)
     state, meta = read_safetensors(path)
     if meta.get(FORMAT_KEY) != "1":
-        model = import_pi0(path)
+        model = import_pi0(path, state=state)  # the file is read once
         return model, imported_tokenizer(path.parent, model.config, tokenizer)
     try:
         model_cfg, guidance = _config.loads(meta[CONFIG_KEY])
