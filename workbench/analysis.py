@@ -125,7 +125,9 @@ def sample(
     return extract.sample(handle.model, handle.frames, episode, frames, intervene, seed=handle.spec.seed)
 
 
-def frame_object_mass(rec: extract.EpisodeRecord, handle: ModelHandle, t: int, step: int) -> np.ndarray | None:
+def frame_object_mass(
+    rec: extract.EpisodeRecord, handle: ModelHandle, t: int, step: int
+) -> np.ndarray | None:
     """[V] the object heads' mass inside the mask on each camera at frame t (sums to the paper's m), mean over
     the guided layers; None for a frame without a valid mask (the loss's rule) or a model without object
     heads in those layers."""

@@ -20,20 +20,20 @@ from workbench.analysis import frame_object_mass, skill_probs
 POINT_STRIDE = 2  # every other pixel in each direction: a quarter of the points keeps the .rrd small
 
 
-def export_rrd(wb, e: int, path: Path, progress=None) -> Path:
+def export_rrd(ui, e: int, path: Path, progress=None) -> Path:
     """Write episode e, as the primary checkpoint sees it under the current overlay settings, to `path`."""
     import rerun as rr
     import rerun.blueprint as rrb
 
-    episode = wb.episode(e)
-    handle = wb.models[0]
-    rec = wb.record(0, e)
-    view = dataclasses.replace(wb.view, episode=e)
+    episode = ui.episode(e)
+    handle = ui.models[0]
+    rec = ui.record(0, e)
+    view = dataclasses.replace(ui.view, episode=e)
     cams = handle.cameras
     camera = None
     if episode.depth is not None:
         H, W = episode.depth.shape[1:]
-        camera = lift.front_camera(W, H, wb.source.dataset.info)
+        camera = lift.front_camera(W, H, ui.source.dataset.info)
     eye = None
     if camera is not None:  # the 3D view starts behind and above the front camera, looking where it looks
         eye = rrb.EyeControls3D(
@@ -76,14 +76,14 @@ def export_rrd(wb, e: int, path: Path, progress=None) -> Path:
     probs = None if rec is None else skill_probs(rec, view.step)  # [T, C], once for the episode
     for t in range(episode.length):
         stream.set_time("frame", sequence=t)
-        stream.set_time("time", duration=t / wb.source.fps)
+        stream.set_time("time", duration=t / ui.source.fps)
         frame_view = dataclasses.replace(view, frame=t)
         analysed = rec is not None and t < rec.num_frames
         mass = frame_object_mass(rec, handle, t, view.step) if analysed else None  # [V], every camera
         for v, cam in enumerate(cams):
             rgb = episode.cameras[cam][t]
             stream.log(f"cameras/{cam}/rgb", rr.Image(rgb).compress(jpeg_quality=90))
-            heat = wb.renderer.heat(0, v, frame_view)
+            heat = ui.renderer.heat(0, v, frame_view)
             if heat is not None:
                 heat01 = overlay.normalise(heat, view.normalise)
                 colours = overlay.colormap_lut(view.colormap)[(heat01 * 255).astype(np.uint8)]
@@ -151,17 +151,17 @@ def verify_rrd(path: Path) -> tuple[bool, str]:
     ].strip() if lines else ""  # the verdict, without the first-run banner
 
 
-def keyframe_grid(wb, e: int, path: Path, columns: int = 6, group: str | None = None) -> Path:
+def keyframe_grid(ui, e: int, path: Path, columns: int = 6, group: str | None = None) -> Path:
     """A PNG grid: one column per keyframe (evenly spaced), one row per camera of every loaded checkpoint, each
     tile the RGB with the `group`'s attention (default: the group on screen) and the mask outline."""
-    episode = wb.episode(e)
+    episode = ui.episode(e)
     frames = np.linspace(0, episode.length - 1, columns).round().astype(int)
-    base = dataclasses.replace(wb.view, episode=e, group=group or wb.view.group, head="mean")
+    base = dataclasses.replace(ui.view, episode=e, group=group or ui.view.group, head="mean")
     rows = []
-    for m, handle in enumerate(wb.models):
+    for m, handle in enumerate(ui.models):
         for v, cam in enumerate(handle.cameras):
             views = [dataclasses.replace(base, frame=int(t)) for t in frames]
-            rows.append((f"{handle.name} · {cam}", [wb.renderer.frame_image(m, v, view) for view in views]))
+            rows.append((f"{handle.name} · {cam}", [ui.renderer.frame_image(m, v, view) for view in views]))
     tile = rows[0][1][0].shape[0]
     label_w, head_h = 150, 22
     canvas = Image.new("RGB", (label_w + columns * tile, head_h + len(rows) * tile), "white")

@@ -100,14 +100,18 @@ class Controls:
             return fallback
 
 
-def submit_checked(wb, key: str, read: Callable[[], Any], job: Callable[[Any, Any], None], **submit) -> bool:
-    """Run `job(ticket, read())` on the worker. `read` checks the browser's values (raising UserError); a value
-    it refuses is told in the page and nothing is submitted. The job gets the values checked here, not values
-    read again later (a message arriving in between cannot change what runs)."""
+def submit_checked(
+    ui, title: str | Callable[[Any], str], read: Callable[[], Any], job: Callable[[Any, Any], None], key=None
+):
+    """Run `job(job_handle, read())` on the shared job queue (listed on every page, with progress and cancel);
+    returns the `Job`, or None. `read` checks the browser's values (raising UserError); a value it refuses is
+    told in the page and nothing is submitted. The job gets the values checked here, not values read again
+    later (a message arriving in between cannot change what runs). `title` may name the values
+    (`title(values)`); `key` replaces this client's unfinished job of the same key."""
     try:
         values = read()
     except UserError as err:
-        wb.notify(f"{err}; nothing was run")
-        return False
-    wb.worker.submit(key, lambda ticket: job(ticket, values), **submit)
-    return True
+        ui.notify(f"{err}; nothing was run")
+        return None
+    name = title(values) if callable(title) else title
+    return ui.wb.jobs.submit(name, lambda handle: job(handle, values), owner=ui, key=key)

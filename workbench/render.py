@@ -53,13 +53,17 @@ class Renderer:
             tokens = rec.depth_attn[view.frame, step][rows][:, list(heads)].astype(np.float32).mean((0, 1))
             feat_h, _ = handle.depth_feature_shape
             stride = handle.image_size // feat_h
-            grid = math.isqrt(len(tokens))  # square token grids: the tiny encoder's depth_grid, DA3's merged patches
+            grid = math.isqrt(
+                len(tokens)
+            )  # square token grids: the tiny encoder's depth_grid, DA3's merged patches
             # depth attention sums to 1 over the Td tokens: x Td is "x uniform"
             return overlay.depth_tokens_to_pixels(
                 tokens * len(tokens), grid, handle.image_size, stride, H, W, handle.processor.pad_images
             )
         patches = rec.attn[view.frame, step][rows][:, list(heads), cam].astype(np.float32).mean((0, 1))
-        index = overlay.patch_index_map(H, W, handle.image_size, handle.patch_size, handle.processor.pad_images)
+        index = overlay.patch_index_map(
+            H, W, handle.image_size, handle.patch_size, handle.processor.pad_images
+        )
         return overlay.patches_to_pixels(patches * len(patches), index)
 
     def frame_image(self, m: int, cam: int, view) -> np.ndarray:

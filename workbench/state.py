@@ -1,9 +1,14 @@
-"""The one owner of the workbench's state: the server, the loaded models, the dataset, the session, what the user
-is looking at (`View`), the per-episode records and the worker that computes them.
+"""The workbench's state, in two parts.
 
-Panels (workbench/panels/*) build their controls against this object and change the view only through it.
-Callbacks run on viser's thread pool; a lock guards the state, heavy work goes to the one `Worker` (latest value
-wins), and frame rendering is latest-value-wins too: a callback that finds a newer frame requested gives up.
+`Workbench` is what every browser client shares: the server, the loaded models, the dataset, the session, the
+per-episode records and their analysis state, the interactive `Worker` that computes them and the `JobQueue` of
+long jobs. `ClientView` is one client's own: what it is looking at (`View`), its panels (built with viser's
+per-client handles) and its render generation. One client's scrubbing, episode or head group never moves
+another's; a job started by one is listed on every page.
+
+Panels (workbench/panels/*) build their controls against a `ClientView` and change the view only through it.
+Callbacks run on viser's thread pool; a lock guards the shared state, heavy work goes to the worker or the job
+queue, and frame rendering is latest-value-wins per client: a callback that finds a newer frame requested gives up.
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ from workbench import overlay
 from workbench.analysis import ModelHandle
 from workbench.render import Renderer
 from workbench.source import DatasetSource, Episode
-from workbench.worker import Ticket, Worker
+from workbench.worker import Job, JobQueue, Ticket, Worker
 
 log = logging.getLogger("workbench")
 
@@ -54,8 +59,9 @@ class View:
 
 
 class Workbench:
-    """The running app: build it with a started viser server, the dataset, the loaded checkpoints (the first is
-    the primary, a second is the one compared) and a session; it builds every panel and shows episode 0."""
+    """The shared part of the running app: build it with a started viser server, the dataset, the loaded
+    checkpoints (the first is the primary, a second is the one compared) and a session. It starts analysing
+    episode 0 at once and gives each connecting browser client its own `ClientView`."""
 
     def __init__(
         self,
@@ -69,8 +75,8 @@ class Workbench:
         self.models = models
         self.session = session
         self.lock = threading.RLock()
-        self.view = View(group=models[0].groups[0])
         self.worker = Worker(on_error=self.notify)
+        self.jobs = JobQueue(on_change=self._job_changed)
         self.episodes = source.episodes()
         self.dataset_id = session.bind_dataset(source.root)
         for m in models:
@@ -79,21 +85,51 @@ class Workbench:
         self._episode_cache: collections.OrderedDict[int, Episode] = collections.OrderedDict()
         self._records: dict[tuple[int, int], EpisodeRecord] = {}
         self._progress: dict[tuple[int, int], tuple[int, int]] = {}
+        self._analysis: dict[tuple[int, int], tuple[str, str]] = {}  # (m, e) -> (state, error)
         self.renderer = Renderer(self)
-        self._render_lock = threading.Lock()
-        self._generation = 0
-        self.frame_listeners: list[Any] = []  # callables(wb) run after each rendered frame
-        self.record_listeners: list[Any] = []  # callables(wb, model_index) run when a record completes
-        self.panels: dict[str, Any] = {}
-        from workbench import panels
+        self.clients: dict[int, ClientView] = {}
+        self.ensure_records(0, first=True)  # the first overlay is on its way before the page opens
+        server.on_client_connect(self._connect)
+        server.on_client_disconnect(self._disconnect)
 
-        panels.build_all(self)
-        self.select_episode(0)
+    # --- clients ----------------------------------------------------------------------------------------------
+
+    def attach(self, target: viser.ClientHandle | viser.ViserServer) -> ClientView:
+        """A new `ClientView` with its panels, built on a client's handles (what a connecting browser gets) or on
+        the server's own (one view every client sees; the tests without a browser drive the panels that way)."""
+        ui = ClientView(self, target)
+        key = getattr(target, "client_id", -1)
+        with self.lock:
+            self.clients[key] = ui
+        ui.start()
+        self._clients_changed()
+        return ui
+
+    def _connect(self, client: viser.ClientHandle) -> None:
+        try:
+            self.attach(client)
+        except Exception:
+            log.error("could not build the page of client %s", client.client_id, exc_info=True)
+
+    def _disconnect(self, client: viser.ClientHandle) -> None:
+        with self.lock:
+            ui = self.clients.pop(client.client_id, None)
+        if ui is not None:
+            ui.close()
+        self._clients_changed()
+
+    def views(self) -> list[ClientView]:
+        """The clients whose pages are built."""
+        with self.lock:
+            return [ui for ui in self.clients.values() if ui.ready]
+
+    def _clients_changed(self) -> None:
+        for ui in self.views():
+            ui.panels["status"].show_clients(ui)
 
     # --- data -------------------------------------------------------------------------------------------------
 
-    def episode(self, e: int | None = None) -> Episode:
-        e = self.view.episode if e is None else e
+    def episode(self, e: int) -> Episode:
         with self.lock:
             if e in self._episode_cache:
                 self._episode_cache.move_to_end(e)
@@ -105,9 +141,8 @@ class Workbench:
                 self._episode_cache.popitem(last=False)
         return loaded
 
-    def record(self, m: int = 0, e: int | None = None) -> EpisodeRecord | None:
+    def record(self, m: int, e: int) -> EpisodeRecord | None:
         """The (possibly still partial) record of model m on episode e, or None if nothing is computed yet."""
-        e = self.view.episode if e is None else e
         with self.lock:
             return self._records.get((m, e))
 
@@ -116,9 +151,20 @@ class Workbench:
         rec = self.record(m, e)
         return rec is not None and t < rec.num_frames
 
-    def record_complete(self, m: int = 0, e: int | None = None) -> bool:
-        e = self.view.episode if e is None else e
+    def record_complete(self, m: int, e: int) -> bool:
         return self.analysed(m, e, self.episodes[e].length - 1)
+
+    def analysis_state(self, m: int, e: int) -> tuple[str, int, int, str]:
+        """(state, frames done, frames in the episode, error) of model m's analysis of episode e; state is one of
+        "analysed", "analysing", "queued", "stopped" (its client moved on before it finished), "failed" or
+        "not started"."""
+        T = self.episodes[e].length
+        with self.lock:
+            done = self._progress.get((m, e), (0, T))[0]
+            state, error = self._analysis.get((m, e), ("not started", ""))
+        if self.record_complete(m, e):
+            return "analysed", T, T, ""
+        return state, done, T, error
 
     def ensure_records(self, e: int, first: bool = False) -> None:
         """Load episode e's records from the session (what the probe report or an earlier run extracted), or
@@ -127,44 +173,83 @@ class Workbench:
         for m, handle in enumerate(self.models):
             if self.record_complete(m, e):
                 continue
+            with self.lock:
+                if self._analysis.get((m, e), ("",))[0] in ("queued", "analysing"):
+                    continue
             cached = extract.cached_episode(handle.model, handle.frames, e, self.session, handle.spec)
             if cached is not None:
                 with self.lock:
                     self._records[(m, e)] = cached
-                    self._progress[(m, e)] = (1, 1)
-                self._record_done(m)
+                    self._progress[(m, e)] = (cached.num_frames, cached.num_frames)
+                self._record_done(m, e)
                 continue
+            with self.lock:
+                self._analysis[(m, e)] = ("queued", "")
             jobs.append((f"analyse:{m}:{e}", lambda ticket, m=m: self._analyse(ticket, m, e)))
         for key, job in reversed(jobs) if first else jobs:
             self.worker.submit(key, job, first=first)
+        self._status_changed(e)
+
+    def retry(self, e: int) -> None:
+        """Analyse episode e again after a failure or a stop."""
+        with self.lock:
+            for m in range(len(self.models)):
+                if self._analysis.get((m, e), ("",))[0] in ("failed", "stopped"):
+                    del self._analysis[(m, e)]
+        self.ensure_records(e, first=True)
 
     def _analyse(self, ticket: Ticket, m: int, e: int) -> None:
+        with self.lock:
+            self._analysis[(m, e)] = ("analysing", "")
+        self._status_changed(e)
+
         def on_batch(done: int, total: int, partial: EpisodeRecord) -> bool:
             with self.lock:
                 self._records[(m, e)] = partial
                 self._progress[(m, e)] = (done, total)
-            self.panels["status"].show_progress(self)
-            if e == self.view.episode:
-                self.render()
+            self._status_changed(e, render=True)
             return not ticket.stale
 
         handle = self.models[m]
-        record = extract.extract_episode(
-            handle.model, handle.frames, e, self.session, handle.spec, on_batch=on_batch
-        )
-        if record is not None:
+        try:
+            record = extract.extract_episode(
+                handle.model, handle.frames, e, self.session, handle.spec, on_batch=on_batch
+            )
+        except Exception as err:
+            message = str(err) if isinstance(err, UserError) else f"{type(err).__name__}: {err}"
             with self.lock:
-                self._records[(m, e)] = record
-            self._record_done(m)
+                self._analysis[(m, e)] = ("failed", message)
+            self._status_changed(e)
+            raise
+        if record is None:  # stopped: no client looks at this episode any more
+            with self.lock:
+                self._analysis[(m, e)] = ("stopped", "")
+            self._status_changed(e)
+            return
+        with self.lock:
+            self._records[(m, e)] = record
+            self._progress[(m, e)] = (record.num_frames, record.num_frames)
+            self._analysis[(m, e)] = ("analysed", "")
+        self._record_done(m, e)
 
-    def _record_done(self, m: int) -> None:
-        self.panels["status"].show_progress(self)
-        for listener in self.record_listeners:
-            listener(self, m)
+    def _record_done(self, m: int, e: int) -> None:
+        self._status_changed(e)
+        for ui in self.views():
+            if ui.view.episode == e:
+                for listener in ui.record_listeners:
+                    listener(ui, m)
+
+    def _status_changed(self, e: int, render: bool = False) -> None:
+        for ui in self.views():
+            if ui.view.episode == e:
+                ui.panels["status"].show_progress(ui)
+                if render:
+                    ui.render()
 
     def step_records(self, m: int = 0, progress: Any = None) -> list[StepRecord]:
         """Model m's records of every episode at the first denoising step, as the probe report reads them
-        (extracting the ones the session lacks; `progress(done, total)` before each episode)."""
+        (extracting the ones the session lacks; `progress(done, total)` before each episode, which may raise to
+        stop)."""
         handle, out = self.models[m], []
         for e in range(len(self.episodes)):
             if progress is not None:
@@ -172,10 +257,124 @@ class Workbench:
             out.append(extract.extract_episode(handle.model, handle.frames, e, self.session, handle.spec))
         return [r.at("first") for r in out]
 
-    def progress(self, e: int | None = None) -> list[tuple[int, int]]:
-        e = self.view.episode if e is None else e
+    def progress(self, e: int) -> list[tuple[int, int]]:
         with self.lock:
             return [self._progress.get((m, e), (0, self.episodes[e].length)) for m in range(len(self.models))]
+
+    def watched(self, e: int) -> bool:
+        """Some client is looking at episode e."""
+        return any(ui.view.episode == e for ui in self.views())
+
+    def stop_unwatched(self) -> None:
+        """Stop analyses of episodes no client looks at (their partial records are not saved)."""
+        watched = {ui.view.episode for ui in self.views()}
+        self.worker.cancel(
+            lambda key: key.startswith("analyse:") and int(key.rsplit(":", 1)[1]) not in watched
+        )
+        with self.lock:
+            for (m, e), (state, _) in list(self._analysis.items()):
+                if state == "queued" and e not in watched:
+                    self._analysis[(m, e)] = ("stopped", "")
+
+    # --- jobs and messages ------------------------------------------------------------------------------------
+
+    def submit(self, title: str, fn, owner: ClientView | None = None, key: str | None = None) -> Job:
+        """A long job on the shared queue (listed on every page, cancellable; `key` as `JobQueue.submit`)."""
+        return self.jobs.submit(title, fn, owner, key)
+
+    def _job_changed(self, job: Job) -> None:
+        if job.state == "failed" and isinstance(job.owner, ClientView):
+            job.owner.notify(f"{job.title} failed: {job.error}", log_it=False)
+        for ui in self.views():
+            panel = ui.panels.get("jobs")
+            if panel is not None:
+                panel.refresh(ui)
+
+    def wait_idle(self, timeout: float = 60.0) -> bool:
+        """Wait until no analysis and no long job is running or waiting (scripts and tests)."""
+        return self.worker.wait_idle(timeout) and self.jobs.wait_idle(timeout)
+
+    def notify(self, message: str) -> None:
+        """A message on every page (a shared job's failure)."""
+        for ui in self.views():
+            ui.notify(message, log_it=False)
+        log.warning("%s", message)
+
+    def close(self) -> None:
+        self.worker.stop()
+        self.jobs.stop()
+        for ui in self.views():
+            ui.close()
+
+
+class ClientView:
+    """One browser client's page: its `View`, its panels (on the client's own viser handles) and its renders;
+    the shared state (models, records, session, jobs) is reached through `wb` and the attributes that forward
+    to it."""
+
+    def __init__(self, wb: Workbench, target: viser.ClientHandle | viser.ViserServer):
+        self.wb = wb
+        self.target = target
+        self.gui = target.gui
+        self.scene = target.scene
+        self.view = View(group=wb.models[0].groups[0])
+        self.panels: dict[str, Any] = {}
+        self.frame_listeners: list[Any] = []  # callables(ui) run after each rendered frame
+        self.record_listeners: list[Any] = []  # callables(ui, model_index) run when a record completes
+        self._render_lock = threading.Lock()
+        self._generation = 0
+        self.ready = self.closed = False
+
+    def start(self) -> None:
+        from workbench import panels
+
+        panels.build_all(self)
+        self.ready = True
+        self.panels["jobs"].refresh(self)
+        self.select_episode(0)
+
+    # shared state, read through the view
+    models = property(lambda self: self.wb.models)
+    source = property(lambda self: self.wb.source)
+    session = property(lambda self: self.wb.session)
+    episodes = property(lambda self: self.wb.episodes)
+    renderer = property(lambda self: self.wb.renderer)
+    worker = property(lambda self: self.wb.worker)
+    jobs = property(lambda self: self.wb.jobs)
+    lock = property(lambda self: self.wb.lock)
+    server = property(lambda self: self.wb.server)
+
+    def wait_idle(self, timeout: float = 60.0) -> bool:
+        return self.wb.wait_idle(timeout)
+
+    def atomic(self):
+        return self.target.atomic()
+
+    def set_viewpoint(self, position, look_at) -> None:
+        """Where this client's 3D camera starts (the server's initial camera for a server-wide view)."""
+        camera = getattr(self.target, "camera", None) or self.target.initial_camera
+        camera.position, camera.look_at = tuple(position), tuple(look_at)
+
+    def episode(self, e: int | None = None) -> Episode:
+        return self.wb.episode(self.view.episode if e is None else e)
+
+    def record(self, m: int = 0, e: int | None = None) -> EpisodeRecord | None:
+        return self.wb.record(m, self.view.episode if e is None else e)
+
+    def analysed(self, m: int, e: int, t: int) -> bool:
+        return self.wb.analysed(m, e, t)
+
+    def record_complete(self, m: int = 0, e: int | None = None) -> bool:
+        return self.wb.record_complete(m, self.view.episode if e is None else e)
+
+    def progress(self, e: int | None = None) -> list[tuple[int, int]]:
+        return self.wb.progress(self.view.episode if e is None else e)
+
+    def step_records(self, m: int = 0, progress: Any = None) -> list[StepRecord]:
+        return self.wb.step_records(m, progress)
+
+    def submit(self, title: str, fn, key: str | None = None) -> Job:
+        return self.wb.submit(title, fn, owner=self, key=key)
 
     # --- selection ----------------------------------------------------------------------------------------
 
@@ -186,13 +385,14 @@ class Workbench:
             )
         with self.lock:
             self.view.episode, self.view.frame = e, 0
-        # the episode on screen comes first: analyses of others stop (their partial records are not saved)
-        self.worker.cancel(lambda key: key.startswith("analyse:") and not key.endswith(f":{e}"))
+        # the episodes on screen come first: analyses of episodes no client shows stop
+        self.wb.stop_unwatched()
         self.episode(e)
         for panel in self.panels.values():
             if hasattr(panel, "on_episode"):
                 panel.on_episode(self)
-        self.ensure_records(e, first=True)
+        self.wb.ensure_records(e, first=True)
+        self.panels["status"].show_progress(self)
         self.render()
 
     def set_frame(self, t: int) -> None:
@@ -201,7 +401,7 @@ class Workbench:
         self.render()
 
     def go_to(self, e: int, t: int) -> None:
-        """Show episode e at frame t; panels with `on_frame(wb)` move their controls with it."""
+        """Show episode e at frame t; panels with `on_frame(ui)` move their controls with it."""
         if e != self.view.episode:
             self.select_episode(e)
         self.set_frame(t)
@@ -210,7 +410,7 @@ class Workbench:
                 panel.on_frame(self)
 
     def show_whatif(self, path: np.ndarray | None) -> None:
-        """A what-if chunk's 3D path (None: none) for the panels that draw it (`on_whatif(wb, path)`)."""
+        """A what-if chunk's 3D path (None: none) for the panels that draw it (`on_whatif(ui, path)`)."""
         for panel in self.panels.values():
             if hasattr(panel, "on_whatif"):
                 panel.on_whatif(self, path)
@@ -250,11 +450,12 @@ class Workbench:
                 panel.on_view(self, changes)
         self.render()
 
-    def notify(self, message: str) -> None:
+    def notify(self, message: str, log_it: bool = True) -> None:
         status = self.panels.get("status")
         if status is not None:
             status.message(message)
-        log.warning("%s", message)
+        if log_it:
+            log.warning("%s", message)
 
     # --- rendering -----------------------------------------------------------------------------------------
 
@@ -265,11 +466,10 @@ class Workbench:
             generation = self._generation
             view = dataclasses.replace(self.view)
         with self._render_lock:
-            if generation != self._generation:
+            if generation != self._generation or self.closed:
                 return
-            images = self.panels["cameras"]
-            with self.server.atomic():
-                images.show(self, view)
+            with self.atomic():
+                self.panels["cameras"].show(self, view)
                 self.panels["status"].show_frame(self, view)
         for listener in self.frame_listeners:
             with self.lock:
@@ -278,7 +478,7 @@ class Workbench:
             listener(self)
 
     def close(self) -> None:
-        self.worker.stop()
+        self.closed, self.ready = True, False
         for panel in self.panels.values():
             if hasattr(panel, "close"):
                 panel.close()

@@ -14,6 +14,7 @@ from probes.cli import probe_main
 from tests.e2e.builders import official_folder, synthetic_dataset
 from tests.helpers import sentencepiece_model
 from workbench import analysis, app
+from workbench.state import View
 
 OFFICIAL = "guidedvla_official_a"
 GUIDED = (2, 3, 4, 5)  # the fixture's guided layers (its config.json)
@@ -100,9 +101,8 @@ def test_the_workbench_opens_an_official_folder_with_its_overlays_on_the_supervi
         assert rec.depth_attn.shape[-1] == 16  # DA3's 16 x 16 patches merged 4 x 4
         H, W = wb.episode(0).cameras["front"].shape[1:3]
         for group, cameras in (("object", (0, 1)), ("depth", (0,))):
-            wb.view.group = group
             for cam in cameras:
-                heat = wb.renderer.heat(0, cam, wb.view)
+                heat = wb.renderer.heat(0, cam, View(group=group))
                 assert heat is not None and heat.shape == (H, W) and heat.max() > 0, (group, cam)
         # a what-if chunk in the dataset's 7 LIBERO action dims, the delta dims added to the frame's state
         chunk = analysis.sample(handle, 0, [1])

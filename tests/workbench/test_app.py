@@ -42,15 +42,16 @@ def open_workbench(inputs, session_dir):
     source = DatasetSource(data)
     models = [analysis.load_model(guided, source), analysis.load_model(pi0, source)]
     server = app.start_server("127.0.0.1", browser.free_port(), verbose=False)
-    return Workbench(server, source, models, Session.open(session_dir, create=True))
+    wb = Workbench(server, source, models, Session.open(session_dir, create=True))
+    return wb.attach(server)  # the panels on the server's own handles: one view, driven without a browser
 
 
 @pytest.fixture(scope="module")
 def workbench(inputs):
     wb = open_workbench(inputs, inputs[3] / "session")
-    assert wb.worker.wait_idle(120)
+    assert wb.wait_idle(120)
     yield wb
-    wb.close()
+    wb.wb.close()
     wb.server.stop()
 
 
@@ -263,7 +264,7 @@ def test_reopening_an_episode_reads_the_session_and_computes_nothing(inputs, wor
         assert not again.worker.busy()
         np.testing.assert_array_equal(again.record(0, 0).actions, workbench.record(0, 0).actions)
     finally:
-        again.close()
+        again.wb.close()
         again.server.stop()
 
 
@@ -327,11 +328,11 @@ def test_a_sweep_asking_more_rollouts_than_the_slider_offers_is_refused_and_runs
             asyncio.run(_as_a_page(port, [message, _set(panel.launch, True)], f"http://127.0.0.1:{port}"))
             assert _wait_for(lambda e=expected: e in note.content), note.content
             assert "nothing was run" in note.content
-            assert workbench.worker.wait_idle(10) and calls == [] and panel.rows == {}
+            assert workbench.wait_idle(10) and calls == [] and panel.rows == {}
             panel.episodes.value, panel.factor.value, panel.levels.value = 2, "depth", "0, 0.5, 1"
         # the same path with values the page offers does launch (the crafted clicks reached the handler)
         asyncio.run(_as_a_page(port, [_set(panel.levels, "0.5"), _set(panel.launch, True)]))
-        assert _wait_for(lambda: bool(calls)) and workbench.worker.wait_idle(120)
+        assert _wait_for(lambda: bool(calls)) and workbench.wait_idle(120)
         assert calls[0][0] == 0.5
     finally:
         panel.levels.value = "0, 0.5, 1"
@@ -350,7 +351,7 @@ def test_what_if_values_the_page_could_not_offer_compute_nothing(workbench):
         ]:
             asyncio.run(_as_a_page(port, [_set(handle, value), _set(panel.run, True)]))
             assert _wait_for(lambda e=expected: e in note.content), note.content
-            assert workbench.worker.wait_idle(10) and panel.result.content == before
+            assert workbench.wait_idle(10) and panel.result.content == before
             handle.value = reset
     finally:
         workbench.notify("")
@@ -370,7 +371,7 @@ def test_export_names_from_the_browser_stay_inside_the_session(workbench, tmp_pa
         (recordings / "planted.rrd").symlink_to(outside)
         asyncio.run(_as_a_page(port, [_set(panel.name, "planted"), _set(panel.rrd, True)]))
         assert _wait_for(lambda: "is not a name inside" in note.content), note.content
-        assert workbench.worker.wait_idle(10) and outside.read_bytes() == b"keep"
+        assert workbench.wait_idle(10) and outside.read_bytes() == b"keep"
         assert not list(workbench.session.root.parent.glob("escaped*"))
     finally:
         (recordings / "planted.rrd").unlink(missing_ok=True)
@@ -383,8 +384,8 @@ def test_a_sweep_launched_from_the_page_fills_its_cells_and_curve_once(workbench
     panel.evaluate_fn = _stand_in_rollouts(calls)
     panel.levels.value = "0, 1"
     for _ in range(2):  # the second launch reads the finished cells back
-        workbench.worker.submit("sweep", lambda ticket: panel._run(ticket, panel.config()))
-        assert workbench.worker.wait_idle(120)
+        workbench.submit("sweep", lambda job: panel._run(job, panel.config()))
+        assert workbench.wait_idle(120)
     assert calls == [(0.0, 2), (1.0, 2)], panel.rows
     assert [panel.rows[level]["success"] for level in (0.0, 1.0)] == [0.0, 1.0]
     assert panel.rows[1.0]["quality"]["metric"] == "depth probe R^2"
@@ -417,11 +418,11 @@ def test_the_workbench_shows_the_report_object_mass_and_reads_its_records_withou
     monkeypatch.setattr(extract, "run_batch", lambda *args, **kwargs: forwards.append(args))
     wb = open_workbench(inputs, session)
     try:
-        assert wb.worker.wait_idle(60)
+        assert wb.wait_idle(60)
         assert forwards == [] and not wb.worker.busy()
         handle, masses = wb.models[0], []
         for e in range(2):
-            wb.ensure_records(e)  # from the session: no job is queued
+            wb.wb.ensure_records(e)  # from the session: no job is queued
             assert wb.record_complete(0, e) and wb.record_complete(1, e) and not wb.worker.busy()
             for t in range(LENGTH):
                 by_view = frame_object_mass(wb.record(0, e), handle, t, step=0)
@@ -438,7 +439,7 @@ def test_the_workbench_shows_the_report_object_mass_and_reads_its_records_withou
         shown = frame_object_mass(wb.record(0, 1), handle, t, step=0).sum()
         assert shown == pytest.approx(float(m[t, rows][:, [0, 1]].mean()), abs=1e-6)
     finally:
-        wb.close()
+        wb.wb.close()
         wb.server.stop()
 
 
@@ -485,7 +486,7 @@ def test_a_what_if_computes_the_frame_on_screen_at_the_click(workbench):
     try:
         assert inputs.submit_checked(workbench, "whatif", panel._read, panel._compute)
         workbench.set_frame(4)  # moving on before the job runs does not change what it computes
-        assert workbench.worker.wait_idle(60)
+        assert workbench.wait_idle(60)
         assert panel.result.content.startswith("frame 2, edits: ScaleHeads")
         assert "mean |Δa| per step" in panel.result.content
     finally:

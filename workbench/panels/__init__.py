@@ -1,15 +1,16 @@
-"""Each panel of the workbench is built by its own small module against the `Workbench` state owner."""
+"""Each panel of the workbench is built by its own small module against one client's `ClientView`."""
 
 from __future__ import annotations
 
 
-def build_all(wb) -> None:
+def build_all(ui) -> None:
     """Build every panel in page order: status and camera images above the tabs, then one tab per task."""
     from workbench.panels import (
         cameras,
         compare,
         export,
         heads,
+        jobs,
         replay,
         scene,
         skill,
@@ -19,9 +20,9 @@ def build_all(wb) -> None:
         whatif,
     )
 
-    wb.panels["status"] = status.StatusPanel(wb)
-    wb.panels["cameras"] = cameras.CamerasPanel(wb)
-    tabs = wb.server.gui.add_tab_group()
+    ui.panels["status"] = status.StatusPanel(ui)
+    ui.panels["cameras"] = cameras.CamerasPanel(ui)
+    tabs = ui.gui.add_tab_group()
     for name, module in [
         ("replay", replay),
         ("heads", heads),
@@ -32,6 +33,7 @@ def build_all(wb) -> None:
         ("compare", compare),
         ("sweep", sweep),
         ("export", export),
+        ("jobs", jobs),
     ]:
         with tabs.add_tab(module.TITLE):
-            wb.panels[name] = module.build(wb)
+            ui.panels[name] = module.build(ui)

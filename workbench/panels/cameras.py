@@ -12,11 +12,11 @@ PANEL_WIDTH = 2 * DISPLAY_SIZE + GAP + 24  # room for the two checkpoints side b
 
 
 class CamerasPanel:
-    def __init__(self, wb):
-        gui = wb.server.gui
+    def __init__(self, ui):
+        gui = ui.gui
         blank = np.zeros((DISPLAY_SIZE, DISPLAY_SIZE, 3), np.uint8)
-        self.names = [m.name for m in wb.models]
-        self.cameras = wb.models[0].cameras
+        self.names = [m.name for m in ui.models]
+        self.cameras = ui.models[0].cameras
         # a panel of its own, docked left: the images get the width, the controls stay on the right
         self.panel = gui.add_panel()
         self.panel.dock_left()
@@ -30,15 +30,15 @@ class CamerasPanel:
     def _label(self, cam: str, compare: bool) -> str:
         return f"{cam} · {' | '.join(self.names) if compare else self.names[0]}"
 
-    def show(self, wb, view) -> None:
-        compare = view.compare and len(wb.models) > 1
+    def show(self, ui, view) -> None:
+        compare = view.compare and len(ui.models) > 1
         for cam, image in enumerate(self.images):
             label = self._label(self.cameras[cam], compare)
             if image.label != label:
                 image.label = label
-            frame = wb.renderer.frame_image(0, cam, view)
+            frame = ui.renderer.frame_image(0, cam, view)
             if compare:
-                other = wb.renderer.frame_image(1, cam, view)
+                other = ui.renderer.frame_image(1, cam, view)
                 gap = np.full((frame.shape[0], GAP, 3), 255, np.uint8)
                 frame = np.concatenate([frame, gap, other], axis=1)
             image.image = frame

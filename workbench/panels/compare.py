@@ -12,10 +12,10 @@ TITLE = "Compare"
 
 
 class ComparePanel:
-    def __init__(self, wb):
-        gui = wb.server.gui
-        self.wb = wb
-        can = len(wb.models) > 1
+    def __init__(self, ui):
+        gui = ui.gui
+        self.ui = ui
+        can = len(ui.models) > 1
         self.toggle = gui.add_checkbox(
             "Side by side",
             False,
@@ -25,19 +25,19 @@ class ComparePanel:
         self.numbers = gui.add_markdown(
             "" if can else "one checkpoint loaded; pass --compare PATH for a second"
         )
-        self.toggle.on_update(lambda _: wb.update_view(compare=bool(self.toggle.value)))
-        wb.frame_listeners.append(self.update)
+        self.toggle.on_update(lambda _: ui.update_view(compare=bool(self.toggle.value)))
+        ui.frame_listeners.append(self.update)
 
-    def update(self, wb) -> None:
+    def update(self, ui) -> None:
         """The object heads' mass in the mask (the paper's m, `probes.grounding`: mean over the object heads of
         the guided layers, at the view's denoising step), split by camera, and the gap between the chunks."""
-        view, t = wb.view, wb.view.frame
-        cams = wb.models[0].cameras
+        view, t = ui.view, ui.view.frame
+        cams = ui.models[0].cameras
         rows = ["| checkpoint | object mass m | " + " | ".join(f"of which on {c}" for c in cams) + " |"]
         rows.append("|---" * (2 + len(cams)) + "|")
         chunks = []
-        for m, handle in enumerate(wb.models):
-            rec = wb.record(m)
+        for m, handle in enumerate(ui.models):
+            rec = ui.record(m)
             if rec is None or t >= rec.num_frames:
                 rows.append(f"| {handle.name} | analysing… |")
                 continue
@@ -56,5 +56,5 @@ class ComparePanel:
         self.numbers.content = text
 
 
-def build(wb) -> ComparePanel:
-    return ComparePanel(wb)
+def build(ui) -> ComparePanel:
+    return ComparePanel(ui)

@@ -13,9 +13,9 @@ TITLE = "Export"
 
 
 class ExportPanel:
-    def __init__(self, wb):
-        gui = wb.server.gui
-        self.wb = wb
+    def __init__(self, ui):
+        gui = ui.gui
+        self.ui = ui
         self.name = gui.add_text(
             "Name", "", hint="file name inside the session (default: checkpoint_episodeNNN)"
         )
@@ -25,14 +25,22 @@ class ExportPanel:
         )
         self.result = gui.add_markdown("")
         self.controls = inputs.Controls(name=self.name)
-        self.rrd.on_click(lambda _: inputs.submit_checked(wb, "export-rrd", self._target, self._rrd))
-        self.grid.on_click(lambda _: inputs.submit_checked(wb, "export-grid", self._target, self._grid))
+        self.rrd.on_click(
+            lambda _: inputs.submit_checked(
+                ui, lambda t: f"export episode {t[0]} to .rrd", self._target, self._rrd
+            )
+        )
+        self.grid.on_click(
+            lambda _: inputs.submit_checked(
+                ui, lambda t: f"keyframe grids of episode {t[0]}", self._target, self._grid
+            )
+        )
 
     def _target(self) -> tuple[int, str]:
         """(episode on screen, export name): the typed name, checked to be a plain file name, or
         checkpoint_episodeNNN."""
-        e = self.wb.view.episode
-        name = self.controls.values()["name"].strip() or f"{self.wb.models[0].name}_episode{e:03d}"
+        e = self.ui.view.episode
+        name = self.controls.values()["name"].strip() or f"{self.ui.models[0].name}_episode{e:03d}"
         if name.startswith(".") or "/" in name or "\\" in name:
             raise UserError(
                 f"export name {name!r} must be a plain file name (no folders, not starting with a dot); "
@@ -46,27 +54,28 @@ class ExportPanel:
         (a symbolic link planted there cannot lead the write elsewhere)."""
         return resolve_inside(path.parent, path.name)
 
-    def _rrd(self, ticket, target: tuple[int, str]) -> None:
-        wb, (e, name) = self.wb, target
-        path = self._inside(wb.session.recording_path(name))
+    def _rrd(self, job, target: tuple[int, str]) -> None:
+        ui, (e, name) = self.ui, target
+        path = self._inside(ui.session.recording_path(name))
         self.result.content = f"exporting episode {e}…"
 
         def progress(done, total):
             if done % 10 == 0 or done == total:
                 self.result.content = f"exporting episode {e}: {done}/{total} frames"
+                job.progress(done, total, "frames")
 
-        export.export_rrd(wb, e, path, progress)
+        export.export_rrd(ui, e, path, progress)
         ok, text = export.verify_rrd(path)
         size = path.stat().st_size / 1e6
         verdict = "rrd verify: OK" if ok else f"rrd verify FAILED: {text}"
         self.result.content = f"wrote `{path}` ({size:.1f} MB) · {verdict}"
 
-    def _grid(self, ticket, target: tuple[int, str]) -> None:
-        wb, (e, name) = self.wb, target
-        groups = [g for g in wb.models[0].groups if g != "all"]
+    def _grid(self, job, target: tuple[int, str]) -> None:
+        ui, (e, name) = self.ui, target
+        groups = [g for g in ui.models[0].groups if g != "all"]
         paths = [
             export.keyframe_grid(
-                wb, e, self._inside(wb.session.figure_path(f"{name}_keyframes_{g}")), group=g
+                ui, e, self._inside(ui.session.figure_path(f"{name}_keyframes_{g}")), group=g
             )
             for g in groups
         ]
@@ -75,5 +84,5 @@ class ExportPanel:
         )
 
 
-def build(wb) -> ExportPanel:
-    return ExportPanel(wb)
+def build(ui) -> ExportPanel:
+    return ExportPanel(ui)

@@ -12,24 +12,24 @@ SPEEDS = ("0.25x", "0.5x", "1x", "2x")
 
 
 class ReplayPanel:
-    def __init__(self, wb):
-        gui = wb.server.gui
-        self.wb = wb
-        labels = [info.label() for info in wb.episodes]
+    def __init__(self, ui):
+        gui = ui.gui
+        self.ui = ui
+        labels = [info.label() for info in ui.episodes]
         self._by_label = {label: i for i, label in enumerate(labels)}
         self.episode = gui.add_dropdown("Episode", labels, initial_value=labels[0])
         self.info = gui.add_markdown("")
         self.frame = gui.add_slider(
-            "Frame", min=0, max=max(1, wb.episodes[0].length - 1), step=1, initial_value=0
+            "Frame", min=0, max=max(1, ui.episodes[0].length - 1), step=1, initial_value=0
         )
         with gui.add_folder("Playback"):
             self.playing = gui.add_checkbox("Playing", False)
-            self.playing.on_update(lambda _: wb.update_view(playing=bool(self.playing.value)))
+            self.playing.on_update(lambda _: ui.update_view(playing=bool(self.playing.value)))
             self.speed = gui.add_dropdown("Speed", SPEEDS, initial_value="1x")
             self.controls = inputs.Controls(speed=self.speed)
             self.step_buttons = gui.add_button_group("Step", ("◀ prev", "next ▶"))
         self.episode.on_update(lambda _: self._pick(self.episode.value))
-        self.frame.on_update(lambda _: wb.set_frame(int(self.frame.value)))
+        self.frame.on_update(lambda _: ui.set_frame(int(self.frame.value)))
         self.step_buttons.on_click(lambda ev: self.step(-1 if "prev" in ev.target.value else 1))
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._play, name="workbench-playback", daemon=True)
@@ -38,25 +38,25 @@ class ReplayPanel:
     def _pick(self, label: str) -> None:
         e = self._by_label.get(label)
         if e is None:
-            self.wb.notify(f"ignored episode {label!r}: not in the list")
+            self.ui.notify(f"ignored episode {label!r}: not in the list")
             return
-        if e != self.wb.view.episode:  # the dropdown also follows the view (on_frame): no second reset
-            self.wb.select_episode(e)
+        if e != self.ui.view.episode:  # the dropdown also follows the view (on_frame): no second reset
+            self.ui.select_episode(e)
 
     def step(self, delta: int) -> None:
-        T = self.wb.episodes[self.wb.view.episode].length
-        self.frame.value = int((self.wb.view.frame + delta) % T)
+        T = self.ui.episodes[self.ui.view.episode].length
+        self.frame.value = int((self.ui.view.frame + delta) % T)
 
-    def on_frame(self, wb) -> None:
+    def on_frame(self, ui) -> None:
         """The view moved elsewhere (a t-SNE click): the controls follow."""
-        label = self.episode.options[wb.view.episode]
+        label = self.episode.options[ui.view.episode]
         if self.episode.value != label:
             self.episode.value = label
-        if self.frame.value != wb.view.frame:
-            self.frame.value = wb.view.frame
+        if self.frame.value != ui.view.frame:
+            self.frame.value = ui.view.frame
 
-    def on_episode(self, wb) -> None:
-        info = wb.episodes[wb.view.episode]
+    def on_episode(self, ui) -> None:
+        info = ui.episodes[ui.view.episode]
         word = {True: "success", False: "failure", None: "?"}
         policy = "" if info.policy_success is None else f" · policy: {word[info.policy_success]}"
         self.info.content = (
@@ -69,12 +69,12 @@ class ReplayPanel:
 
     def _play(self) -> None:
         while not self._stop.is_set():
-            text = self.controls.read(self.wb, "speed", "1x")
+            text = self.controls.read(self.ui, "speed", "1x")
             if text != self.speed.value:  # a value the page never offered: told once, and reset
                 self.speed.value = text
             speed = float(text.rstrip("x"))
             fps = min(
-                30.0, self.wb.source.fps * speed / 4
+                30.0, self.ui.source.fps * speed / 4
             )  # suite episodes run at 80 Hz: a quarter is watchable
             if self.playing.value:
                 self.step(1)
@@ -84,5 +84,5 @@ class ReplayPanel:
         self._stop.set()
 
 
-def build(wb) -> ReplayPanel:
-    return ReplayPanel(wb)
+def build(ui) -> ReplayPanel:
+    return ReplayPanel(ui)

@@ -30,9 +30,9 @@ def _segments(path: np.ndarray) -> np.ndarray:
 
 
 class ScenePanel:
-    def __init__(self, wb):
-        gui = wb.server.gui
-        self.wb = wb
+    def __init__(self, ui):
+        gui = ui.gui
+        self.ui = ui
         self.live = gui.add_checkbox("Live 3D", True, hint="show the frame's point cloud with the timeline")
         self.colour = gui.add_dropdown("Colour points by", ("rgb", "attention"), initial_value="rgb")
         self.size = gui.add_slider("Point size", min=0.002, max=0.02, step=0.001, initial_value=0.006)
@@ -50,7 +50,7 @@ class ScenePanel:
         self._pixels: list[np.ndarray] = []  # per frame: the flat pixel index of each point
         self._predicted: dict[int, list] = {}  # model -> per-frame path nodes
         self._shown: int | None = None
-        scene = wb.server.scene
+        scene = ui.scene
         scene.set_up_direction("+z")
         scene.add_grid("/grid", width=1.5, height=1.5, cell_size=0.1, position=(0.0, 0.6, 0.0))
         self._whatif_node = scene.add_line_segments(
@@ -60,38 +60,39 @@ class ScenePanel:
             thickness=0.004,
             visible=False,
         )
-        self.live.on_update(lambda _: self.show(wb))
-        self.colour.on_update(lambda _: self._repaint(wb))
+        self.live.on_update(lambda _: self.show(ui))
+        self.colour.on_update(lambda _: self._repaint(ui))
         self.size.on_update(lambda _: self._resize())
-        wb.frame_listeners.append(lambda wb: self._wake.set())
-        wb.record_listeners.append(lambda wb, m: self._add_predictions(wb, m))
+        ui.frame_listeners.append(lambda ui: self._wake.set())
+        ui.record_listeners.append(lambda ui, m: self._add_predictions(ui, m))
         self._wake = threading.Event()
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._follow, args=(wb,), name="workbench-3d", daemon=True)
+        self._thread = threading.Thread(target=self._follow, args=(ui,), name="workbench-3d", daemon=True)
         self._thread.start()
 
-    def camera(self, wb) -> lift.PinholeCamera | None:
-        episode = wb.episode()
+    def camera(self, ui) -> lift.PinholeCamera | None:
+        episode = ui.episode()
         if episode.depth is None:
             return None
-        if wb.camera is None:
+        if ui.wb.camera is None:
             H, W = episode.depth.shape[1:]
-            wb.camera = lift.front_camera(W, H, wb.source.dataset.info)
-        return wb.camera
+            ui.wb.camera = lift.front_camera(W, H, ui.source.dataset.info)
+        return ui.wb.camera
 
     # --- building an episode's nodes ---------------------------------------------------------------------
 
-    def _build(self, wb) -> None:
+    def _build(self, ui) -> None:
         """Nodes of every frame of the current episode (replacing the previous episode's)."""
-        e, episode, scene = wb.view.episode, wb.episode(), wb.server.scene
+        e, episode, scene = ui.view.episode, ui.episode(), ui.scene
         for node in self._frames:
             node.remove()
         self._frames, self._clouds, self._pixels, self._predicted, self._shown = [], [], [], {}, None
-        cam = self.camera(wb)
+        cam = self.camera(ui)
         if cam is not None and not hasattr(self, "_frustum"):
             # the viewer starts behind and above the front camera, looking where it looks
-            wb.server.initial_camera.position = tuple(cam.position - 0.35 * cam.forward + 0.25 * cam.up)
-            wb.server.initial_camera.look_at = tuple(cam.position + 0.8 * cam.forward)
+            ui.set_viewpoint(
+                cam.position - 0.35 * cam.forward + 0.25 * cam.up, cam.position + 0.8 * cam.forward
+            )
             self._frustum = scene.add_camera_frustum(
                 "/front_camera",
                 fov=math.radians(cam.fovy),
@@ -101,11 +102,11 @@ class ScenePanel:
                 position=cam.position,
                 color=(200, 200, 200),
             )
-        A = wb.models[0].model.config.action_horizon
+        A = ui.models[0].model.config.action_horizon
         hand = episode.state[:, :3]
         stride = max(1, math.ceil(math.sqrt(episode.depth[0].size / MAX_POINTS))) if cam is not None else 1
-        rgb = episode.cameras[wb.models[0].cameras[0]]
-        with wb.server.atomic():
+        rgb = episode.cameras[ui.models[0].cameras[0]]
+        with ui.atomic():
             for t in range(episode.length):
                 parent = scene.add_frame(f"/episode/t{t}", show_axes=False, visible=False)
                 self._frames.append(parent)
@@ -116,7 +117,7 @@ class ScenePanel:
                             f"/episode/t{t}/cloud",
                             points=points,
                             colors=rgb[t].reshape(-1, 3)[pixels],
-                            point_size=self.controls.read(wb, "size", 0.006),
+                            point_size=self.controls.read(ui, "size", 0.006),
                         )
                     )
                     self._pixels.append(pixels)
@@ -126,15 +127,15 @@ class ScenePanel:
                         f"/episode/t{t}/expert", _segments(path), colors=COLOURS["expert"], thickness=0.004
                     )
         self._episode = e
-        for m in range(len(wb.models)):
-            self._add_predictions(wb, m)
+        for m in range(len(ui.models)):
+            self._add_predictions(ui, m)
 
-    def _add_predictions(self, wb, m: int) -> None:
+    def _add_predictions(self, ui, m: int) -> None:
         """Predicted-chunk paths of model m on every frame, once its record is complete."""
         with self._lock:
-            if self._episode != wb.view.episode or m in self._predicted or not wb.record_complete(m):
+            if self._episode != ui.view.episode or m in self._predicted or not ui.record_complete(m):
                 return
-            rec, episode, scene = wb.record(m), wb.episode(), wb.server.scene
+            rec, episode, scene = ui.record(m), ui.episode(), ui.scene
             hand = episode.state[:, :3]
             nodes = []
             for t in range(episode.length):
@@ -145,27 +146,27 @@ class ScenePanel:
                         _segments(path),
                         colors=COLOURS[m],
                         thickness=0.004,
-                        visible=m == 0 or wb.view.compare,
+                        visible=m == 0 or ui.view.compare,
                     )
                 )
             self._predicted[m] = nodes
 
     # --- following the timeline --------------------------------------------------------------------------
 
-    def show(self, wb) -> None:
+    def show(self, ui) -> None:
         """Make the current frame's nodes the visible ones (a visibility flip; builds the episode if new)."""
         with self._lock:
-            if self._episode != wb.view.episode:
-                self._build(wb)
-            t = min(wb.view.frame, len(self._frames) - 1)
+            if self._episode != ui.view.episode:
+                self._build(ui)
+            t = min(ui.view.frame, len(self._frames) - 1)
             live = bool(self.live.value)
-            with wb.server.atomic():
+            with ui.atomic():
                 if self._shown is not None and (self._shown != t or not live):
                     self._frames[self._shown].visible = False
                 if live:
                     self._frames[t].visible = True
                 for m, nodes in self._predicted.items():
-                    want = m == 0 or wb.view.compare
+                    want = m == 0 or ui.view.compare
                     if m > 0 and nodes[t].visible != want:
                         for node in nodes:
                             node.visible = want
@@ -173,7 +174,7 @@ class ScenePanel:
                     self._whatif_node.visible = False
             self._shown = t if live else None
 
-    def on_whatif(self, wb, path: np.ndarray | None) -> None:
+    def on_whatif(self, ui, path: np.ndarray | None) -> None:
         with self._lock:
             self.whatif = path
             if path is None:
@@ -182,33 +183,33 @@ class ScenePanel:
                 self._whatif_node.points = _segments(path)
                 self._whatif_node.visible = True
 
-    def _repaint(self, wb) -> None:
+    def _repaint(self, ui) -> None:
         """Colour the shown frame's cloud by RGB or by the selected attention, lifted pixel by pixel."""
         with self._lock:
             if self._shown is None or not self._clouds:
                 return
             t, cloud, pixels = self._shown, self._clouds[self._shown], self._pixels[self._shown]
-            episode = wb.episode()
-            colours = episode.cameras[wb.models[0].cameras[0]][t].reshape(-1, 3)[pixels]
-            if self.controls.read(wb, "colour", "rgb") == "attention":
-                heat = wb.renderer.heat(0, 0, wb.view)
+            episode = ui.episode()
+            colours = episode.cameras[ui.models[0].cameras[0]][t].reshape(-1, 3)[pixels]
+            if self.controls.read(ui, "colour", "rgb") == "attention":
+                heat = ui.renderer.heat(0, 0, ui.view)
                 if heat is not None:
-                    lut = overlay.colormap_lut(wb.view.colormap)
+                    lut = overlay.colormap_lut(ui.view.colormap)
                     colours = lut[(overlay.normalise(heat).reshape(-1)[pixels] * 255).astype(np.uint8)]
             cloud.colors = colours
 
     def _resize(self) -> None:
-        size = self.controls.read(self.wb, "size", 0.006)
+        size = self.controls.read(self.ui, "size", 0.006)
         with self._lock:
             for cloud in self._clouds:
                 cloud.point_size = size
 
-    def _follow(self, wb) -> None:
+    def _follow(self, ui) -> None:
         """Follow the timeline: after it rests for REST_S, or every PLAY_PERIOD_S while playing."""
         while not self._stop.is_set():
             if not self._wake.wait(0.5):
                 continue
-            if wb.view.playing:
+            if ui.view.playing:
                 time.sleep(PLAY_PERIOD_S)
                 self._wake.clear()
             else:
@@ -218,11 +219,11 @@ class ScenePanel:
             if self._stop.is_set():
                 return
             try:
-                self.show(wb)
+                self.show(ui)
                 if self.colour.value == "attention":
-                    self._repaint(wb)
+                    self._repaint(ui)
             except Exception as err:  # keep following after a bad frame
-                wb.notify(f"3D update failed: {type(err).__name__}: {err}")
+                ui.notify(f"3D update failed: {type(err).__name__}: {err}")
 
     def close(self) -> None:
         self._stop.set()
@@ -230,5 +231,5 @@ class ScenePanel:
         self._thread.join(timeout=2)
 
 
-def build(wb) -> ScenePanel:
-    return ScenePanel(wb)
+def build(ui) -> ScenePanel:
+    return ScenePanel(ui)

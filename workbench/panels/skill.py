@@ -11,35 +11,35 @@ TITLE = "Skill"
 
 
 class SkillPanel:
-    def __init__(self, wb):
-        gui = wb.server.gui
-        self.wb = wb
+    def __init__(self, ui):
+        gui = ui.gui
+        self.ui = ui
         self.plot = gui.add_plotly(go.Figure(), aspect=1.6)
         self.run = gui.add_button(
             "Run linear skill probe", hint="logistic regression on each head group's outputs"
         )
         self.result = gui.add_markdown("")
-        self.run.on_click(lambda _: wb.worker.submit("probe", self._probe))
-        wb.record_listeners.append(lambda wb, m: self.refresh(wb) if m == 0 else None)
+        self.run.on_click(lambda _: ui.submit("linear skill probe", self._probe))
+        ui.record_listeners.append(lambda ui, m: self.refresh(ui) if m == 0 else None)
 
-    def class_names(self, wb, k: int) -> list[str]:
-        names = wb.source.skill_names
+    def class_names(self, ui, k: int) -> list[str]:
+        names = ui.source.skill_names
         return list(names[:k]) if len(names) >= k else [f"class {i}" for i in range(k)]
 
-    def on_episode(self, wb) -> None:
-        self.refresh(wb)
+    def on_episode(self, ui) -> None:
+        self.refresh(ui)
 
-    def on_view(self, wb, changes: dict) -> None:
+    def on_view(self, ui, changes: dict) -> None:
         if "step" in changes:
-            self.refresh(wb)
+            self.refresh(ui)
 
-    def refresh(self, wb) -> None:
-        rec, episode = wb.record(0), wb.episode()
+    def refresh(self, ui) -> None:
+        rec, episode = ui.record(0), ui.episode()
         fig = go.Figure()
-        step = wb.view.step
+        step = ui.view.step
         probs = None if rec is None else skill_probs(rec, step)  # [T, C] at the view's denoising step
         if probs is not None:
-            names = self.class_names(wb, probs.shape[1])
+            names = self.class_names(ui, probs.shape[1])
             fig.add_trace(
                 go.Heatmap(z=probs.T, y=names, colorscale="Viridis", zmin=0, zmax=1, name="skill head")
             )
@@ -61,24 +61,23 @@ class SkillPanel:
         fig.update_layout(margin={"l": 60, "r": 10, "t": 40, "b": 30}, showlegend=False)
         self.plot.figure = fig
 
-    def _probe(self, ticket) -> None:
+    def _probe(self, job) -> None:
         """probes.skill.skill_probes over every episode, on the session's records (the report's)."""
         from probes.skill import skill_head, skill_probes
 
-        wb = self.wb
-        records = wb.step_records(
-            0,
-            lambda done, total: setattr(
-                self.result, "content", f"probe: extracting head outputs, episode {done}/{total}…"
-            ),
-        )
-        if ticket.stale:
-            return
+        ui = self.ui
+
+        def progress(done: int, total: int) -> None:
+            self.result.content = f"probe: extracting head outputs, episode {done}/{total}…"
+            job.progress(done, total, "extracting head outputs")
+
+        records = ui.step_records(0, progress)
         self.result.content = "probe: fitting…"
-        result = skill_probes(records, wb.models[0].model.guidance)
+        job.progress(len(records), len(records), "fitting")
+        result = skill_probes(records, ui.models[0].model.guidance)
         head = skill_head(records)
-        wb.session.write_result(
-            f"workbench/skill_probe_{wb.models[0].name}", {"probes": result, "skill_head": head}
+        ui.session.write_result(
+            f"workbench/skill_probe_{ui.models[0].name}", {"probes": result, "skill_head": head}
         )
         rows = [
             "| features | logreg acc. | chance | shuffled | linear-KL soft acc. |",
@@ -101,5 +100,5 @@ class SkillPanel:
         )
 
 
-def build(wb) -> SkillPanel:
-    return SkillPanel(wb)
+def build(ui) -> SkillPanel:
+    return SkillPanel(ui)

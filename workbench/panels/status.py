@@ -1,34 +1,75 @@
-"""Status line above the cameras: which frame is shown, background progress, the last message."""
+"""Status above the cameras: who is connected, which frame is shown, what the analysis of this episode is really
+doing (queued, analysing with progress, analysed, stopped, failed with its message and a retry), the long jobs
+running, and the last message."""
 
 from __future__ import annotations
 
 TITLE = "Status"
 
 
+def analysis_text(name: str, state: str, done: int, total: int, error: str) -> str:
+    """One checkpoint's analysis of the episode on screen, as the page says it."""
+    return {
+        "analysed": f"{name}: analysed ({total} frames with overlays)",
+        "analysing": f"{name}: analysing {done}/{total} frames (overlays on frames 0-{done - 1})"
+        if done
+        else f"{name}: analysing 0/{total} frames (no overlays yet)",
+        "queued": f"{name}: queued (no overlays yet)",
+        "stopped": f"{name}: stopped at {done}/{total} frames (press Retry to finish)",
+        "failed": f"{name}: analysis failed: {error}",
+        "not started": f"{name}: not analysed",
+    }[state]
+
+
 class StatusPanel:
-    def __init__(self, wb):
-        gui = wb.server.gui
-        names = " vs ".join(m.describe for m in wb.models)
+    def __init__(self, ui):
+        gui = ui.gui
+        names = " vs ".join(m.describe for m in ui.models)
         self.header = gui.add_markdown(f"**GuidedVLA Workbench** · {names}")
+        self.clients = gui.add_markdown("")
         self.frame = gui.add_markdown("loading…")
         self.bar = gui.add_progress_bar(0.0, animated=True)
         self.progress = gui.add_markdown("")
+        self.retry = gui.add_button("Retry analysis", visible=False)
+        self.jobs = gui.add_markdown("")
         self.note = gui.add_markdown("")
+        self.retry.on_click(lambda _: ui.wb.retry(ui.view.episode))
+        self.show_clients(ui)
 
-    def show_frame(self, wb, view) -> None:
-        T = wb.episodes[view.episode].length
+    def show_clients(self, ui) -> None:
+        n = len(ui.wb.clients)
+        self.clients.content = f"{n} client{'s' if n != 1 else ''} connected · each has its own view"
+
+    def show_frame(self, ui, view) -> None:
+        T = ui.episodes[view.episode].length
         self.frame.content = f"episode {view.episode} · frame {view.frame} / {T - 1} shown"
 
-    def show_progress(self, wb) -> None:
-        parts = wb.progress()
-        done = sum(d for d, _ in parts)
-        total = sum(t for _, t in parts) or 1
+    def show_progress(self, ui) -> None:
+        e = ui.view.episode
+        states = [ui.wb.analysis_state(m, e) for m in range(len(ui.models))]
+        done = sum(d for _, d, _, _ in states)
+        total = sum(t for _, _, t, _ in states) or 1
         self.bar.value = min(100.0, 100.0 * done / total)
-        self.bar.animated = done < total
-        names = [m.name for m in wb.models]
-        self.progress.content = " · ".join(
-            f"{n}: {'analysed' if d >= t else f'analysing {d}/{t} frames'}"
-            for n, (d, t) in zip(names, parts, strict=True)
+        self.bar.animated = any(s in ("queued", "analysing") for s, *_ in states)
+        self.progress.content = "  \n".join(
+            analysis_text(m.name, *s) for m, s in zip(ui.models, states, strict=True)
+        )
+        self.retry.visible = any(s in ("failed", "stopped") for s, *_ in states)
+
+    def show_jobs(self, ui) -> None:
+        jobs = ui.jobs.jobs()
+        running = [j for j in jobs if j.state == "running"]
+        queued = [j for j in jobs if j.state == "queued"]
+        if not running and not queued:
+            self.jobs.content = ""
+            return
+        parts = [
+            j.describe().split(": ", 1)[0] + (f" {j.done}/{j.total}" if j.total else "") for j in running
+        ]
+        self.jobs.content = (
+            f"jobs: {len(running)} running ({', '.join(parts)})"
+            + (f", {len(queued)} queued" if queued else "")
+            + " · see the Jobs tab"
         )
 
     def message(self, text: str) -> None:

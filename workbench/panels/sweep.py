@@ -25,9 +25,9 @@ def parse_levels(text: str) -> tuple[float, ...]:
 
 
 class SweepPanel:
-    def __init__(self, wb):
-        gui = wb.server.gui
-        self.wb = wb
+    def __init__(self, ui):
+        gui = ui.gui
+        self.ui = ui
         self.factor = gui.add_dropdown("Factor", ("depth", "object", "skill"), initial_value="depth")
         self.mode = gui.add_dropdown("Mode", ("inference", "finetune"), initial_value="inference")
         self.levels = gui.add_text("Levels", "0, 0.5, 1")
@@ -38,7 +38,11 @@ class SweepPanel:
         self.controls = inputs.Controls(
             factor=self.factor, mode=self.mode, levels=self.levels, episodes=self.episodes
         )
-        self.launch.on_click(lambda _: inputs.submit_checked(wb, "sweep", self.config, self._run))
+        self.launch.on_click(
+            lambda _: inputs.submit_checked(
+                ui, lambda c: f"sweep {c.name} levels {list(c.levels)}", self.config, self._run
+            )
+        )
         self.evaluate_fn = None  # probes' closed-loop rollout by default; tests put a stand-in here
         self.rows: dict[float, dict | str] = {}
 
@@ -54,19 +58,20 @@ class SweepPanel:
             episodes=values["episodes"],
         )
 
-    def _run(self, ticket, config) -> None:
+    def _run(self, job, config) -> None:
         from probes.sweep import run_cell
 
-        wb = self.wb
-        checkpoint, data = str(wb.models[0].path), str(wb.source.root)
+        ui = self.ui
+        checkpoint, data = str(ui.models[0].path), str(ui.source.root)
         rows = self.rows = {level: "pending" for level in config.levels}
         self._show(config, rows)
-        for level in config.levels:
+        for i, level in enumerate(config.levels):
+            job.progress(i, len(config.levels), f"level {level:g}")
             rows[level] = "running"
             self._show(config, rows)
             try:
                 state = run_cell(
-                    str(wb.session.root), checkpoint, data, config, level, evaluate_fn=self.evaluate_fn
+                    str(ui.session.root), checkpoint, data, config, level, evaluate_fn=self.evaluate_fn
                 )
             except UserError:
                 raise
@@ -75,8 +80,7 @@ class SweepPanel:
             else:
                 rows[level] = state.get("result") or f"{state['status']}: {state.get('error')}"
             self._show(config, rows)
-            if ticket.stale:
-                return
+        job.progress(len(config.levels), len(config.levels))
 
     def _show(self, config, rows: dict) -> None:
         table = [
@@ -118,5 +122,5 @@ class SweepPanel:
         self.plot.figure = fig
 
 
-def build(wb) -> SweepPanel:
-    return SweepPanel(wb)
+def build(ui) -> SweepPanel:
+    return SweepPanel(ui)

@@ -51,17 +51,17 @@ _CLICK_SCRIPT = """
 
 
 class TsnePanel:
-    def __init__(self, wb):
-        gui = wb.server.gui
-        self.wb = wb
+    def __init__(self, ui):
+        gui = ui.gui
+        self.ui = ui
         self.run = gui.add_button("Compute t-SNE of head outputs")
         self.plot = gui.add_plotly(go.Figure(layout={"title": "t-SNE: press the button"}), aspect=1.0)
         self.jump = gui.add_text(JUMP_LABEL, "", hint="click a point, or type e.g. 0:12")
         self.info = gui.add_markdown("")
-        wb.server.scene._websock_interface.queue_message(  # as viser sends plotly.min.js
+        ui.scene._websock_interface.queue_message(  # as viser sends plotly.min.js
             _messages.RunJavascriptMessage(source=_CLICK_SCRIPT % {"label": repr(JUMP_LABEL)})
         )
-        self.run.on_click(lambda _: wb.worker.submit("tsne", self._compute))
+        self.run.on_click(lambda _: ui.submit("t-SNE of head outputs", self._compute, key="tsne"))
         self.jump.on_update(lambda _: self._jump(self.jump.value))
 
     def _jump(self, text: str) -> None:
@@ -69,24 +69,25 @@ class TsnePanel:
         if match is None:
             return
         e, t = int(match.group(1)), int(match.group(2))
-        if not 0 <= e < len(self.wb.episodes):
-            self.wb.notify(f"episode {e} is out of range 0..{len(self.wb.episodes) - 1}")
+        if not 0 <= e < len(self.ui.episodes):
+            self.ui.notify(f"episode {e} is out of range 0..{len(self.ui.episodes) - 1}")
             return
-        self.wb.go_to(e, min(t, self.wb.episodes[e].length - 1))
+        self.ui.go_to(e, min(t, self.ui.episodes[e].length - 1))
 
-    def _compute(self, ticket) -> None:
+    def _compute(self, job) -> None:
         """Head outputs of the guided layers (probes' records), one point per (frame, layer, head), embedded
         with probes.embed.tsne; each point remembers its episode and frame."""
         from probes.embed import tsne
         from probes.grounding import head_groups, probe_layers
-        wb = self.wb
-        records = wb.step_records(
-            0,
-            lambda done, total: setattr(
-                self.info, "content", f"extracting head outputs, episode {done}/{total}…"
-            ),
-        )
-        model = wb.models[0].model
+
+        ui = self.ui
+
+        def extracting(done: int, total: int) -> None:
+            self.info.content = f"extracting head outputs, episode {done}/{total}…"
+            job.progress(done, total, "extracting head outputs")
+
+        records = ui.step_records(0, extracting)
+        model = ui.models[0].model
         N = model.config.expert.num_heads
         names = head_groups(model.guidance, N)
         total = sum(r.num_frames for r in records)
@@ -101,8 +102,7 @@ class TsnePanel:
                         meta.append((record.episode, t, h, names[h]))
         self.info.content = f"t-SNE of {len(feats)} head outputs (every {stride} frames)…"
         xy = tsne(np.stack(feats))
-        if ticket.stale:
-            return
+        job.check()
         fig = go.Figure()
         for group in dict.fromkeys(m[3] for m in meta):
             rows = [i for i, m in enumerate(meta) if m[3] == group]
@@ -126,5 +126,5 @@ class TsnePanel:
         )
 
 
-def build(wb) -> TsnePanel:
-    return TsnePanel(wb)
+def build(ui) -> TsnePanel:
+    return TsnePanel(ui)

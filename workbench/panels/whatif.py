@@ -13,11 +13,11 @@ TITLE = "What if"
 
 
 class WhatIfPanel:
-    def __init__(self, wb):
-        gui = wb.server.gui
-        self.wb = wb
+    def __init__(self, ui):
+        gui = ui.gui
+        self.ui = ui
         self._depth_stats: tuple | None = None  # ((model, episode), statistics) of the last depth mix
-        handle = wb.models[0]
+        handle = ui.models[0]
         g = handle.model.guidance
         groups = ["none"] + [x for x in handle.groups if x != "all"]
         self.zero = gui.add_dropdown("Zero head group", groups, initial_value="none")
@@ -40,18 +40,24 @@ class WhatIfPanel:
         self.result = gui.add_markdown("")
         self.plot = gui.add_plotly(go.Figure(), aspect=1.4)
         self.run.on_click(
-            lambda _: inputs.submit_checked(wb, "whatif", self._read, self._compute, first=True)
+            lambda _: inputs.submit_checked(
+                ui,
+                lambda t: f"what-if on episode {t[0]} frame {t[1]}",
+                self._read,
+                self._compute,
+                key="whatif",
+            )
         )
 
     def _read(self) -> tuple[int, int, dict]:
         """(episode, frame, checked values) at the click: the job computes what was on screen then."""
-        with self.wb.lock:
-            e, t = self.wb.view.episode, self.wb.view.frame
+        with self.ui.lock:
+            e, t = self.ui.view.episode, self.ui.view.frame
         return e, t, self.controls.values()
 
     def interventions(self, episode, t: int, values: dict) -> list:
         """The edits that `values` (the checked `self.controls.values()`) ask for at frame t."""
-        handle = self.wb.models[0]
+        handle = self.ui.models[0]
         edits = []
         if values["zero"] != "none":
             edits.append(ScaleHeads(heads=values["zero"], scale=0.0, layers=handle.layers))
@@ -70,17 +76,16 @@ class WhatIfPanel:
             edits.append(ControlOff())
         return edits
 
-    def _compute(self, ticket, target: tuple[int, int, dict]) -> None:
-        wb = self.wb
+    def _compute(self, job, target: tuple[int, int, dict]) -> None:
+        ui = self.ui
         e, t, values = target
-        handle, episode = wb.models[0], wb.episode(e)
+        handle, episode = ui.models[0], ui.episode(e)
         edits = self.interventions(episode, t, values)
         # sampled here at batch 1 like the edit, not read from the record (sampled in batches): float32
         # rounding with the batch would show as a change
         original = analysis.sample(handle, e, [t])[0]
         edited = analysis.sample(handle, e, [t], edits)[0] if edits else original
-        if ticket.stale:
-            return
+        job.check()
         change = np.linalg.norm(edited - original, axis=-1)
         start = episode.state[t, :3]
         end_shift = lift.chunk_trajectory(start, edited)[-1] - lift.chunk_trajectory(start, original)[-1]
@@ -90,7 +95,7 @@ class WhatIfPanel:
             f"mean |Δa| per step **{change.mean():.4f}**, max {change.max():.4f} (dataset action units)  \n"
             f"end of chunk moves **{100 * np.linalg.norm(end_shift):.2f} cm**"
         )
-        wb.show_whatif(lift.chunk_trajectory(start, edited) if edits else None)
+        ui.show_whatif(lift.chunk_trajectory(start, edited) if edits else None)
         fig = go.Figure()
         dims = ["dx", "dy", "dz", "grip"][: original.shape[1]]
         for d, name in enumerate(dims):
@@ -104,5 +109,5 @@ class WhatIfPanel:
         self.plot.figure = fig
 
 
-def build(wb) -> WhatIfPanel:
-    return WhatIfPanel(wb)
+def build(ui) -> WhatIfPanel:
+    return WhatIfPanel(ui)
