@@ -174,8 +174,8 @@ class Workbench:
             if self.record_complete(m, e):
                 continue
             with self.lock:
-                if self._analysis.get((m, e), ("",))[0] in ("queued", "analysing"):
-                    continue
+                if self._analysis.get((m, e), ("",))[0] in ("queued", "analysing", "failed"):
+                    continue  # a failed analysis runs again on Retry only
             cached = extract.cached_episode(handle.model, handle.frames, e, self.session, handle.spec)
             if cached is not None:
                 with self.lock:
@@ -191,7 +191,8 @@ class Workbench:
         self._status_changed(e)
 
     def retry(self, e: int) -> None:
-        """Analyse episode e again after a failure or a stop."""
+        """Analyse episode e again after a failure or a stop (a stopped one also resumes when a client opens
+        the episode again)."""
         with self.lock:
             for m in range(len(self.models)):
                 if self._analysis.get((m, e), ("",))[0] in ("failed", "stopped"):

@@ -41,8 +41,16 @@ class StatusPanel:
         self.clients.content = f"{n} client{'s' if n != 1 else ''} connected · each has its own view"
 
     def show_frame(self, ui, view) -> None:
+        """The frame on screen and what its images show (the overlay is drawn exactly when the frame is
+        analysed: `Renderer.frame_image`)."""
         T = ui.episodes[view.episode].length
-        self.frame.content = f"episode {view.episode} · frame {view.frame} / {T - 1} shown"
+        if not view.show_overlay:
+            drawn = "overlay off"
+        elif ui.wb.analysed(0, view.episode, view.frame):
+            drawn = f"overlay: {view.group} heads"
+        else:
+            drawn = "no overlay yet (frame not analysed)"
+        self.frame.content = f"episode {view.episode} · frame {view.frame} / {T - 1} shown · {drawn}"
 
     def show_progress(self, ui) -> None:
         e = ui.view.episode

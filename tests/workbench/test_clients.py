@@ -1,0 +1,231 @@
+"""Several clients, honest status and the long-job queue, on a real viser server with real websocket clients (what
+a browser tab is to the server), a real dataset and real checkpoints."""
+
+import asyncio
+import threading
+import time
+
+import msgspec
+import pytest
+import viser
+from viser import _messages
+from websockets.asyncio.client import connect
+
+from guidedvla.errors import UserError
+from sessions import Session
+from tests.e2e import browser
+from tests.e2e.builders import checkpoints, synthetic_dataset
+from workbench import analysis, app
+from workbench.panels.status import analysis_text
+from workbench.source import DatasetSource
+from workbench.state import Workbench
+from workbench.worker import JobQueue
+
+LENGTH = 6
+
+
+class Page:
+    """A websocket client that stays connected (a browser tab, as far as the server can tell) and can send the
+    messages a page sends when its user moves a control."""
+
+    def __init__(self, port: int):
+        self.port, self.loop = port, asyncio.new_event_loop()
+        self.ready, self.closed = threading.Event(), threading.Event()
+        self._thread = threading.Thread(target=self.loop.run_until_complete, args=(self._run(),), daemon=True)
+        self._thread.start()
+        assert self.ready.wait(10)
+
+    async def _run(self) -> None:
+        camera = _messages.ViewerCameraMessage(
+            (1.0, 0.0, 0.0, 0.0),
+            (0.0, 0.0, 1.0),
+            1.0,
+            0.01,
+            100.0,
+            480,
+            640,
+            (0.0, 0.0, 0.0),
+            (0.0, 0.0, 1.0),
+        )
+        self._stop = asyncio.Event()
+        async with connect(
+            f"ws://127.0.0.1:{self.port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None
+        ) as ws:
+            self.ws = ws
+            await ws.send(msgspec.msgpack.encode(camera.as_serializable_dict()))
+            reader = asyncio.create_task(self._drain(ws))
+            self.ready.set()
+            await self._stop.wait()
+            reader.cancel()
+        self.closed.set()
+
+    async def _drain(self, ws) -> None:
+        async for _ in ws:
+            pass
+
+    def set(self, handle, value) -> None:
+        """Send what the page sends when its user sets the control `handle` to `value`."""
+        message = _messages.GuiUpdateMessage(handle._impl.uuid, {"value": value})
+        data = msgspec.msgpack.encode(message.as_serializable_dict())
+        asyncio.run_coroutine_threadsafe(self.ws.send(data), self.loop).result(5)
+
+    def close(self) -> None:
+        self.loop.call_soon_threadsafe(self._stop.set)
+        assert self.closed.wait(10)
+
+
+def wait_for(condition, timeout: float = 20.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while not condition() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return bool(condition())
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("clients")
+    data = synthetic_dataset(root / "data", episodes=3, length=LENGTH)
+    guided, pi0 = checkpoints(root / "ckpt")
+    return data, guided, pi0, root
+
+
+def open_workbench(inputs, session_dir) -> Workbench:
+    data, guided, pi0, _ = inputs
+    source = DatasetSource(data)
+    models = [analysis.load_model(guided, source), analysis.load_model(pi0, source)]
+    server = app.start_server("127.0.0.1", browser.free_port(), verbose=False)
+    return Workbench(server, source, models, Session.open(session_dir, create=True))
+
+
+def test_each_client_has_its_own_view_and_the_page_counts_them(inputs, tmp_path):
+    wb = open_workbench(inputs, tmp_path / "session")
+    pages = []
+    try:
+        pages = [Page(wb.server.get_port()) for _ in range(2)]
+        assert wait_for(lambda: len(wb.views()) == 2)
+        one, two = sorted(wb.views(), key=lambda ui: id(ui.target))
+        assert wait_for(lambda: all("shown" in ui.panels["status"].frame.content for ui in (one, two)))
+        assert one.target is not two.target and one.view is not two.view
+        assert one.panels["replay"].frame is not two.panels["replay"].frame  # per-client handles
+        assert wait_for(lambda: "2 clients connected" in one.panels["status"].clients.content)
+        page_of = {one: pages[0], two: pages[1]}
+        if one.target.client_id > two.target.client_id:
+            page_of = {one: pages[1], two: pages[0]}
+        # the first page moves its own frame slider and head group: only its view follows
+        page_of[one].set(one.panels["replay"].frame, 4)
+        page_of[one].set(one.panels["heads"].group, "depth")
+        assert wait_for(lambda: (one.view.frame, one.view.group) == (4, "depth"))
+        assert (two.view.frame, two.view.group) == (0, "object")
+        assert "frame 0 / " in two.panels["status"].frame.content
+        assert wait_for(lambda: "frame 4 / " in one.panels["status"].frame.content)
+        # an episode chosen on the second page: the first stays where it was
+        labels = two.panels["replay"].episode.options
+        page_of[two].set(two.panels["replay"].episode, labels[2])
+        assert wait_for(lambda: two.view.episode == 2)
+        assert (one.view.episode, one.view.frame) == (0, 4)
+        # the second page's episode is analysed although the first page looks elsewhere
+        assert wait_for(lambda: wb.record_complete(0, 2), 120)
+        page_of[two].close()
+        assert wait_for(lambda: len(wb.views()) == 1)
+        assert wait_for(lambda: "1 client connected" in one.panels["status"].clients.content)
+    finally:
+        for page in pages:
+            if not page.closed.is_set():
+                page.close()
+        wb.close()
+        wb.server.stop()
+
+
+def test_the_status_says_queued_or_analysing_until_the_overlays_exist(inputs, tmp_path):
+    wb = open_workbench(inputs, tmp_path / "session")
+    ui = wb.attach(wb.server)
+    try:
+        gate = threading.Event()
+        wb.worker.submit("hold", lambda ticket: gate.wait(30), first=True)  # the analysis waits behind it
+        ui.select_episode(1)
+        status = ui.panels["status"]
+        assert "queued (no overlays yet)" in status.progress.content
+        assert "analysed" not in status.progress.content
+        assert status.frame.content.endswith("no overlay yet (frame not analysed)")
+        gate.set()
+        assert wait_for(lambda: wb.record_complete(0, 1) and wb.record_complete(1, 1), 120)
+        assert wait_for(lambda: "guided: analysed (6 frames with overlays)" in status.progress.content)
+        ui.render()
+        assert status.frame.content.endswith("overlay: object heads")
+    finally:
+        wb.close()
+        wb.server.stop()
+
+
+def test_a_failed_analysis_says_why_and_retry_runs_it_again(inputs, tmp_path, monkeypatch):
+    from probes import extract
+
+    real, calls = extract.extract_episode, []
+
+    def failing_once(*args, **kwargs):
+        calls.append(args[2])
+        if len(calls) == 1:
+            raise UserError("the episode's parquet file is truncated; re-collect it")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(extract, "extract_episode", failing_once)
+    wb = open_workbench(inputs, tmp_path / "session")
+    ui = wb.attach(wb.server)
+    try:
+        assert wb.worker.wait_idle(120)
+        status = ui.panels["status"]
+        text = status.progress.content
+        assert "guided: analysis failed: the episode's parquet file is truncated; re-collect it" in text
+        assert status.retry.visible
+        wb.retry(0)
+        assert wait_for(lambda: wb.record_complete(0, 0), 120)
+        assert wait_for(lambda: not status.retry.visible and "guided: analysed" in status.progress.content)
+    finally:
+        wb.close()
+        wb.server.stop()
+
+
+def test_analysis_text_never_claims_overlays_it_does_not_have():
+    assert analysis_text("m", "analysing", 0, 10, "") == "m: analysing 0/10 frames (no overlays yet)"
+    assert analysis_text("m", "analysing", 3, 10, "") == "m: analysing 3/10 frames (overlays on frames 0-2)"
+    assert "analysed" not in analysis_text("m", "queued", 0, 10, "")
+    assert "Retry" in analysis_text("m", "stopped", 4, 10, "")
+
+
+def test_long_jobs_run_beside_each_other_report_progress_and_cancel():
+    changes, started = [], threading.Event()
+    queue = JobQueue(on_change=lambda job: changes.append((job.id, job.state, job.done)), max_running=2)
+
+    def long(job):
+        started.set()
+        for i in range(1000):
+            job.progress(i, 1000, "rollouts")
+            time.sleep(0.01)
+
+    sweep = queue.submit("sweep", long)
+    assert started.wait(5)
+    export = queue.submit("export", lambda job: job.progress(1, 1))  # does not wait for the sweep
+    assert wait_for(lambda: export.state == "done", 5) and sweep.state == "running"
+    assert wait_for(lambda: sweep.done > 0) and "running" in sweep.describe() and "/1000" in sweep.describe()
+    assert queue.cancel(sweep.id)
+    assert wait_for(lambda: sweep.state == "cancelled", 5) and sweep.done < 999
+    assert not queue.cancel(sweep.id)  # finished: nothing to cancel
+    failed = queue.submit("bad", lambda job: (_ for _ in ()).throw(UserError("levels must be numbers")))
+    assert wait_for(lambda: failed.state == "failed") and failed.describe().endswith("levels must be numbers")
+    assert (sweep.id, "running", 0) in changes and (sweep.id, "cancelled", sweep.done) in changes
+    queue.stop()
+
+
+def test_a_third_job_waits_for_a_free_slot_and_a_keyed_job_replaces_its_predecessor():
+    gate = threading.Event()
+    queue = JobQueue(max_running=2)
+    first = queue.submit("a", lambda job: gate.wait(10), key="x", owner="me")
+    second = queue.submit("b", lambda job: gate.wait(10))
+    third = queue.submit("c", lambda job: None)
+    assert wait_for(lambda: second.state == "running") and third.state == "queued"
+    again = queue.submit("a again", lambda job: None, key="x", owner="me")  # the same client's next click
+    assert first.stale  # told to stop; it ends at its next check
+    gate.set()
+    assert queue.wait_idle(10)
+    assert [j.state for j in (second, third, again)] == ["done"] * 3 and first.state == "cancelled"
+    queue.stop()
