@@ -22,7 +22,7 @@ import math
 import multiprocessing
 import time
 import traceback
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -47,6 +47,8 @@ DEFAULT_REPLAN_EVERY = 2
 # Env processes. The parent batches every running episode into one policy call, so more workers mean larger,
 # cheaper-per-episode batches (benchmarks/bench_eval.py, tiny pi0 on 2 cores: 1.77x the env steps/s of 1 worker).
 DEFAULT_EVAL_WORKERS = 8
+
+
 @dataclasses.dataclass(frozen=True)
 class EpisodeSpec:
     """One evaluation episode: which scene, under which condition."""
@@ -240,8 +242,12 @@ def evaluate(
     workers: int = DEFAULT_EVAL_WORKERS,
     max_steps: int | None = None,
     progress: bool = True,
+    on_episode: Callable[[int, int], None] | None = None,
 ) -> EvalResult:
-    """Run `episodes` closed-loop episodes per task and condition; returns every outcome and the summary."""
+    """Run `episodes` closed-loop episodes per task and condition; returns every outcome and the summary.
+
+    `on_episode(done, total)` is called after each finished episode (a caller's progress; it may raise to stop
+    the evaluation, which then closes its env workers and lets the exception through)."""
     check_suite_fit(processor)
     tasks = [TASKS[t] if isinstance(t, str) else t for t in tasks]
     conditions = list(conditions) or [NONE]
@@ -264,7 +270,7 @@ def evaluate(
         "env_reset_s": 0.0,
         "env_build_s": 0.0,
     }
-    policy_steps = chunks = 0
+    policy_steps = chunks = reported = 0
     parameter = next(policy.parameters(), None) if isinstance(policy, torch.nn.Module) else None
     device = parameter.device if parameter is not None and parameter.device.type != "cpu" else None
     bar = tqdm(total=len(specs), disable=not progress, unit="ep")
@@ -327,6 +333,10 @@ def evaluate(
                     slots[w] = None
                     bar.update(1)
             timing["env_wait_s"] += time.perf_counter() - t0
+            # after every worker's answer is read, so a callback that stops the loop leaves no worker mid-send
+            while on_episode is not None and reported < len(results):
+                reported += 1
+                on_episode(reported, len(specs))
     finally:
         bar.close()
         pool.close()
@@ -363,9 +373,7 @@ class ExpertReplayPolicy:
     The chunk is normalised with the processor's action stats and padded by repeating the last action.
     """
 
-    def __init__(
-        self, processor: Processor, replan_every: int, horizon: int = 50, state_tol: float = 1e-3
-    ):
+    def __init__(self, processor: Processor, replan_every: int, horizon: int = 50, state_tol: float = 1e-3):
         self.processor, self.replan_every, self.horizon, self.state_tol = (
             processor,
             replan_every,

@@ -56,8 +56,9 @@ DEFAULT_LEVELS = {"object": (0.25, 0.5, 0.75, 1.0), "skill": (0.25, 0.5, 0.75, 1
 
 # finetune_fn(model, data_root, *, guidance, steps, batch_size, seed[, intervene]) -> fine-tuned copy
 FinetuneFn = Callable[..., Pi0Model]
-# evaluate_fn(model, *, extras, intervene, data, tasks (None: the dataset's), condition, episodes, seed)
-#   -> {"successes": int, "episodes": int}
+# evaluate_fn(model, *, extras, intervene, data, tasks (None: the dataset's), condition, episodes, seed
+#   [, progress]) -> {"successes": int, "episodes": int}; `progress(done, total)` (rollouts) is passed only when
+#   the caller of run_cell asked for it, so stand-ins without it still work
 EvaluateFn = Callable[..., dict]
 
 
@@ -256,22 +257,28 @@ def rollout_success(
     condition: str,
     episodes: int,
     seed: int,
+    progress: Callable[[int, int], None] | None = None,
 ) -> dict:
     """Closed-loop success on the built-in suite (`guidedvla.rollout.evaluate`, the checkpoint's processor) on
-    `tasks`, by default the suite tasks the dataset was collected on."""
+    `tasks`, by default the suite tasks the dataset was collected on. `progress(done, total)` is called before
+    the first rollout and after each (it may raise to stop)."""
     from guidedvla import rollout
     from guidedvla.sim.perturb import Perturbation
 
     processor = saved_processor(model.config, extras, "the swept checkpoint")
+    tasks = list(tasks or dataset_tasks(data))
+    if progress is not None:
+        progress(0, len(tasks) * episodes)  # a stop asked for while the cell fine-tuned or measured
     result = rollout.evaluate(
         InterventionPolicy(model, intervene),
         processor,
-        list(tasks or dataset_tasks(data)),
+        tasks,
         [Perturbation.parse(condition)],
         episodes,
         seed=rollout.DEFAULT_EVAL_SEED + seed,
         workers=1,
         progress=False,
+        on_episode=progress,
     )
     row = next(r for r in result.summary() if r["task"] == "all")
     return {"successes": int(row["successes"]), "episodes": int(row["episodes"])}
@@ -323,12 +330,27 @@ def run_cell(
     level: float,
     finetune_fn: FinetuneFn | None = None,
     evaluate_fn: EvaluateFn | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> dict:
-    """Run one cell if it is not done and no live process runs it; returns its stored state."""
+    """Run one cell if it is not done and no live process runs it; returns its stored state.
+
+    `progress(done, total)` follows the cell's rollouts (given to evaluate_fn). It may raise to stop the cell
+    between rollouts: the cell is then marked failed with the error "cancelled" and the exception goes on. Failed,
+    not pending again: the cell's file says what happened to it, the next `claim()` retries it all the same, and
+    a fine-tuned cell resumes after its saved fine-tuning."""
     session = Session.open(session_root)
     cell = session.cell(config.name, cell_params(session, checkpoint, data, config, level))
     if not cell.claim():
         return cell.state()
+    stop: list[BaseException] = []  # what `progress` raised, told apart from the cell's own failures
+
+    def report(done: int, total: int) -> None:
+        try:
+            progress(done, total)
+        except BaseException as err:
+            stop.append(err)
+            raise
+
     try:
         model = load_model(session, checkpoint)
         extras = model_extras(model)
@@ -353,6 +375,7 @@ def run_cell(
             condition=config.condition,
             episodes=config.episodes,
             seed=config.seed,
+            **({"progress": report} if progress is not None else {}),
         )
         k, n = int(outcome["successes"]), int(outcome["episodes"])
         cell.finish(
@@ -368,7 +391,7 @@ def run_cell(
             }
         )
     except BaseException as err:
-        cell.fail(f"{type(err).__name__}: {err}")
+        cell.fail("cancelled" if stop and err is stop[0] else f"{type(err).__name__}: {err}")
         raise
     return cell.state()
 
