@@ -319,7 +319,7 @@ def test_a_sweep_asking_more_rollouts_than_the_slider_offers_is_refused_and_runs
     panel.evaluate_fn = _stand_in_rollouts(calls)
     port = workbench.server.get_port()
     crafted = {  # each value a message can carry, none of which the page's controls offer
-        "Rollouts per cell = 1000000": _set(panel.episodes, 1_000_000),
+        "Rollouts per task = 1000000": _set(panel.episodes, 1_000_000),
         "Factor = '../../etc'": _set(panel.factor, "../../etc"),
         "sweep levels 'nan'": _set(panel.levels, "nan"),
     }
@@ -387,9 +387,10 @@ def test_a_sweep_launched_from_the_page_fills_its_cells_and_curve_once(workbench
         workbench.submit("sweep", lambda job: panel._run(job, panel.config()))
         assert workbench.wait_idle(120)
     assert calls == [(0.0, 2), (1.0, 2)], panel.rows
-    assert [panel.rows[level]["success"] for level in (0.0, 1.0)] == [0.0, 1.0]
-    assert panel.rows[1.0]["quality"]["metric"] == "depth probe R^2"
-    assert len(panel.plot.figure.data[0].x) == 2 and "| 1 | done |" in panel.cells.content
+    (cells,) = panel.rows.values()  # one sweep: depth-inference, 2 rollouts per task (with the 0.5 above)
+    assert [cells[level]["success"] for level in (0.0, 1.0)] == [0.0, 1.0]
+    assert cells[1.0]["quality"]["metric"] == "depth probe R^2"
+    assert len(panel.plot.figure.data[0].x) == len(cells) and "| 1 | done |" in panel.cells.content
 
 
 def test_export_writes_an_rrd_that_rerun_verifies_and_a_keyframe_grid(workbench, tmp_path):
