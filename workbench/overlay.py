@@ -5,7 +5,8 @@ into a G x G raster of patches (P = G^2, `KeyLayout` order). A source pixel belo
 its centre in model coordinates; pixels whose centre falls into padding belong to no patch (value 0). The depth
 heads' Td = g x g tokens come from the depth encoder's feature map (stride s over the model image), area-pooled
 to 2g x 2g and merged 2 x 2 (`TokenMerging2D`); a token's weight is spread over the feature cells its pooling
-averaged, in the pooling's own proportions, then over the pixels of those cells.
+averaged, in the pooling's own proportions, then over the pixels of those cells. A colour bar strip says what the
+colours of a frame's overlay mean, in the units the heat maps are in (x the uniform share).
 """
 
 from __future__ import annotations
@@ -13,11 +14,14 @@ from __future__ import annotations
 import functools
 
 import numpy as np
+from PIL import Image, ImageDraw, ImageFont
 
 from guidedvla.data.annotate import resize_geometry
 
 COLORMAPS = ("viridis", "magma", "inferno", "turbo")
 ABSOLUTE_SATURATION = 4.0  # "absolute" overlays saturate at 4x the uniform share
+BAR_HEIGHT = 40  # pixels of the colour bar strip: caption, gradient with tick marks, tick values
+BAR_TICKS = 5
 
 
 @functools.cache
@@ -100,15 +104,56 @@ def depth_tokens_to_pixels(
     return patches_to_pixels(cell_map.reshape(-1), index)
 
 
+def value_range(heat: np.ndarray, mode: str = "frame") -> tuple[float, float]:
+    """The heat values (x uniform) that `normalise` maps to 0 and to 1: this frame's min and max ("frame"), or 0
+    and `ABSOLUTE_SATURATION` ("absolute")."""
+    if mode == "absolute":
+        return 0.0, ABSOLUTE_SATURATION
+    heat = np.nan_to_num(np.asarray(heat, np.float32))
+    return float(heat.min()), float(heat.max())
+
+
 def normalise(heat: np.ndarray, mode: str = "frame") -> np.ndarray:
     """Scale a heat map to [0, 1]. `heat` is in units of the uniform share (1 = what a token would get if the
     attention were spread evenly): "frame" stretches this frame's own min..max (where attention concentrates),
-    "absolute" saturates at 4x uniform (comparable across frames, heads and checkpoints)."""
+    "absolute" saturates at 4x uniform (comparable across frames, heads and checkpoints); `value_range` says
+    which values became 0 and 1."""
     heat = np.nan_to_num(np.asarray(heat, np.float32))
-    if mode == "absolute":
-        return np.clip(heat / ABSOLUTE_SATURATION, 0, 1)
-    lo, hi = float(heat.min()), float(heat.max())
-    return (heat - lo) / (hi - lo) if hi > lo else np.zeros_like(heat)
+    lo, hi = value_range(heat, mode)
+    return np.clip((heat - lo) / (hi - lo), 0, 1) if hi > lo else np.zeros_like(heat)
+
+
+def bar_ticks(lo: float, hi: float, n: int = BAR_TICKS) -> list[tuple[float, str]]:
+    """(value, label) of the colour bar's ticks: `n` evenly from lo to hi (one when the frame is flat)."""
+    values = [lo] if hi <= lo else np.linspace(lo, hi, n).tolist()
+    return [(v, f"{v:.3g}") for v in values]
+
+
+@functools.cache
+def _font() -> ImageFont.ImageFont | ImageFont.FreeTypeFont:
+    return ImageFont.load_default(size=11)
+
+
+@functools.lru_cache(maxsize=64)
+def colour_bar(width: int, colormap: str, lo: float, hi: float, caption: str) -> np.ndarray:
+    """RGB uint8 [BAR_HEIGHT, width, 3], read-only: `caption` over the colormap's gradient from value lo (left)
+    to hi (right), with `bar_ticks` marked and labelled; lo >= hi (no overlay, or a flat frame) draws the caption
+    alone. Kept for the same arguments (an absolute scale's bar is the same on every frame: text costs ~4 ms)."""
+    canvas = Image.new("RGB", (width, BAR_HEIGHT), "white")
+    draw, font = ImageDraw.Draw(canvas), _font()
+    draw.text((4, 1), caption, fill="black", font=font)
+    if hi > lo:
+        x0, x1 = 6, width - 6  # the gradient spans columns x0..x1-1
+        gradient = colormap_lut(colormap)[np.linspace(0, 255, x1 - x0).round().astype(int)]
+        canvas.paste(Image.fromarray(np.repeat(gradient[None], 10, 0)), (x0, 15))
+        for v, label in bar_ticks(lo, hi):
+            x = x0 + round((v - lo) / (hi - lo) * (x1 - x0 - 1))
+            draw.line([(x, 25), (x, 27)], fill="black")
+            half = draw.textlength(label, font=font) / 2
+            draw.text((min(max(x - half, 1), width - 1 - 2 * half), 27), label, fill="black", font=font)
+    bar = np.asarray(canvas)
+    bar.setflags(write=False)
+    return bar
 
 
 def blend(rgb: np.ndarray, heat01: np.ndarray, colormap: str = "inferno", opacity: float = 0.6) -> np.ndarray:

@@ -61,3 +61,27 @@ def test_outline_is_the_inner_boundary_of_the_mask():
     mask[1:5, 1:5] = 1
     line = overlay.outline(mask)
     assert line.sum() == 12 and not line[2:4, 2:4].any()
+
+
+@pytest.mark.parametrize("mode", ["frame", "absolute"])
+def test_the_colour_bar_range_is_the_one_normalise_applies(mode):
+    heat = np.array([[0.2, 1.0], [3.0, 6.5]], np.float32)
+    lo, hi = overlay.value_range(heat, mode)
+    assert (lo, hi) == pytest.approx((0.2, 6.5) if mode == "frame" else (0.0, overlay.ABSOLUTE_SATURATION))
+    np.testing.assert_allclose(
+        overlay.normalise(heat, mode), np.clip((heat - lo) / (hi - lo), 0, 1), rtol=1e-6
+    )
+
+
+def test_the_colour_bar_spans_the_colormap_under_its_tick_values():
+    bar = overlay.colour_bar(300, "viridis", 0.5, 2.5, "object heads")
+    lut = overlay.colormap_lut("viridis")
+    assert bar.shape == (overlay.BAR_HEIGHT, 300, 3)
+    row = bar[20]  # through the gradient
+    np.testing.assert_array_equal(row[6], lut[0])
+    np.testing.assert_array_equal(row[300 - 7], lut[255])
+    assert [label for _, label in overlay.bar_ticks(0.5, 2.5)] == ["0.5", "1", "1.5", "2", "2.5"]
+    other = overlay.colour_bar(300, "viridis", 0.5, 9.0, "object heads")
+    assert not np.array_equal(bar[27:], other[27:]) and np.array_equal(bar[15:25], other[15:25])
+    flat = overlay.colour_bar(300, "viridis", 1.0, 1.0, "flat")  # no gradient when nothing varies
+    assert (flat[15:] == 255).all()

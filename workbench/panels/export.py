@@ -3,9 +3,11 @@ into the session's recordings/ and figures/ folders."""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 from guidedvla.errors import UserError
+from sessions.layout import FIGURES_DIR, RECORDINGS_DIR
 from workbench import export, inputs
 from workbench.state import resolve_inside
 
@@ -42,9 +44,10 @@ class ExportPanel:
         e = self.ui.view.episode
         name = self.controls.values()["name"].strip() or f"{self.ui.models[0].name}_episode{e:03d}"
         if name.startswith(".") or "/" in name or "\\" in name:
+            root = self.ui.session.root.resolve()
             raise UserError(
                 f"export name {name!r} must be a plain file name (no folders, not starting with a dot); "
-                "the files go into the session's recordings/ and figures/ folders"
+                f"the files go into {root / RECORDINGS_DIR} and {root / FIGURES_DIR}"
             )
         return e, name
 
@@ -68,7 +71,7 @@ class ExportPanel:
         ok, text = export.verify_rrd(path)
         size = path.stat().st_size / 1e6
         verdict = "rrd verify: OK" if ok else f"rrd verify FAILED: {text}"
-        self.result.content = f"wrote `{path}` ({size:.1f} MB) · {verdict}"
+        self.result.content = f"wrote {code(path.name)} ({size:.1f} MB) · {verdict}  \nin {code(path.parent)}"
 
     def _grid(self, job, target: tuple[int, str]) -> None:
         ui, (e, name) = self.ui, target
@@ -80,8 +83,15 @@ class ExportPanel:
             for g in groups
         ]
         self.result.content = (
-            "wrote " + ", ".join(f"`{p.name}`" for p in paths) + f" into `{paths[0].parent}`"
+            "wrote " + ", ".join(code(p.name) for p in paths) + f"  \nin {code(paths[0].parent)}"
         )
+
+
+def code(text: str | Path) -> str:
+    """`text` (a path or file name) as markdown code that wraps after each "/" to fit the panel (inline code
+    would not: a long path ran off its edge); every punctuation mark escaped, so a name is only ever text."""
+    escaped = re.sub(r"([!-/:-@[-`{-~])", r"\\\1", str(text))
+    return "<code>" + escaped.replace("\\/", "/<wbr>") + "</code>"
 
 
 def build(ui) -> ExportPanel:

@@ -1,6 +1,9 @@
-"""Skill: the skill head's distribution over time against the labels, and a linear skill probe run from here."""
+"""Skill: the skill head's distribution over time against the labels, with a marker at the frame on screen, and a
+linear skill probe run from here."""
 
 from __future__ import annotations
+
+import threading
 
 import numpy as np
 import plotly.graph_objects as go
@@ -15,12 +18,15 @@ class SkillPanel:
         gui = ui.gui
         self.ui = ui
         self.plot = gui.add_plotly(go.Figure(), aspect=1.6)
+        self._lock = threading.Lock()  # the figure is rebuilt (records, step) and its marker moved (frames)
+        self._marked: tuple[int, int] | None = None  # (episode, frame) the marker shows; None: no marker
         self.run = gui.add_button(
             "Run linear skill probe", hint="logistic regression on each head group's outputs"
         )
         self.result = gui.add_markdown("")
         self.run.on_click(lambda _: ui.submit("linear skill probe", self._probe))
         ui.record_listeners.append(lambda ui, m: self.refresh(ui) if m == 0 else None)
+        ui.frame_listeners.append(self.follow_frame)
 
     def class_names(self, ui, k: int) -> list[str]:
         names = ui.source.skill_names
@@ -34,32 +40,53 @@ class SkillPanel:
             self.refresh(ui)
 
     def refresh(self, ui) -> None:
-        rec, episode = ui.record(0), ui.episode()
-        fig = go.Figure()
-        step = ui.view.step
-        probs = None if rec is None else skill_probs(rec, step)  # [T, C] at the view's denoising step
-        if probs is not None:
-            names = self.class_names(ui, probs.shape[1])
-            fig.add_trace(
-                go.Heatmap(z=probs.T, y=names, colorscale="Viridis", zmin=0, zmax=1, name="skill head")
-            )
-            if episode.skill_ids is not None:
+        """The timeline of the view's episode at its denoising step, its marker at the view's frame."""
+        with self._lock:
+            rec, episode = ui.record(0), ui.episode()
+            fig = go.Figure()
+            e, t, step = ui.view.episode, ui.view.frame, ui.view.step
+            self._marked = None
+            probs = None if rec is None else skill_probs(rec, step)  # [T, C] at the view's denoising step
+            if probs is not None:
+                names = self.class_names(ui, probs.shape[1])
                 fig.add_trace(
-                    go.Scatter(
-                        x=np.arange(episode.length),
-                        y=[names[i] if i < len(names) else str(i) for i in episode.skill_ids],
-                        mode="lines",
-                        line={"color": "white", "width": 2},
-                        name="label",
-                    )
+                    go.Heatmap(z=probs.T, y=names, colorscale="Viridis", zmin=0, zmax=1, name="skill head")
                 )
-            fig.update_layout(
-                title=f"skill head p(skill | frame) at denoising step {step} vs label", xaxis_title="frame"
-            )
-        else:
-            fig.update_layout(title="no skill head in this checkpoint" if rec is not None else "analysing…")
-        fig.update_layout(margin={"l": 60, "r": 10, "t": 40, "b": 30}, showlegend=False)
-        self.plot.figure = fig
+                if episode.skill_ids is not None:
+                    fig.add_trace(
+                        go.Scatter(
+                            x=np.arange(episode.length),
+                            y=[names[i] if i < len(names) else str(i) for i in episode.skill_ids],
+                            mode="lines",
+                            line={"color": "white", "width": 2},
+                            name="label",
+                        )
+                    )
+                fig.update_layout(
+                    title=f"skill head p(skill | frame) at denoising step {step} vs label",
+                    xaxis_title="frame",
+                )
+                fig.add_vline(x=t, line={"color": "red", "width": 2})  # the frame on screen: `follow_frame`
+                self._marked = (e, t)
+            else:
+                fig.update_layout(
+                    title="no skill head in this checkpoint" if rec is not None else "analysing…"
+                )
+            fig.update_layout(margin={"l": 60, "r": 10, "t": 40, "b": 30}, showlegend=False)
+            self.plot.figure = fig
+
+    def follow_frame(self, ui) -> None:
+        """Move the marker to the frame on screen (after each rendered frame): only when the frame changed, and
+        by moving the one layout shape and sending the same figure again (plotly's JSON of the figure is viser's
+        only update, but the figure is not rebuilt)."""
+        with self._lock:
+            e, t = ui.view.episode, ui.view.frame
+            if self._marked is None or self._marked == (e, t) or self._marked[0] != e:
+                return  # no marker, it is right, or another episode (whose figure `on_episode` builds)
+            fig = self.plot.figure
+            fig.layout.shapes[0].update(x0=t, x1=t)
+            self._marked = (e, t)
+            self.plot.figure = fig
 
     def _probe(self, job) -> None:
         """probes.skill.skill_probes over every episode, on the session's records (the report's)."""

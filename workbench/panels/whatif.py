@@ -89,9 +89,9 @@ class WhatIfPanel:
         change = np.linalg.norm(edited - original, axis=-1)
         start = episode.state[t, :3]
         end_shift = lift.chunk_trajectory(start, edited)[-1] - lift.chunk_trajectory(start, original)[-1]
-        names = [type(e).__name__ for e in edits] or ["no edit"]
+        names = [describe(edit) for edit in edits] or ["no edit"]
         self.result.content = (
-            f"frame {t}, edits: {', '.join(names)}  \n"
+            f"frame {t}, edits: {'; '.join(names)}  \n"
             f"mean |Δa| per step **{change.mean():.4f}**, max {change.max():.4f} (dataset action units)  \n"
             f"end of chunk moves **{100 * np.linalg.norm(end_shift):.2f} cm**"
         )
@@ -107,6 +107,34 @@ class WhatIfPanel:
             margin={"l": 40, "r": 10, "t": 40, "b": 30},
         )
         self.plot.figure = fig
+
+
+def describe(edit) -> str:
+    """An intervention as the result names it: its kind and the parameters it ran with, e.g.
+    "ScaleHeads ×0 (object heads, layers 2,3)", "ClampObjectMass α=0.50 (object heads)", "MixDepth δ=0.25"."""
+
+    def where(heads=None, layers=None, path="auto") -> str:
+        parts = (
+            []
+            if heads is None
+            else [f"{heads} heads" if isinstance(heads, str) else f"heads {listed(heads)}"]
+        )
+        parts += [] if layers is None else [f"layers {listed(layers)}"]
+        parts += [] if path == "auto" else [f"{path} path"]
+        return f" ({', '.join(parts)})" if parts else ""
+
+    def listed(numbers) -> str:
+        return ",".join(map(str, numbers))
+
+    if isinstance(edit, ScaleHeads):
+        return f"ScaleHeads ×{edit.scale:g}" + where(edit.heads, edit.layers, edit.path)
+    if isinstance(edit, ClampObjectMass):
+        return f"ClampObjectMass α={edit.alpha:.2f}" + where(edit.heads, edit.layers, edit.path)
+    if isinstance(edit, MixDepth):
+        return f"MixDepth δ={edit.delta:.2f}"
+    if isinstance(edit, ControlOff):
+        return "ControlOff" + where(layers=edit.layers)
+    raise TypeError(f"no description of a {type(edit).__name__}")
 
 
 def build(ui) -> WhatIfPanel:
