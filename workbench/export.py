@@ -60,6 +60,24 @@ def export_rrd(ui, e: int, path: Path, progress=None) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temp_path_for(path)  # a name `guidedvla sessions gc` removes if this process dies mid-export
     stream.save(str(tmp), default_blueprint=blueprint)
+    try:
+        _log_episode(stream, ui, e, episode, handle, rec, view, camera, progress)
+    except BaseException:  # cancelled or failed: no half-written recording is left behind
+        stream.disconnect()
+        tmp.unlink(missing_ok=True)
+        raise
+    stream.flush()
+    stream.disconnect()
+    return move_into_place(tmp, path)
+
+
+def _log_episode(stream, ui, e, episode, handle, rec, view, camera, progress) -> None:
+    """Every frame of episode e into `stream` (`progress(done, total)` after each; it may raise to stop)."""
+    import rerun as rr
+
+    cams = handle.cameras
+    if camera is not None:
+        H, W = episode.depth.shape[1:]
     stream.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     if camera is not None:
         stream.log(
@@ -123,9 +141,6 @@ def export_rrd(ui, e: int, path: Path, progress=None) -> Path:
         )
         if progress is not None:
             progress(t + 1, episode.length)
-    stream.flush()
-    stream.disconnect()
-    return move_into_place(tmp, path)
 
 
 def rerun_binary() -> Path:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from collections.abc import Callable
 from typing import Any
 
@@ -76,6 +77,14 @@ class Declared:
         return self.kind(value)
 
 
+def plain(text: object) -> str:
+    """`text` as literal text inside a markdown element: viser renders a markdown element's HTML unsanitised,
+    so text that carries anything a browser sent (a name, an error quoting it) has every HTML and markdown
+    character written as an entity: it shows as typed and never becomes markup, a link or a table cell
+    (`html.unescape` gives the text back)."""
+    return re.sub(r"[&<>\\`*_{}\[\]()#+!|~]", lambda m: f"&#{ord(m.group())};", str(text))
+
+
 class Controls:
     """A panel's input controls by name, with what each declared when built (see the module docstring)."""
 
@@ -101,17 +110,22 @@ class Controls:
 
 
 def submit_checked(
-    ui, title: str | Callable[[Any], str], read: Callable[[], Any], job: Callable[[Any, Any], None], key=None
+    ui,
+    title: str | Callable[[Any], str],
+    read: Callable[[], Any],
+    job: Callable[[Any, Any], None],
+    key: str | None = None,
+    result: Any = None,
 ):
     """Run `job(job_handle, read())` on the shared job queue (listed on every page, with progress and cancel);
     returns the `Job`, or None. `read` checks the browser's values (raising UserError); a value it refuses is
     told in the page and nothing is submitted. The job gets the values checked here, not values read again
     later (a message arriving in between cannot change what runs). `title` may name the values
-    (`title(values)`); `key` replaces this client's unfinished job of the same key."""
+    (`title(values)`); `key` and `result` as `ClientView.submit`."""
     try:
         values = read()
     except UserError as err:
         ui.notify(f"{err}; nothing was run")
         return None
     name = title(values) if callable(title) else title
-    return ui.wb.jobs.submit(name, lambda handle: job(handle, values), owner=ui, key=key)
+    return ui.submit(name, lambda handle: job(handle, values), key=key, result=result)

@@ -29,9 +29,10 @@ from probes.extract import EpisodeRecord, StepRecord
 from sessions import Session
 from workbench import overlay
 from workbench.analysis import ModelHandle
+from workbench.inputs import plain
 from workbench.render import Renderer
 from workbench.source import DatasetSource, Episode
-from workbench.worker import Job, JobQueue, Ticket, Worker
+from workbench.worker import Job, JobCancelledError, JobQueue, Ticket, Worker
 
 log = logging.getLogger("workbench")
 
@@ -88,6 +89,7 @@ class Workbench:
         self._analysis: dict[tuple[int, int], tuple[str, str]] = {}  # (m, e) -> (state, error)
         self.renderer = Renderer(self)
         self.clients: dict[int, ClientView] = {}
+        self._gone: set[int] = set()
         self.ensure_records(0, first=True)  # the first overlay is on its way before the page opens
         server.on_client_connect(self._connect)
         server.on_client_disconnect(self._disconnect)
@@ -96,11 +98,16 @@ class Workbench:
 
     def attach(self, target: viser.ClientHandle | viser.ViserServer) -> ClientView:
         """A new `ClientView` with its panels, built on a client's handles (what a connecting browser gets) or on
-        the server's own (one view every client sees; the tests without a browser drive the panels that way)."""
+        the server's own (one view every client sees; the tests without a browser drive the panels that way).
+        A client that leaves while its page is being built is closed as soon as the build ends."""
         ui = ClientView(self, target)
         key = getattr(target, "client_id", -1)
         with self.lock:
-            self.clients[key] = ui
+            if key in self._gone:
+                self._gone.discard(key)
+                ui.closed = True
+            else:
+                self.clients[key] = ui
         ui.start()
         self._clients_changed()
         return ui
@@ -114,8 +121,13 @@ class Workbench:
     def _disconnect(self, client: viser.ClientHandle) -> None:
         with self.lock:
             ui = self.clients.pop(client.client_id, None)
+            if ui is None:
+                self._gone.add(client.client_id)  # left before its page was attached
         if ui is not None:
             ui.close()
+            for job in self.jobs.jobs():  # its own look-ups stop; sweeps fill the shared session: they go on
+                if job.owner is ui and not job.title.startswith("sweep"):
+                    self.jobs.cancel(job.id)
         self._clients_changed()
 
     def views(self) -> list[ClientView]:
@@ -124,8 +136,16 @@ class Workbench:
             return [ui for ui in self.clients.values() if ui.ready]
 
     def _clients_changed(self) -> None:
-        for ui in self.views():
-            ui.panels["status"].show_clients(ui)
+        self.each_view(lambda ui: ui.panels["status"].show_clients(ui))
+
+    def each_view(self, update, views: list[ClientView] | None = None) -> None:
+        """`update(ui)` for each built page (or `views`); one page's failure is logged, never passed on to the
+        shared work that triggered it (an analysis, a job)."""
+        for ui in self.views() if views is None else views:
+            try:
+                update(ui)
+            except Exception:
+                log.error("updating the page of client %s failed", ui.client_id, exc_info=True)
 
     # --- data -------------------------------------------------------------------------------------------------
 
@@ -169,25 +189,29 @@ class Workbench:
     def ensure_records(self, e: int, first: bool = False) -> None:
         """Load episode e's records from the session (what the probe report or an earlier run extracted), or
         compute them in the background (primary model first; `first` puts them before other waiting work)."""
-        jobs = []
         for m, handle in enumerate(self.models):
             if self.record_complete(m, e):
                 continue
             with self.lock:
                 if self._analysis.get((m, e), ("",))[0] in ("queued", "analysing", "failed"):
-                    continue  # a failed analysis runs again on Retry only
+                    continue  # under way (a stopped one is marked "stopped" at once); a failed one waits for Retry
             cached = extract.cached_episode(handle.model, handle.frames, e, self.session, handle.spec)
             if cached is not None:
                 with self.lock:
                     self._records[(m, e)] = cached
                     self._progress[(m, e)] = (cached.num_frames, cached.num_frames)
                 self._record_done(m, e)
-                continue
-            with self.lock:
+        with self.lock:  # atomic with `stop_unwatched`: another client's stop cannot drop what is queued here
+            jobs = []
+            for m in range(len(self.models)):
+                if self.record_complete(m, e):
+                    continue
+                if self._analysis.get((m, e), ("",))[0] in ("queued", "analysing", "failed"):
+                    continue
                 self._analysis[(m, e)] = ("queued", "")
-            jobs.append((f"analyse:{m}:{e}", lambda ticket, m=m: self._analyse(ticket, m, e)))
-        for key, job in reversed(jobs) if first else jobs:
-            self.worker.submit(key, job, first=first)
+                jobs.append((f"analyse:{m}:{e}", lambda ticket, m=m: self._analyse(ticket, m, e)))
+            for key, job in reversed(jobs) if first else jobs:
+                self.worker.submit(key, job, first=first)
         self._status_changed(e)
 
     def retry(self, e: int) -> None:
@@ -201,15 +225,21 @@ class Workbench:
 
     def _analyse(self, ticket: Ticket, m: int, e: int) -> None:
         with self.lock:
+            if ticket.stale:  # stopped before it started
+                return
             self._analysis[(m, e)] = ("analysing", "")
         self._status_changed(e)
 
         def on_batch(done: int, total: int, partial: EpisodeRecord) -> bool:
             with self.lock:
-                self._records[(m, e)] = partial
-                self._progress[(m, e)] = (done, total)
+                if ticket.stale:
+                    return False
+                old = self._records.get((m, e))
+                if old is None or partial.num_frames >= old.num_frames:  # a restart never hides overlays
+                    self._records[(m, e)] = partial
+                    self._progress[(m, e)] = (done, total)
             self._status_changed(e, render=True)
-            return not ticket.stale
+            return True
 
         handle = self.models[m]
         try:
@@ -222,9 +252,7 @@ class Workbench:
                 self._analysis[(m, e)] = ("failed", message)
             self._status_changed(e)
             raise
-        if record is None:  # stopped: no client looks at this episode any more
-            with self.lock:
-                self._analysis[(m, e)] = ("stopped", "")
+        if record is None:  # stopped (`stop_unwatched` marked it; a newer analysis may be queued already)
             self._status_changed(e)
             return
         with self.lock:
@@ -235,17 +263,20 @@ class Workbench:
 
     def _record_done(self, m: int, e: int) -> None:
         self._status_changed(e)
-        for ui in self.views():
-            if ui.view.episode == e:
-                for listener in ui.record_listeners:
-                    listener(ui, m)
+
+        def tell(ui: ClientView) -> None:
+            for listener in ui.record_listeners:
+                listener(ui, m)
+
+        self.each_view(tell, [ui for ui in self.views() if ui.view.episode == e])
 
     def _status_changed(self, e: int, render: bool = False) -> None:
-        for ui in self.views():
-            if ui.view.episode == e:
-                ui.panels["status"].show_progress(ui)
-                if render:
-                    ui.render()
+        def update(ui: ClientView) -> None:
+            ui.panels["status"].show_progress(ui)
+            if render:
+                ui.render()
+
+        self.each_view(update, [ui for ui in self.views() if ui.view.episode == e])
 
     def step_records(self, m: int = 0, progress: Any = None) -> list[StepRecord]:
         """Model m's records of every episode at the first denoising step, as the probe report reads them
@@ -268,14 +299,14 @@ class Workbench:
 
     def stop_unwatched(self) -> None:
         """Stop analyses of episodes no client looks at (their partial records are not saved)."""
-        watched = {ui.view.episode for ui in self.views()}
-        self.worker.cancel(
-            lambda key: key.startswith("analyse:") and int(key.rsplit(":", 1)[1]) not in watched
-        )
         with self.lock:
+            watched = {ui.view.episode for ui in self.views()}
+            self.worker.cancel(
+                lambda key: key.startswith("analyse:") and int(key.rsplit(":", 1)[1]) not in watched
+            )
             for (m, e), (state, _) in list(self._analysis.items()):
-                if state == "queued" and e not in watched:
-                    self._analysis[(m, e)] = ("stopped", "")
+                if state in ("queued", "analysing") and e not in watched:
+                    self._analysis[(m, e)] = ("stopped", "")  # a client that comes back queues it again
 
     # --- jobs and messages ------------------------------------------------------------------------------------
 
@@ -284,12 +315,10 @@ class Workbench:
         return self.jobs.submit(title, fn, owner, key)
 
     def _job_changed(self, job: Job) -> None:
-        if job.state == "failed" and isinstance(job.owner, ClientView):
-            job.owner.notify(f"{job.title} failed: {job.error}", log_it=False)
-        for ui in self.views():
-            panel = ui.panels.get("jobs")
-            if panel is not None:
-                panel.refresh(ui)
+        owner = job.owner
+        if job.state == "failed" and isinstance(owner, ClientView) and not owner.closed:
+            owner.notify(f"{job.title} failed: {job.error}", log_it=False)
+        self.each_view(lambda ui: ui.panels["jobs"].refresh(ui) if "jobs" in ui.panels else None)
 
     def wait_idle(self, timeout: float = 60.0) -> bool:
         """Wait until no analysis and no long job is running or waiting (scripts and tests)."""
@@ -297,8 +326,7 @@ class Workbench:
 
     def notify(self, message: str) -> None:
         """A message on every page (a shared job's failure)."""
-        for ui in self.views():
-            ui.notify(message, log_it=False)
+        self.each_view(lambda ui: ui.notify(message, log_it=False))
         log.warning("%s", message)
 
     def close(self) -> None:
@@ -330,7 +358,11 @@ class ClientView:
         from workbench import panels
 
         panels.build_all(self)
-        self.ready = True
+        with self.lock:
+            self.ready = not self.closed
+        if self.closed:  # the client left while its page was built
+            self.close()
+            return
         self.panels["jobs"].refresh(self)
         self.select_episode(0)
 
@@ -374,8 +406,25 @@ class ClientView:
     def step_records(self, m: int = 0, progress: Any = None) -> list[StepRecord]:
         return self.wb.step_records(m, progress)
 
-    def submit(self, title: str, fn, key: str | None = None) -> Job:
-        return self.wb.submit(title, fn, owner=self, key=key)
+    def submit(self, title: str, fn, key: str | None = None, result: Any = None) -> Job:
+        """A long job of this page: `key` replaces this page's unfinished job of the same key; `result`, the
+        panel's markdown the job writes to, says "cancelled" or "failed: ..." when it ends so (not the last
+        progress text)."""
+
+        def run(job: Job) -> None:
+            try:
+                fn(job)
+            except JobCancelledError:
+                if result is not None:
+                    result.content = f"{plain(title)}: cancelled"
+                raise
+            except Exception as err:
+                if result is not None:
+                    text = str(err) if isinstance(err, UserError) else f"{type(err).__name__}: {err}"
+                    result.content = f"{plain(title)} failed: {plain(text)}"
+                raise
+
+        return self.wb.submit(title, run, owner=self, key=key)
 
     # --- selection ----------------------------------------------------------------------------------------
 
@@ -476,11 +525,23 @@ class ClientView:
             with self.lock:
                 if generation != self._generation:
                     return
-            listener(self)
+            try:
+                listener(self)
+            except Exception as err:  # one panel's failure leaves the others (and the images) drawn
+                log.error("a panel failed to follow frame %d", view.frame, exc_info=True)
+                self.notify(f"a panel failed to follow the frame: {type(err).__name__}: {err}", log_it=False)
+
+    @property
+    def client_id(self) -> int:
+        return getattr(self.target, "client_id", -1)
 
     def close(self) -> None:
-        self.closed, self.ready = True, False
-        for panel in self.panels.values():
+        """Stop this page's threads (playback, 3D); safe to call twice and while the page is being built (the
+        build closes what it made after)."""
+        with self.lock:
+            self.closed, self.ready = True, False
+            panels = list(self.panels.values())
+        for panel in panels:
             if hasattr(panel, "close"):
                 panel.close()
 

@@ -223,6 +223,8 @@ class JobQueue:
             self._stopping = True
             for job in self._jobs:
                 job._cancel.set()
+                if job.state == "queued":
+                    job.state, job.ended = "cancelled", time.monotonic()
             self._lock.notify_all()
 
     def _start_waiting(self) -> None:
@@ -243,19 +245,20 @@ class JobQueue:
         try:
             job._fn(job)
         except JobCancelledError:
-            job.state = "cancelled"
+            job.state = "cancelled"  # it stopped early; a job that finished its work anyway is done
         except UserError as err:
             job.state, job.error = "failed", str(err)
-        except Exception as err:  # a failed job is shown in the list; the queue goes on
+        except BaseException as err:  # a failed job is shown in the list; the queue goes on
             log.error("job %s failed:\n%s", job.title, traceback.format_exc())
             job.state, job.error = "failed", f"{type(err).__name__}: {err}"
         else:
-            job.state = "cancelled" if job.stale else "done"
+            job.state = "done"
         finally:
             job.ended = time.monotonic()
             with self._lock:
                 self._lock.notify_all()
             self._changed(job)
+            job.owner = None  # a finished job keeps no page alive
             self._start_waiting()
 
     def _changed(self, job: Job) -> None:

@@ -106,7 +106,8 @@ def test_each_client_has_its_own_view_and_the_page_counts_them(inputs, tmp_path)
         one, two = sorted(wb.views(), key=lambda ui: id(ui.target))
         assert wait_for(lambda: all("shown" in ui.panels["status"].frame.content for ui in (one, two)))
         assert one.target is not two.target and one.view is not two.view
-        assert one.panels["replay"].frame is not two.panels["replay"].frame  # per-client handles
+        for ui in (one, two):  # the controls live on each client's own GUI, not the server's shared one
+            assert ui.panels["replay"].frame._impl.gui_api is ui.target.gui is not wb.server.gui
         assert wait_for(lambda: "2 clients connected" in one.panels["status"].clients.content)
         page_of = {one: pages[0], two: pages[1]}
         if one.target.client_id > two.target.client_id:
@@ -140,8 +141,10 @@ def test_the_status_says_queued_or_analysing_until_the_overlays_exist(inputs, tm
     wb = open_workbench(inputs, tmp_path / "session")
     ui = wb.attach(wb.server)
     try:
+        assert wb.wait_idle(120)
         gate = threading.Event()
-        wb.worker.submit("hold", lambda ticket: gate.wait(30), first=True)  # the analysis waits behind it
+        wb.worker.submit("hold", lambda ticket: gate.wait(30))  # the worker is busy: episode 1 waits
+        assert wait_for(lambda: wb.worker.busy("hold") and not wb.worker._pending)
         ui.select_episode(1)
         status = ui.panels["status"]
         assert "queued (no overlays yet)" in status.progress.content
@@ -219,7 +222,7 @@ def test_long_jobs_run_beside_each_other_report_progress_and_cancel():
 def test_a_third_job_waits_for_a_free_slot_and_a_keyed_job_replaces_its_predecessor():
     gate = threading.Event()
     queue = JobQueue(max_running=2)
-    first = queue.submit("a", lambda job: gate.wait(10), key="x", owner="me")
+    first = queue.submit("a", lambda job: (gate.wait(10), job.check()), key="x", owner="me")
     second = queue.submit("b", lambda job: gate.wait(10))
     third = queue.submit("c", lambda job: None)
     assert wait_for(lambda: second.state == "running") and third.state == "queued"
@@ -228,4 +231,102 @@ def test_a_third_job_waits_for_a_free_slot_and_a_keyed_job_replaces_its_predeces
     gate.set()
     assert queue.wait_idle(10)
     assert [j.state for j in (second, third, again)] == ["done"] * 3 and first.state == "cancelled"
+    # a cancelled job that finished its work without checking is done, not "cancelled"
+    unchecked = queue.submit("grid", lambda job: time.sleep(0.3))
+    assert wait_for(lambda: unchecked.state == "running") and queue.cancel(unchecked.id)
+    assert queue.wait_idle(10) and unchecked.state == "done"
     queue.stop()
+
+
+def test_leaving_an_episode_and_coming_back_finishes_its_analysis(inputs, tmp_path, monkeypatch):
+    from probes import extract
+
+    real, inside, gate = extract.extract_episode, threading.Event(), threading.Event()
+
+    def held(*args, on_batch=None, **kwargs):  # the first analysis of episode 1 pauses after its first batch
+        def pause(done, total, partial):
+            keep = on_batch(done, total, partial)
+            if args[2] == 1 and not gate.is_set():
+                inside.set()
+                gate.wait(30)
+            return keep
+
+        return real(*args, on_batch=pause, **kwargs)
+
+    monkeypatch.setattr(extract, "extract_episode", held)
+    long = synthetic_dataset(tmp_path / "long", episodes=3, length=40)  # several batches per episode
+    wb = open_workbench((long, *inputs[1:]), tmp_path / "session")
+    ui = wb.attach(wb.server)
+    try:
+        assert wb.wait_idle(120)
+        ui.select_episode(1)
+        assert inside.wait(60) and wb.analysis_state(0, 1)[0] == "analysing"
+        ui.select_episode(2)  # leaves it mid-analysis: stopped at once
+        assert wb.analysis_state(0, 1)[0] == "stopped"
+        ui.select_episode(1)  # and comes back before the stopped job noticed: queued again
+        assert wb.analysis_state(0, 1)[0] == "queued"
+        gate.set()
+        assert wait_for(lambda: wb.record_complete(0, 1) and wb.record_complete(1, 1), 120)
+        assert wb.analysis_state(0, 1)[0] == "analysed"
+    finally:
+        gate.set()
+        wb.close()
+        wb.server.stop()
+
+
+def test_one_pages_failing_panel_does_not_fail_the_shared_analysis(inputs, tmp_path):
+    wb = open_workbench(inputs, tmp_path / "session")
+    ui = wb.attach(wb.server)
+    try:
+
+        def broken(ui):
+            raise RuntimeError("a panel bug")
+
+        ui.frame_listeners.append(broken)
+        ui.record_listeners.append(lambda ui, m: broken(ui))
+        assert wb.wait_idle(120)
+        ui.select_episode(2)
+        assert wait_for(lambda: wb.record_complete(0, 2) and wb.record_complete(1, 2), 120)
+        assert wb.analysis_state(0, 2)[0] == "analysed"
+    finally:
+        wb.close()
+        wb.server.stop()
+
+
+def test_a_client_that_leaves_while_its_page_is_built_leaves_no_threads(inputs, tmp_path):
+    wb = open_workbench(inputs, tmp_path / "session")
+    try:
+        assert wb.wait_idle(120)
+        before = {t.name for t in threading.enumerate()}
+        for _ in range(3):
+            Page(wb.server.get_port()).close()  # connects and leaves at once, often before its page is built
+        assert wait_for(lambda: not wb.clients, 30)
+        time.sleep(1.0)
+        assert wait_for(lambda: not wb.clients)
+        playback = [
+            t for t in threading.enumerate() if t.name == "workbench-playback" and t.name not in before
+        ]
+        assert wait_for(
+            lambda: not [t for t in threading.enumerate() if t.name == "workbench-playback"], 10
+        ), playback
+    finally:
+        wb.close()
+        wb.server.stop()
+
+
+def test_text_a_page_sent_is_shown_as_text_never_as_markup(inputs, tmp_path):
+    import html
+
+    wb = open_workbench(inputs, tmp_path / "session")
+    ui = wb.attach(wb.server)
+    try:
+        evil = "<img src=x onerror=alert(1)> | [link](javascript:alert(1))"
+        job = ui.submit(evil, lambda job: (_ for _ in ()).throw(UserError(f"bad name {evil}")))
+        assert wait_for(lambda: job.finished)
+        table, note = ui.panels["jobs"].table.content, ui.panels["status"].note.content
+        for shown in (table, note):
+            assert "<img" not in shown and "](" not in shown and evil in html.unescape(shown)
+        assert table.count("\n") == 2  # header, rule, one row: the | in the title made no cell
+    finally:
+        wb.close()
+        wb.server.stop()

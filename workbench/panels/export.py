@@ -29,12 +29,16 @@ class ExportPanel:
         self.controls = inputs.Controls(name=self.name)
         self.rrd.on_click(
             lambda _: inputs.submit_checked(
-                ui, lambda t: f"export episode {t[0]} to .rrd", self._target, self._rrd
+                ui, lambda t: f"export episode {t[0]} to .rrd", self._target, self._rrd, result=self.result
             )
         )
         self.grid.on_click(
             lambda _: inputs.submit_checked(
-                ui, lambda t: f"keyframe grids of episode {t[0]}", self._target, self._grid
+                ui,
+                lambda t: f"keyframe grids of episode {t[0]}",
+                self._target,
+                self._grid,
+                result=self.result,
             )
         )
 
@@ -66,6 +70,8 @@ class ExportPanel:
             if done % 10 == 0 or done == total:
                 self.result.content = f"exporting episode {e}: {done}/{total} frames"
                 job.progress(done, total, "frames")
+            else:
+                job.check()
 
         export.export_rrd(ui, e, path, progress)
         ok, text = export.verify_rrd(path)
@@ -76,12 +82,14 @@ class ExportPanel:
     def _grid(self, job, target: tuple[int, str]) -> None:
         ui, (e, name) = self.ui, target
         groups = [g for g in ui.models[0].groups if g != "all"]
-        paths = [
-            export.keyframe_grid(
-                ui, e, self._inside(ui.session.figure_path(f"{name}_keyframes_{g}")), group=g
+        paths = []
+        for i, g in enumerate(groups):
+            job.progress(i, len(groups), f"{g} heads")
+            paths.append(
+                export.keyframe_grid(
+                    ui, e, self._inside(ui.session.figure_path(f"{name}_keyframes_{g}")), group=g
+                )
             )
-            for g in groups
-        ]
         self.result.content = (
             "wrote " + ", ".join(code(p.name) for p in paths) + f"  \nin {code(paths[0].parent)}"
         )

@@ -4,6 +4,7 @@ They run beside the interactive work (scrubbing, overlays, what-if), several at 
 from __future__ import annotations
 
 from workbench import inputs
+from workbench.inputs import plain
 
 TITLE = "Jobs"
 
@@ -22,8 +23,10 @@ class JobsPanel:
 
     def _cancel(self, ui) -> None:
         text = self.controls.read(ui, "pick", "").strip().lstrip("#")
-        if not text.isdigit() or ui.jobs.get(int(text)) is None:
-            self.result.content = f"no job #{text} in the list; type the number of a queued or running job"
+        if not (text.isascii() and text.isdigit() and len(text) < 10) or ui.jobs.get(int(text)) is None:
+            self.result.content = (
+                f"no job #{plain(text)} in the list; type the number of a queued or running job"
+            )
             return
         ok = ui.jobs.cancel(int(text))
         self.result.content = f"cancelling job #{text}" if ok else f"job #{text} has already finished"
@@ -32,7 +35,7 @@ class JobsPanel:
         jobs = ui.jobs.jobs()
         rows = ["| # | job | state |", "|---|---|---|"]
         for job in reversed(jobs):
-            rows.append(f"| {job.id} | {job.title} | {job.describe().split(': ', 1)[1]} |")
+            rows.append(f"| {job.id} | {plain(job.title)} | {plain(job.describe().split(': ', 1)[1])} |")
         self.table.content = "\n".join(rows) if jobs else "no jobs yet"
         ui.panels["status"].show_jobs(ui)
 

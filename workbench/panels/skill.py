@@ -24,7 +24,9 @@ class SkillPanel:
             "Run linear skill probe", hint="logistic regression on each head group's outputs"
         )
         self.result = gui.add_markdown("")
-        self.run.on_click(lambda _: ui.submit("linear skill probe", self._probe))
+        self.run.on_click(
+            lambda _: ui.submit("linear skill probe", self._probe, key="skill-probe", result=self.result)
+        )
         ui.record_listeners.append(lambda ui, m: self.refresh(ui) if m == 0 else None)
         ui.frame_listeners.append(self.follow_frame)
 

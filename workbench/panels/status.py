@@ -4,6 +4,8 @@ running, and the last message."""
 
 from __future__ import annotations
 
+from workbench.inputs import plain
+
 TITLE = "Status"
 
 
@@ -16,7 +18,7 @@ def analysis_text(name: str, state: str, done: int, total: int, error: str) -> s
         else f"{name}: analysing 0/{total} frames (no overlays yet)",
         "queued": f"{name}: queued (no overlays yet)",
         "stopped": f"{name}: stopped at {done}/{total} frames (press Retry to finish)",
-        "failed": f"{name}: analysis failed: {error}",
+        "failed": f"{name}: analysis failed: {plain(error)}",
         "not started": f"{name}: not analysed",
     }[state]
 
@@ -71,9 +73,7 @@ class StatusPanel:
         if not running and not queued:
             self.jobs.content = ""
             return
-        parts = [
-            j.describe().split(": ", 1)[0] + (f" {j.done}/{j.total}" if j.total else "") for j in running
-        ]
+        parts = [f"#{j.id} {plain(j.title)}" + (f" {j.done}/{j.total}" if j.total else "") for j in running]
         self.jobs.content = (
             f"jobs: {len(running)} running ({', '.join(parts)})"
             + (f", {len(queued)} queued" if queued else "")
@@ -81,4 +81,4 @@ class StatusPanel:
         )
 
     def message(self, text: str) -> None:
-        self.note.content = f"⚠ {text}" if text else ""
+        self.note.content = f"⚠ {plain(text)}" if text else ""

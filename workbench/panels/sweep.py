@@ -215,6 +215,13 @@ class SweepPanel:
                     if _LIVE.get(cell.path, (None,))[0] == job.id:
                         del _LIVE[cell.path]
                 self._refresh_all()
+        not_done = [
+            f"{level:g} ({c.state()['status']})"
+            for level, c in zip(config.levels, cells, strict=True)
+            if c.state()["status"] != "done"
+        ]
+        if not_done:  # e.g. a cell another job or process runs, or one that failed: the job says so
+            raise UserError(f"sweep {config.name}: levels {', '.join(not_done)} are not done; see the table")
         job.progress(n, n)
 
     def _show(self) -> None:

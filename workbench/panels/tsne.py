@@ -61,7 +61,9 @@ class TsnePanel:
         ui.scene._websock_interface.queue_message(  # as viser sends plotly.min.js
             _messages.RunJavascriptMessage(source=_CLICK_SCRIPT % {"label": repr(JUMP_LABEL)})
         )
-        self.run.on_click(lambda _: ui.submit("t-SNE of head outputs", self._compute, key="tsne"))
+        self.run.on_click(
+            lambda _: ui.submit("t-SNE of head outputs", self._compute, key="tsne", result=self.info)
+        )
         self.jump.on_update(lambda _: self._jump(self.jump.value))
 
     def _jump(self, text: str) -> None:

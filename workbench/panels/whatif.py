@@ -46,6 +46,7 @@ class WhatIfPanel:
                 self._read,
                 self._compute,
                 key="whatif",
+                result=self.result,
             )
         )
 
