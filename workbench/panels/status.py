@@ -43,15 +43,18 @@ class StatusPanel:
         self.clients.content = f"{n} client{'s' if n != 1 else ''} connected · each has its own view"
 
     def show_frame(self, ui, view) -> None:
-        """The frame on screen and what its images show (the overlay is drawn exactly when the frame is
-        analysed: `Renderer.frame_image`)."""
+        """The frame on screen and what its images show: the overlay is drawn on a checkpoint's images exactly
+        when its record covers the frame (`Renderer.frame_image`); the colour bar under each image says what
+        its own overlay holds (e.g. no depth-head attention on the wrist camera)."""
         T = ui.episodes[view.episode].length
+        shown = ui.models[: 2 if view.compare else 1]
+        missing = [m.name for i, m in enumerate(shown) if not ui.wb.analysed(i, view.episode, view.frame)]
         if not view.show_overlay:
             drawn = "overlay off"
-        elif ui.wb.analysed(0, view.episode, view.frame):
-            drawn = f"overlay: {view.group} heads"
-        else:
+        elif len(missing) == len(shown):
             drawn = "no overlay yet (frame not analysed)"
+        else:
+            drawn = f"overlay: {view.group} heads" + (f" ({missing[0]}: not analysed yet)" if missing else "")
         self.frame.content = f"episode {view.episode} · frame {view.frame} / {T - 1} shown · {drawn}"
 
     def show_progress(self, ui) -> None:
