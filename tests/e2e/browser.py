@@ -8,6 +8,7 @@ end-to-end tests and the scrub benchmark. Recipe and pitfalls: notes/workbench-u
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import re
 import socket
@@ -201,3 +202,64 @@ def scrub_latencies(page, steps: int, total: int, image: str) -> list[float]:
     """Milliseconds, measured in the page, from a keydown on the Frame slider to the moment the status line
     names the new frame and the image labelled `image` has a new src: one per step."""
     return page.evaluate(SCRUB_JS, ["Frame", image, steps, total])
+
+
+def start_scrub(page, steps: int, total: int, image: str) -> None:
+    """`scrub_latencies` started without waiting, so several pages can scrub at the same time (Playwright's
+    sync API waits on one page at a time); `scrub_result` collects it."""
+    page.evaluate(
+        "(args) => { window.__wbScrub = (SCRUB_FN)(args); }".replace("SCRUB_FN", SCRUB_JS),
+        ["Frame", image, steps, total],
+    )
+
+
+def scrub_result(page) -> list[float]:
+    """The latencies of the scrub `start_scrub` started on `page` (waits for it to finish)."""
+    return page.evaluate("() => window.__wbScrub")
+
+
+FIRST_OVERLAY_JS = """(camera) => {
+  // from navigation start (performance.now() = 0): the first moment the image of `camera` changes while the
+  // page says the frame shown has its overlay (the status line's "overlay:", or the primary checkpoint's
+  // analysis line naming it analysed, or analysing with overlays). An image set in the same update as that
+  // text counts; one set before it does not (that was the plain frame).
+  const said = (text, name) => {
+    const at = text.indexOf(name + ': analysing ');
+    return text.includes(' shown · overlay:') || text.includes(name + ': analysed (')
+        || (at >= 0 && text.slice(at, at + 80).includes('frames (overlays on'));
+  };
+  let box = null, src = null, name = null, saidAt = null;
+  window.__wbFirstOverlay = new Promise(done => {
+    new MutationObserver((_, observer) => {
+      if (box === null) {
+        const caption = [...document.querySelectorAll('p, div, span')].find(e => e.children.length === 0
+            && e.textContent.trim().startsWith(camera + ' · '));
+        let n = caption; while (n && !n.querySelector('img')) n = n.parentElement;
+        if (!n) return;
+        box = n; name = caption.textContent.trim().split(' · ')[1].split(' | ')[0];
+      }
+      const img = box.querySelector('img');
+      const changed = img !== null && img.src !== src;
+      if (changed) src = img.src;
+      if (saidAt === null && said(document.body.textContent, name)) saidAt = performance.now();
+      if (saidAt !== null && changed) { observer.disconnect(); done(performance.now()); }
+    }).observe(document, {subtree: true, childList: true, characterData: true, attributes: true,
+                          attributeFilter: ['src']});
+  });
+}"""
+
+
+def watch_first_overlay(page, camera: str) -> None:
+    """Before `page.goto`: have the page note when it first shows camera `camera`'s image with its overlay
+    (`first_overlay_ms` reads it)."""
+    page.add_init_script(f"({FIRST_OVERLAY_JS})({json.dumps(camera)})")
+
+
+def first_overlay_ms(page, timeout: float = 120.0) -> float:
+    """Milliseconds from the navigation's start to the first overlaid image (see `watch_first_overlay`)."""
+    page.wait_for_function("() => window.__wbFirstOverlay !== undefined", timeout=timeout * 1000)
+    return page.evaluate(
+        "(ms) => Promise.race([window.__wbFirstOverlay, new Promise((_, no) => setTimeout("
+        "() => no(new Error('no overlay shown')), ms))])",
+        timeout * 1000,
+    )

@@ -1,15 +1,29 @@
-"""3D: the front camera's depth as a point cloud (RGB or lifted attention), the camera frustum, and the predicted
-action chunk as a hand trajectory beside the expert's (and the compared checkpoint's, and a "what if" edit).
+"""3D: the front camera's depth as a point cloud (RGB or lifted attention), the camera frustum, and the action
+chunk of the frame as hand paths: the expert's, the predicted one, the compared checkpoint's and a "what if" edit.
 
-Playback follows viser's record3d pattern: each frame's nodes (cloud, expert path, predicted paths) are built
-once per episode under `/episode/t{i}` and the timeline only flips which frame is visible, so the browser never
-re-uploads geometry. Any change to the 3D scene makes the browser redraw its canvas, which on a software WebGL
-renderer (headless Chromium, SwiftShader) blocks the page for 150-300 ms; so the 3D view follows the timeline once
-it has rested for REST_S while scrubbing, and at most every PLAY_PERIOD_S during playback, and the camera images
-never wait for it."""
+Each client's scene holds one node per thing drawn, made once when its page is built: one point cloud and, per
+path, one line-segment node with a marker at the chunk's end. Moving along the timeline rewrites their properties
+(the cloud's points and colours, the paths' points), never adds nodes: viser sends only the changed property, and
+the browser refills the cloud's buffers in place, since every frame has the same number of points (a 112 x 112
+depth image: 56 x 56 points, float16 positions and uint8 colours, 28 KB a frame).
+
+Each 3D change makes the browser redraw its canvas for 250 ms of frames (viser's render settle window), and on a
+software WebGL renderer (headless Chromium's SwiftShader, a 1036 x 1000 canvas) one frame holds the page's main
+thread for 70-130 ms: one update costs the page about 0.4 s during which a camera image waits, so the browser
+cannot follow a scrub with 3D. A thread per client therefore updates the 3D view once the timeline has rested
+REST_S, or at most every PLAY_PERIOD_S while playing, the latest frame winning, and always DEFER_S after the
+frame's camera images so that they leave in a websocket flush of their own (viser flushes every 1/60 s): the
+images never wait for the 3D view. Nothing drawn here is lit, so the default lights (their cascaded shadow maps
+cost about 240 ms a frame there) and the environment map are off, and the floor grid is thin lines (viser's
+shaded grid plane costs about 130 ms a frame). benchmarks/bench_workbench_scrub.py measures the result.
+
+Paths that coincide (a what-if that changed nothing, two checkpoints that agree) stay visible: each kind is drawn
+thinner and a few millimetres higher than the one before it, with its own end marker, as the legend says.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 import time
@@ -19,14 +33,90 @@ import numpy as np
 from workbench import inputs, lift, overlay
 
 TITLE = "3D"
-REST_S = 0.3
-PLAY_PERIOD_S = 0.5
+REST_S = 0.5  # scrubbing: the 3D view follows once the timeline has rested this long
+PLAY_PERIOD_S = 1.0  # playing: at most this often
+DEFER_S = 0.025  # after a frame's images: more than viser's 1/60 s flush window
+GRID = (1.5, 0.1, (0.0, 0.6, 0.0), (200, 200, 200))  # size, cell (metres), centre, colour of the floor grid
 MAX_POINTS = 4096  # per frame: depth images larger than 64x64 are subsampled
-COLOURS = {"expert": (40, 200, 80), 0: (255, 140, 0), 1: (60, 120, 255), "whatif": (230, 30, 60)}
+
+
+@dataclasses.dataclass(frozen=True)
+class PathStyle:
+    label: str
+    colour: tuple[int, int, int]
+    thickness: float  # metres
+    lift: float  # metres above the true path, so that coincident paths stay visible
+    marker: str  # viser point shape at the chunk's end
+
+
+PATHS = {
+    "expert": PathStyle("expert", (40, 200, 80), 0.008, 0.0, "square"),
+    "predicted": PathStyle("predicted", (255, 140, 0), 0.0055, 0.002, "circle"),
+    "compared": PathStyle("compared", (60, 120, 255), 0.0035, 0.004, "diamond"),
+    "whatif": PathStyle("what if", (230, 30, 60), 0.002, 0.006, "sparkle"),
+}
 
 
 def _segments(path: np.ndarray) -> np.ndarray:
     return np.stack([path[:-1], path[1:]], 1).astype(np.float32)
+
+
+def grid_lines(size: float, cell: float, centre) -> np.ndarray:
+    """Segments [n, 2, 3] of a square floor grid (z = centre's z)."""
+    ticks = np.arange(-size / 2, size / 2 + cell / 2, cell)
+    lo, hi = np.full_like(ticks, -size / 2), np.full_like(ticks, size / 2)
+    along_x = np.stack([np.stack([lo, ticks], 1), np.stack([hi, ticks], 1)], 1)
+    lines = np.concatenate([along_x, along_x[..., ::-1]])
+    return (np.concatenate([lines, np.zeros((*lines.shape[:2], 1))], -1) + np.asarray(centre)).astype(
+        np.float32
+    )
+
+
+def fixed_cloud(depth: np.ndarray, camera: lift.PinholeCamera, stride: int) -> tuple[np.ndarray, np.ndarray]:
+    """`lift.unproject` with one point per pixel of the stride grid whatever the depth: a pixel without depth
+    repeats the first point that has one, so every frame's cloud has the same length."""
+    points, pixels = lift.unproject(depth, camera, stride)
+    H, W = depth.shape
+    n = len(range(0, H, stride)) * len(range(0, W, stride))
+    if len(points) == 0:
+        return np.repeat(camera.position[None].astype(np.float32), n, 0), np.zeros(n, np.int64)
+    pad = n - len(points)
+    return np.concatenate([points, np.repeat(points[:1], pad, 0)]), np.concatenate(
+        [pixels, pixels[:1].repeat(pad)]
+    )
+
+
+class _Path:
+    """One kind of path: its line segments and the marker at its end."""
+
+    def __init__(self, scene, kind: str, style: PathStyle):
+        self.style = style
+        self.line = scene.add_line_segments(
+            f"/paths/{kind}",
+            np.zeros((1, 2, 3), np.float32),
+            colors=style.colour,
+            thickness=style.thickness,
+            visible=False,
+        )
+        self.end = scene.add_point_cloud(
+            f"/paths/{kind}_end",
+            np.zeros((1, 3), np.float32),
+            colors=style.colour,
+            point_size=0.012,
+            point_shape=style.marker,
+            precision="float32",
+            visible=False,
+        )
+
+    def show(self, path: np.ndarray | None) -> None:
+        """Draw `path` [n, 3] (None or a single point: hide it)."""
+        if path is None or len(path) < 2:
+            self.line.visible = self.end.visible = False
+            return
+        drawn = np.asarray(path, np.float32) + np.array([0, 0, self.style.lift], np.float32)
+        self.line.points = _segments(drawn)
+        self.end.points = drawn[-1:]
+        self.line.visible = self.end.visible = True
 
 
 class ScenePanel:
@@ -36,37 +126,57 @@ class ScenePanel:
         self.live = gui.add_checkbox("Live 3D", True, hint="show the frame's point cloud with the timeline")
         self.colour = gui.add_dropdown("Colour points by", ("rgb", "attention"), initial_value="rgb")
         self.size = gui.add_slider("Point size", min=0.002, max=0.02, step=0.001, initial_value=0.006)
-        self.controls = inputs.Controls(size=self.size, colour=self.colour)
+        self.controls = inputs.Controls(live=self.live, size=self.size, colour=self.colour)
         self.legend = gui.add_markdown(
-            "trajectories: <span style='color:#28c850'>expert</span> · "
-            "<span style='color:#ff8c00'>predicted</span> · <span style='color:#3c78ff'>compared</span> · "
-            "<span style='color:#e61e3c'>what if</span>"
+            "paths of the frame's action chunk, each kind thinner and 2 mm above the one before, so equal paths "
+            "stay visible; the marker is the chunk's end: "
+            + " · ".join(
+                f"<span style='color:#{bytes(s.colour).hex()}'>{s.label} ({s.marker})</span>"
+                for s in PATHS.values()
+            )
         )
-        self.whatif: np.ndarray | None = None  # [A+1, 3] edited trajectory, set by the what-if panel
-        self._lock = threading.RLock()
-        self._episode: int | None = None
-        self._frames: list = []  # per frame: the parent node
-        self._clouds: list = []
-        self._pixels: list[np.ndarray] = []  # per frame: the flat pixel index of each point
-        self._predicted: dict[int, list] = {}  # model -> per-frame path nodes
-        self._shown: int | None = None
+        self.whatif: tuple[int, int, np.ndarray] | None = None  # (episode, frame, path) of the last what-if
+        self._lock = threading.Lock()
         scene = ui.scene
         scene.set_up_direction("+z")
-        scene.add_grid("/grid", width=1.5, height=1.5, cell_size=0.1, position=(0.0, 0.6, 0.0))
-        self._whatif_node = scene.add_line_segments(
-            "/whatif",
-            np.zeros((1, 2, 3), np.float32),
-            colors=COLOURS["whatif"],
-            thickness=0.004,
-            visible=False,
+        scene.configure_default_lights(enabled=False, cast_shadow=False)
+        scene.configure_environment_map(None)
+        size, cell, centre, colour = GRID
+        scene.add_line_segments(
+            "/grid", grid_lines(size, cell, centre), colors=colour, thickness=1.0, thickness_units="screen"
         )
-        self.live.on_update(lambda _: self.show(ui))
-        self.colour.on_update(lambda _: self._repaint(ui))
-        self.size.on_update(lambda _: self._resize())
-        ui.frame_listeners.append(lambda ui: self._wake.set())
-        ui.record_listeners.append(lambda ui, m: self._add_predictions(ui, m))
+        self.cloud = None
+        cam = self.camera(ui)
+        if cam is not None:
+            # the viewer starts behind, above and to the right of the front camera: its frustum in the foreground
+            # on the left, the viewer looking past it at the table
+            ui.set_viewpoint(
+                cam.position - 0.4 * cam.forward + 0.45 * cam.up + 0.5 * cam.right,
+                cam.position + 0.75 * cam.forward + 0.12 * cam.right,
+            )
+            scene.add_camera_frustum(
+                "/front_camera",
+                fov=math.radians(cam.fovy),
+                aspect=cam.width / cam.height,
+                scale=0.03,
+                wxyz=cam.wxyz(),
+                position=cam.position,
+                color=(200, 200, 200),
+            )
+            self.stride = max(1, math.ceil(math.sqrt(cam.width * cam.height / MAX_POINTS)))
+            points, pixels = self._cloud(ui, ui.view.episode, ui.view.frame)
+            self.cloud = scene.add_point_cloud(
+                "/cloud", points, self._colours(ui, ui.view, pixels), point_size=self.size.value
+            )
+        self.paths = {kind: _Path(scene, kind, style) for kind, style in PATHS.items()}
         self._wake = threading.Event()
         self._stop = threading.Event()
+        for control in (self.live, self.colour):
+            control.on_update(lambda _: self._wake.set())
+        self.size.on_update(lambda _: self._resize())
+        self._moved = 0.0  # when the last frame's images were sent (time.monotonic)
+        ui.frame_listeners.append(lambda ui: self._frame_sent())
+        ui.record_listeners.append(lambda ui, m: self._wake.set())
         self._thread = threading.Thread(target=self._follow, args=(ui,), name="workbench-3d", daemon=True)
         self._thread.start()
 
@@ -79,149 +189,95 @@ class ScenePanel:
             ui.wb.camera = lift.front_camera(W, H, ui.source.dataset.info)
         return ui.wb.camera
 
-    # --- building an episode's nodes ---------------------------------------------------------------------
+    # --- what the frame shows ----------------------------------------------------------------------------
 
-    def _build(self, ui) -> None:
-        """Nodes of every frame of the current episode (replacing the previous episode's)."""
-        e, episode, scene = ui.view.episode, ui.episode(), ui.scene
-        for node in self._frames:
-            node.remove()
-        self._frames, self._clouds, self._pixels, self._predicted, self._shown = [], [], [], {}, None
-        cam = self.camera(ui)
-        if cam is not None and not hasattr(self, "_frustum"):
-            # the viewer starts behind and above the front camera, looking where it looks
-            ui.set_viewpoint(
-                cam.position - 0.35 * cam.forward + 0.25 * cam.up, cam.position + 0.8 * cam.forward
-            )
-            self._frustum = scene.add_camera_frustum(
-                "/front_camera",
-                fov=math.radians(cam.fovy),
-                aspect=cam.width / cam.height,
-                scale=0.03,
-                wxyz=cam.wxyz(),
-                position=cam.position,
-                color=(200, 200, 200),
-            )
-        A = ui.models[0].model.config.action_horizon
+    def _cloud(self, ui, e: int, t: int) -> tuple[np.ndarray, np.ndarray]:
+        return fixed_cloud(ui.episode(e).depth[t], ui.wb.camera, self.stride)
+
+    def _colours(self, ui, view, pixels: np.ndarray) -> np.ndarray:
+        """RGB of the front camera, or the selected attention lifted pixel by pixel when asked and analysed."""
+        if self.controls.read(ui, "colour", "rgb") == "attention":
+            heat = ui.renderer.heat(0, 0, view)
+            if heat is not None:
+                lut = overlay.colormap_lut(view.colormap)
+                return lut[(overlay.normalise(heat).reshape(-1)[pixels] * 255).astype(np.uint8)]
+        return ui.episode(view.episode).cameras[ui.models[0].cameras[0]][view.frame].reshape(-1, 3)[pixels]
+
+    def _paths(self, ui, view) -> dict[str, np.ndarray | None]:
+        """Each kind's path on the view's frame (None: nothing to draw)."""
+        episode, t = ui.episode(view.episode), view.frame
         hand = episode.state[:, :3]
-        stride = max(1, math.ceil(math.sqrt(episode.depth[0].size / MAX_POINTS))) if cam is not None else 1
-        rgb = episode.cameras[ui.models[0].cameras[0]]
-        with ui.atomic():
-            for t in range(episode.length):
-                parent = scene.add_frame(f"/episode/t{t}", show_axes=False, visible=False)
-                self._frames.append(parent)
-                if cam is not None:
-                    points, pixels = lift.unproject(episode.depth[t], cam, stride)
-                    self._clouds.append(
-                        scene.add_point_cloud(
-                            f"/episode/t{t}/cloud",
-                            points=points,
-                            colors=rgb[t].reshape(-1, 3)[pixels],
-                            point_size=self.controls.read(ui, "size", 0.006),
-                        )
-                    )
-                    self._pixels.append(pixels)
-                path = hand[t : t + A + 1]
-                if len(path) > 1:
-                    scene.add_line_segments(
-                        f"/episode/t{t}/expert", _segments(path), colors=COLOURS["expert"], thickness=0.004
-                    )
-        self._episode = e
-        for m in range(len(ui.models)):
-            self._add_predictions(ui, m)
-
-    def _add_predictions(self, ui, m: int) -> None:
-        """Predicted-chunk paths of model m on every frame, once its record is complete."""
-        with self._lock:
-            if self._episode != ui.view.episode or m in self._predicted or not ui.record_complete(m):
-                return
-            rec, episode, scene = ui.record(m), ui.episode(), ui.scene
-            hand = episode.state[:, :3]
-            nodes = []
-            for t in range(episode.length):
-                path = lift.chunk_trajectory(hand[t], rec.actions[t])
-                nodes.append(
-                    scene.add_line_segments(
-                        f"/episode/t{t}/predicted{m}",
-                        _segments(path),
-                        colors=COLOURS[m],
-                        thickness=0.004,
-                        visible=m == 0 or ui.view.compare,
-                    )
-                )
-            self._predicted[m] = nodes
+        A = ui.models[0].model.config.action_horizon
+        out: dict[str, np.ndarray | None] = {"expert": hand[t : t + A + 1]}
+        for m, kind in enumerate(("predicted", "compared")):
+            rec = ui.record(m, view.episode) if m < len(ui.models) else None
+            wanted = m == 0 or view.compare
+            out[kind] = (
+                lift.chunk_trajectory(hand[t], rec.actions[t])
+                if wanted and rec and t < rec.num_frames
+                else None
+            )
+        whatif = self.whatif
+        out["whatif"] = whatif[2] if whatif is not None and whatif[:2] == (view.episode, t) else None
+        return out
 
     # --- following the timeline --------------------------------------------------------------------------
 
-    def show(self, ui) -> None:
-        """Make the current frame's nodes the visible ones (a visibility flip; builds the episode if new)."""
-        with self._lock:
-            if self._episode != ui.view.episode:
-                self._build(ui)
-            t = min(ui.view.frame, len(self._frames) - 1)
-            live = bool(self.live.value)
-            with ui.atomic():
-                if self._shown is not None and (self._shown != t or not live):
-                    self._frames[self._shown].visible = False
+    def update(self, ui) -> None:
+        """Send the 3D of the frame on screen: new values of the existing nodes' properties (viser sends only
+        those that changed), computed first and assigned in one atomic batch."""
+        with ui.lock:
+            view = dataclasses.replace(ui.view)
+        live = self.controls.read(ui, "live", True)
+        paths = self._paths(ui, view) if live else dict.fromkeys(PATHS)
+        if self.cloud is not None and live:
+            points, pixels = self._cloud(ui, view.episode, view.frame)
+            colours = self._colours(ui, view, pixels)
+        with self._lock, ui.atomic():
+            if self.cloud is not None:
                 if live:
-                    self._frames[t].visible = True
-                for m, nodes in self._predicted.items():
-                    want = m == 0 or ui.view.compare
-                    if m > 0 and nodes[t].visible != want:
-                        for node in nodes:
-                            node.visible = want
-                if self._whatif_node.visible and self.whatif is None:
-                    self._whatif_node.visible = False
-            self._shown = t if live else None
+                    self.cloud.points, self.cloud.colors = points, colours
+                self.cloud.visible = live
+            for kind, path in paths.items():
+                self.paths[kind].show(path)
 
-    def on_whatif(self, ui, path: np.ndarray | None) -> None:
-        with self._lock:
-            self.whatif = path
-            if path is None:
-                self._whatif_node.visible = False
-            else:
-                self._whatif_node.points = _segments(path)
-                self._whatif_node.visible = True
+    def on_whatif(self, ui, path: np.ndarray | None, at: tuple[int, int] | None = None) -> None:
+        """A what-if chunk's path, drawn on the (episode, frame) `at` it was computed for (default: the one on
+        screen now) and on no other; None removes it."""
+        with ui.lock:
+            where = at if at is not None else (ui.view.episode, ui.view.frame)
+        self.whatif = None if path is None else (*where, np.asarray(path))
+        self._wake.set()
 
-    def _repaint(self, ui) -> None:
-        """Colour the shown frame's cloud by RGB or by the selected attention, lifted pixel by pixel."""
-        with self._lock:
-            if self._shown is None or not self._clouds:
-                return
-            t, cloud, pixels = self._shown, self._clouds[self._shown], self._pixels[self._shown]
-            episode = ui.episode()
-            colours = episode.cameras[ui.models[0].cameras[0]][t].reshape(-1, 3)[pixels]
-            if self.controls.read(ui, "colour", "rgb") == "attention":
-                heat = ui.renderer.heat(0, 0, ui.view)
-                if heat is not None:
-                    lut = overlay.colormap_lut(ui.view.colormap)
-                    colours = lut[(overlay.normalise(heat).reshape(-1)[pixels] * 255).astype(np.uint8)]
-            cloud.colors = colours
+    def _frame_sent(self) -> None:
+        self._moved = time.monotonic()
+        self._wake.set()
 
     def _resize(self) -> None:
         size = self.controls.read(self.ui, "size", 0.006)
-        with self._lock:
-            for cloud in self._clouds:
-                cloud.point_size = size
+        if self.cloud is not None:
+            with self._lock:
+                self.cloud.point_size = size
 
     def _follow(self, ui) -> None:
-        """Follow the timeline: after it rests for REST_S, or every PLAY_PERIOD_S while playing."""
+        """Update the 3D view once the timeline rests REST_S, or every PLAY_PERIOD_S while playing (the latest
+        frame wins), and never sooner than DEFER_S after the frame's images were sent."""
         while not self._stop.is_set():
             if not self._wake.wait(0.5):
                 continue
             if ui.view.playing:
                 time.sleep(PLAY_PERIOD_S)
-                self._wake.clear()
             else:
-                self._wake.clear()
-                while self._wake.wait(REST_S):  # still moving: wait for it to rest
+                while True:
                     self._wake.clear()
+                    if not self._wake.wait(REST_S):
+                        break  # rested
+            time.sleep(max(0.0, self._moved + DEFER_S - time.monotonic()))
+            self._wake.clear()
             if self._stop.is_set():
                 return
             try:
-                self.show(ui)
-                if self.colour.value == "attention":
-                    self._repaint(ui)
+                self.update(ui)
             except Exception as err:  # keep following after a bad frame
                 ui.notify(f"3D update failed: {type(err).__name__}: {err}")
 
