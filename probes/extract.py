@@ -285,7 +285,9 @@ def load_model(session: Session | None, path: str | Path, tokenizer: str | Path 
     (`load_checkpoint`). Do not change its weights in place: fine-tune a copy."""
     path = resolve(path).expanduser().resolve()
     if path.is_file() and path.suffix != ".safetensors":
-        raise UserError(f"checkpoint {path} is not a .safetensors file; checkpoints load through safetensors only")
+        raise UserError(
+            f"checkpoint {path} is not a .safetensors file; checkpoints load through safetensors only"
+        )
     # the tokenizer makes the processor: the same weights with another tokenizer are another model object
     tok = Path(tokenizer).expanduser().resolve() if tokenizer is not None else None
     key = (*_stamp(path), *(_stamp(tok) if tok is not None else ()))
@@ -384,7 +386,9 @@ def frame_noise(seed: int, episode: int, frame: int, horizon: int, action_dim: i
 def batch_noise(model: Pi0Model, seed: int, episode: int, frames: Sequence[int]) -> torch.Tensor:
     """[B, A, action_dim]: `frame_noise` of each frame."""
     cfg = model.config
-    return torch.stack([frame_noise(seed, episode, int(t), cfg.action_horizon, cfg.action_dim) for t in frames])
+    return torch.stack(
+        [frame_noise(seed, episode, int(t), cfg.action_horizon, cfg.action_dim) for t in frames]
+    )
 
 
 def _reduce(model: Pi0Model, rec: Record, layers: list[int]) -> dict[str, torch.Tensor]:
@@ -448,13 +452,13 @@ def recorded_layers(model: Pi0Model, spec: ExtractSpec) -> list[int]:
     depth = model.config.expert.depth
     layers = list(range(depth)) if spec.layers is None else list(spec.layers)
     if not all(0 <= layer < depth for layer in layers):
-        raise UserError(f"extraction layers {layers} are not all among the model's expert layers 0..{depth - 1}")
+        raise UserError(
+            f"extraction layers {layers} are not all among the model's expert layers 0..{depth - 1}"
+        )
     return layers
 
 
-def interventions(
-    spec: ExtractSpec, object_maps: torch.Tensor | None = None
-) -> list[Intervention]:
+def interventions(spec: ExtractSpec, object_maps: torch.Tensor | None = None) -> list[Intervention]:
     """The edits `spec` runs the model under (depth mix, clamped object mass; `object_maps` [B, V, P])."""
     intervene: list[Intervention] = []
     if spec.depth_delta is not None:
@@ -586,6 +590,7 @@ def _compute_episode(
     spec: ExtractSpec,
     progress: bool,
     on_batch: OnBatch | None,
+    first_batch: int | None = None,
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]] | None:
     items = frames.episode_items(episode)
     start, stop = items.start, items.stop
@@ -610,10 +615,15 @@ def _compute_episode(
     def first(done: int) -> dict[str, np.ndarray]:  # views of the first `done` frames: no copy per batch
         return {k: v[:done] for k, v in per_frame.items()} | fixed
 
-    batches = range(start, stop, spec.batch_size)
+    # batch bounds: `first_batch` frames first (a first overlay in a fraction of a batch's time), then batch_size
+    head = (
+        [] if not first_batch or first_batch >= spec.batch_size else [(start, min(start + first_batch, stop))]
+    )
+    rest = head[0][1] if head else start
+    bounds = head + [(b, min(b + spec.batch_size, stop)) for b in range(rest, stop, spec.batch_size)]
     states = None  # the raw states, read once where the chunks need them (delta actions)
-    for b0 in tqdm(batches, desc=f"episode {episode}", disable=not progress, leave=False, unit="batch"):
-        batch = collate(frames, range(b0, min(b0 + spec.batch_size, stop)))
+    for b0, b1 in tqdm(bounds, desc=f"episode {episode}", disable=not progress, leave=False, unit="batch"):
+        batch = collate(frames, range(b0, b1))
         noise = batch_noise(model, spec.seed, episode, batch.frame_index.tolist())
         maps = batch.targets.object_maps * batch.targets.object_valid[..., None]
         out = run_batch(model, batch.observation, noise, spec, maps)
@@ -622,7 +632,7 @@ def _compute_episode(
                 states = raw_states(frames, episode)
             chunk_states = states[b0 - start : b0 - start + len(batch.frame_index)]
             out["actions"] = torch.from_numpy(processor.env_action(out["actions"], chunk_states))
-        lo, hi = b0 - start, min(b0 + spec.batch_size, stop) - start
+        lo, hi = b0 - start, b1 - start
         for key, value in (out | _targets(batch, model)).items():
             if key in ("attn_heads", "depth_heads"):
                 fixed[key] = value.numpy()
@@ -685,17 +695,20 @@ def extract_episode(
     *,
     progress: bool = False,
     on_batch: OnBatch | None = None,
+    first_batch: int | None = None,
 ) -> EpisodeRecord | None:
     """The `EpisodeRecord` of one episode under `model`, computed once and cached in `session` (or read back:
     `cached_episode`). `on_batch` sees the partial record after each batch; when it returns False the
-    extraction stops, nothing is saved and None is returned.
+    extraction stops, nothing is saved and None is returned. `first_batch` frames go first in a batch of their
+    own (the workbench's first overlay); the record differs from one batched by `spec.batch_size` alone by
+    float32 rounding only (batches change the order of sums).
 
     Raises UserError for an episode out of range or a computation that produced NaNs."""
     spec = spec or ExtractSpec()
     cached = cached_episode(model, frames, episode, session, spec)
     if cached is not None:
         return cached
-    computed = _compute_episode(model, frames, episode, spec, progress, on_batch)
+    computed = _compute_episode(model, frames, episode, spec, progress, on_batch, first_batch)
     if computed is None:
         return None
     record = _cache(model, frames, episode, session, spec).save(*computed)

@@ -35,6 +35,9 @@ from workbench.source import DatasetSource, Episode
 from workbench.worker import Job, JobCancelledError, JobQueue, Ticket, Worker
 
 log = logging.getLogger("workbench")
+FIRST_BATCH = (
+    2  # frames analysed first, in a batch of their own: the first overlay comes in ~1/8 of a batch's time
+)
 
 
 @dataclasses.dataclass
@@ -244,7 +247,13 @@ class Workbench:
         handle = self.models[m]
         try:
             record = extract.extract_episode(
-                handle.model, handle.frames, e, self.session, handle.spec, on_batch=on_batch
+                handle.model,
+                handle.frames,
+                e,
+                self.session,
+                handle.spec,
+                on_batch=on_batch,
+                first_batch=FIRST_BATCH,
             )
         except Exception as err:
             message = str(err) if isinstance(err, UserError) else f"{type(err).__name__}: {err}"
@@ -459,11 +468,12 @@ class ClientView:
             if hasattr(panel, "on_frame"):
                 panel.on_frame(self)
 
-    def show_whatif(self, path: np.ndarray | None) -> None:
-        """A what-if chunk's 3D path (None: none) for the panels that draw it (`on_whatif(ui, path)`)."""
+    def show_whatif(self, path: np.ndarray | None, at: tuple[int, int] | None = None) -> None:
+        """A what-if chunk's 3D path (None: none) computed on (episode, frame) `at`, for the panels that draw
+        it (`on_whatif(ui, path, at)`: shown on that frame only)."""
         for panel in self.panels.values():
             if hasattr(panel, "on_whatif"):
-                panel.on_whatif(self, path)
+                panel.on_whatif(self, path, at)
 
     def allowed(self, field: str) -> tuple | None:
         """The values a view field may take (None: any bool / number in range, checked by type)."""

@@ -467,7 +467,7 @@ def test_replay_scene_and_heads_values_the_page_could_not_offer_are_told_and_not
         workbench.notify("")
         asyncio.run(_as_a_page(port, [_set(scene.size, 5.0)]))
         assert _wait_for(lambda: "Point size = 5.0" in note.content), note.content
-        assert all(cloud.point_size <= 0.02 for cloud in scene._clouds)
+        assert scene.cloud.point_size <= 0.02
         workbench.notify("")
         group = workbench.view.group
         asyncio.run(_as_a_page(port, [_set(heads.group, "../../etc")]))

@@ -330,3 +330,30 @@ def test_text_a_page_sent_is_shown_as_text_never_as_markup(inputs, tmp_path):
     finally:
         wb.close()
         wb.server.stop()
+
+
+def test_the_first_frames_are_analysed_in_a_batch_of_their_own(inputs, tmp_path):
+    import numpy as np
+
+    from probes import extract
+    from workbench.state import FIRST_BATCH
+
+    data, guided, _, _ = inputs
+    source = DatasetSource(data)
+    handle = analysis.load_model(guided, source)
+    seen = []
+    first = extract.extract_episode(
+        handle.model,
+        handle.frames,
+        0,
+        Session.open(tmp_path / "a", create=True),
+        handle.spec,
+        on_batch=lambda done, total, partial: seen.append(done),
+        first_batch=FIRST_BATCH,
+    )
+    plain = extract.extract_episode(
+        handle.model, handle.frames, 0, Session.open(tmp_path / "b", create=True), handle.spec
+    )
+    assert seen == [FIRST_BATCH, LENGTH]  # the first overlay waits for 2 frames, not a whole batch
+    np.testing.assert_allclose(first.actions, plain.actions, rtol=1e-4, atol=1e-5)  # float32 rounding only
+    np.testing.assert_allclose(first.attn.astype(np.float32), plain.attn.astype(np.float32), atol=2e-3)

@@ -22,6 +22,9 @@ def build_all(ui) -> None:
 
     ui.panels["status"] = status.StatusPanel(ui)
     ui.panels["cameras"] = cameras.CamerasPanel(ui)
+    # the first frame goes out before the tabs: their plotly figures make the browser evaluate plotly.min.js
+    # (3-4 s of its main thread in headless Chromium), which would otherwise come before the first image
+    ui.render()
     tabs = ui.gui.add_tab_group()
     for name, module in [
         ("replay", replay),

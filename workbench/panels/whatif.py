@@ -96,7 +96,7 @@ class WhatIfPanel:
             f"mean |Δa| per step **{change.mean():.4f}**, max {change.max():.4f} (dataset action units)  \n"
             f"end of chunk moves **{100 * np.linalg.norm(end_shift):.2f} cm**"
         )
-        ui.show_whatif(lift.chunk_trajectory(start, edited) if edits else None)
+        ui.show_whatif(lift.chunk_trajectory(start, edited) if edits else None, at=(e, t))
         fig = go.Figure()
         dims = ["dx", "dy", "dz", "grip"][: original.shape[1]]
         for d, name in enumerate(dims):
