@@ -24,7 +24,7 @@ from guidedvla.cli import (
     positive_int,
 )
 from guidedvla.errors import UserError
-from probes.embed import DEFAULT_TSNE
+from probes.embed import DEFAULT_TSNE, TSNE_METHODS
 from probes.extract import ExtractSpec, extract, load_model, open_frames
 from probes.sweep import DEFAULT_LEVELS, FACTORS, SweepConfig, run_sweep
 from sessions import Session
@@ -158,7 +158,13 @@ def probe_parser() -> argparse.ArgumentParser:
     rep.add_argument(
         "--keyframe-episode", type=non_negative_int, help="episode of the keyframe grid (default: the first)"
     )
-    rep.add_argument("--tsne", default=DEFAULT_TSNE, choices=["opentsne", "sklearn"])
+    rep.add_argument(
+        "--tsne",
+        default=DEFAULT_TSNE,
+        choices=TSNE_METHODS,
+        help=f"t-SNE implementation (default {DEFAULT_TSNE}: openTSNE's objective with exact neighbours, a faster "
+        "FFT repulsion and a shorter schedule; opentsne: openTSNE's defaults)",
+    )
     rep.add_argument(
         "--step", default="first", help="denoising step the probes read: first (t=1), mean, or an index"
     )

@@ -103,7 +103,11 @@ class TsnePanel:
                         feats.append(record.head_out[t, row, h])
                         meta.append((record.episode, t, h, names[h]))
         self.info.content = f"t-SNE of {len(feats)} head outputs (every {stride} frames)…"
-        xy = tsne(np.stack(feats))
+        def embedding(done: int, total: int) -> None:  # raises once the job is cancelled: openTSNE stops
+            self.info.content = f"t-SNE of {len(feats)} head outputs: iteration {done}/{total}…"
+            job.progress(done, total, "t-SNE iterations")
+
+        xy = tsne(np.stack(feats), progress=embedding)
         job.check()
         fig = go.Figure()
         for group in dict.fromkeys(m[3] for m in meta):
