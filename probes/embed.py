@@ -78,6 +78,11 @@ def tsne(
     x = np.ascontiguousarray(features, dtype=np.float32)
     if x.ndim != 2 or len(x) < 4:
         raise UserError(f"t-SNE needs a [points, dims] array of at least 4 points; got shape {x.shape}")
+    if not np.isfinite(x).all() or np.ptp(x, 0).max() == 0:
+        raise UserError(
+            "t-SNE needs finite features that are not all the same point; these head outputs are "
+            + ("not finite" if not np.isfinite(x).all() else "identical")
+        )
     # at most (M - 1) / 3, the most openTSNE's 3 x perplexity neighbours allow
     perplexity = float(min(30.0, max(2.0, (len(x) - 1) / 3.5), (len(x) - 1) / 3))
     if method == "fft":
@@ -164,12 +169,13 @@ def _exact_neighbours(x: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     in blocks of rows (10k x 16 on one thread: ~1 s, against 7.6 s for openTSNE's approximate Annoy index)."""
     import torch
 
-    points = torch.from_numpy(x)
-    squares = (points * points).sum(1)
     exact = x.astype(np.float64)
+    exact -= exact.mean(0)  # a shared offset would cost the float32 ranking its precision
+    points = torch.from_numpy(exact.astype(np.float32))
+    squares = (points * points).sum(1)
     indices = np.empty((len(x), k), dtype=np.int64)
     distances = np.empty((len(x), k))
-    block = max(1, 2**24 // len(x))
+    block = max(1, min(2**24 // len(x), 2**23 // (k * x.shape[1])))  # scores and the float64 re-sort bounded
     for start in range(0, len(x), block):
         rows = slice(start, min(start + block, len(x)))
         # |a - b|^2 less |a|^2, which is the same along a row: ranks the candidates as the distance does

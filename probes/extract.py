@@ -616,9 +616,8 @@ def _compute_episode(
         return {k: v[:done] for k, v in per_frame.items()} | fixed
 
     # batch bounds: `first_batch` frames first (a first overlay in a fraction of a batch's time), then batch_size
-    head = (
-        [] if not first_batch or first_batch >= spec.batch_size else [(start, min(start + first_batch, stop))]
-    )
+    small = 0 < (first_batch or 0) < spec.batch_size and stop > start
+    head = [(start, min(start + first_batch, stop))] if small else []
     rest = head[0][1] if head else start
     bounds = head + [(b, min(b + spec.batch_size, stop)) for b in range(rest, stop, spec.batch_size)]
     states = None  # the raw states, read once where the chunks need them (delta actions)

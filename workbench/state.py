@@ -366,7 +366,11 @@ class ClientView:
     def start(self) -> None:
         from workbench import panels
 
-        panels.build_all(self)
+        try:
+            panels.build_all(self)
+        except BaseException:
+            self.close()  # what was built (threads) stops with the page
+            raise
         with self.lock:
             self.ready = not self.closed
         if self.closed:  # the client left while its page was built

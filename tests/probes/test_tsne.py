@@ -88,3 +88,25 @@ def test_too_few_points_and_an_unknown_method_are_user_errors():
         tsne(np.zeros((3, 16), np.float32))
     with pytest.raises(UserError, match="fft, opentsne, sklearn"):
         tsne(clusters(20)[0], "umap")
+
+
+def test_identical_or_non_finite_points_are_user_errors_not_nan_or_a_crash():
+    with pytest.raises(UserError, match="identical"):
+        tsne(np.ones((100, 8), np.float32))
+    bad = np.random.default_rng(0).normal(size=(50, 8)).astype(np.float32)
+    bad[3, 2] = np.nan
+    with pytest.raises(UserError, match="not finite"):
+        tsne(bad)
+
+
+def test_exact_neighbours_stay_exact_under_a_shared_offset():
+    from probes.embed import _exact_neighbours
+
+    x = (100 + 0.01 * np.random.default_rng(0).normal(size=(800, 16))).astype(np.float32)
+    found, _ = _exact_neighbours(x, 10)
+    exact = x.astype(np.float64)
+    d = ((exact[:, None] - exact[None]) ** 2).sum(-1)
+    np.fill_diagonal(d, np.inf)
+    truth = np.argsort(d, 1)[:, :10]
+    recall = np.mean([len(set(a) & set(b)) / 10 for a, b in zip(found, truth, strict=True)])
+    assert recall > 0.99  # float32 ranking of |b|^2 - 2ab around the offset 100 found 2% of them

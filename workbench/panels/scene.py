@@ -200,7 +200,7 @@ class ScenePanel:
             heat = ui.renderer.heat(0, 0, view)
             if heat is not None:
                 lut = overlay.colormap_lut(view.colormap)
-                return lut[(overlay.normalise(heat).reshape(-1)[pixels] * 255).astype(np.uint8)]
+                return lut[(overlay.normalise(heat, view.normalise).reshape(-1)[pixels] * 255).astype(np.uint8)]
         return ui.episode(view.episode).cameras[ui.models[0].cameras[0]][view.frame].reshape(-1, 3)[pixels]
 
     def _paths(self, ui, view) -> dict[str, np.ndarray | None]:
@@ -267,10 +267,11 @@ class ScenePanel:
                 continue
             if ui.view.playing:
                 time.sleep(PLAY_PERIOD_S)
-            else:
-                while True:
+            else:  # wait for the timeline to rest, but never longer than a play period (playback, analysis)
+                deadline = time.monotonic() + PLAY_PERIOD_S
+                while not ui.view.playing and time.monotonic() < deadline:
                     self._wake.clear()
-                    if not self._wake.wait(REST_S):
+                    if not self._wake.wait(min(REST_S, max(0.0, deadline - time.monotonic()))):
                         break  # rested
             time.sleep(max(0.0, self._moved + DEFER_S - time.monotonic()))
             self._wake.clear()
