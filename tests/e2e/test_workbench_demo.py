@@ -18,6 +18,7 @@ import pytest
 
 from guidedvla.demo import ASSETS
 from tests.e2e import browser
+from workbench import export
 
 ARTIFACTS = Path(__file__).resolve().parents[2] / "test-artifacts" / "e2e-demo"
 FRAME = re.compile(r"episode (\d+) · frame (\d+) / (\d+) shown · ([^\n]*)")
@@ -81,6 +82,9 @@ def test_demo_two_clients_every_tab(tmp_path):
         browser.serve(["--demo", "--session", str(session)], log=ARTIFACTS / "app.log") as url,
         browser.chromium(tmp_path / "chromium") as a,
     ):
+        external: list[str] = []  # the page loads nothing from outside this machine
+        local = ("http://127.0.0.1", "ws://127.0.0.1", "data:", "blob:")
+        a.context.on("request", lambda r: None if r.url.startswith(local) else external.append(r.url))
         a.goto(url)
         browser.wait_text(a, "pick-place")  # the first demo episode, with its instruction
         browser.wait_text(a, "guidedvla: analysed", timeout=120)
@@ -136,6 +140,8 @@ def test_demo_two_clients_every_tab(tmp_path):
         browser.click_tab(a, "Export")
         browser.click_button(a, "Export episode to .rrd")
         browser.wait_text(a, "rrd verify: OK", timeout=120)
+        browser.click_button(a, "Save keyframe grid PNGs")
+        browser.wait_text(a, "_keyframes_object.png", timeout=120)
         a.screenshot(path=ARTIFACTS / "06_export.png")
         browser.click_tab(a, "Jobs")
         assert re.search(r"sweep depth-inference[^\n]*running", a.inner_text("body")), (
@@ -179,3 +185,9 @@ def test_demo_two_clients_every_tab(tmp_path):
         assert shown(b)[:2] == (1, 2)  # the jump moved a only
         b.close()
         browser.wait_text(a, "1 client connected")
+    assert external == []
+    (recording,) = (session / "recordings").glob("*.rrd")
+    ok, text = export.verify_rrd(recording)  # checked here too, not only as the page reports it
+    assert ok, text
+    grids = sorted(p.name.rsplit("_", 1)[-1] for p in (session / "figures").glob("*_keyframes_*.png"))
+    assert grids == ["depth.png", "free.png", "object.png", "skill.png"]
