@@ -17,6 +17,7 @@ import collections
 import dataclasses
 import logging
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +36,7 @@ from workbench.source import DatasetSource, Episode
 from workbench.worker import Job, JobCancelledError, JobQueue, Ticket, Worker
 
 log = logging.getLogger("workbench")
+FIRST_FRAME_GAP_S = 0.15  # between a page's first frame and the rest of its page (`flush_first_frame`)
 FIRST_BATCH = (
     2  # frames analysed first, in a batch of their own: the first overlay comes in ~1/8 of a batch's time
 )
@@ -395,6 +397,14 @@ class ClientView:
 
     def atomic(self):
         return self.target.atomic()
+
+    def flush_first_frame(self) -> None:
+        """Send what is queued for this client now, and give its page a moment to draw it before more comes: the
+        browser handles a websocket batch in one go, so a first frame batched with the tabs' plotly.min.js would
+        show only after the 3-4 s that script takes to evaluate in headless Chromium."""
+        if isinstance(self.target, viser.ClientHandle):
+            self.target.flush()
+            time.sleep(FIRST_FRAME_GAP_S)
 
     def set_viewpoint(self, position, look_at) -> None:
         """Where this client's 3D camera starts (the server's initial camera for a server-wide view)."""

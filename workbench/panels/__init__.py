@@ -25,6 +25,7 @@ def build_all(ui) -> None:
     # the first frame goes out before the tabs: their plotly figures make the browser evaluate plotly.min.js
     # (3-4 s of its main thread in headless Chromium), which would otherwise come before the first image
     ui.render()
+    ui.flush_first_frame()
     tabs = ui.gui.add_tab_group()
     for name, module in [
         ("replay", replay),
