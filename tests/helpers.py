@@ -117,3 +117,13 @@ def write_openpi_norm_stats(checkpoint_dir, repo: str, state, actions) -> Path:
 # fingers (one constant, std 0: openpi divides by its eps alone); actions = 6 deltas + gripper
 LIBERO_STATE = ([0.1, -0.2, 1.5, 3.0, 0.0, -1.0, 0.02, -0.02], [0.3, 0.2, 0.1, 1.0, 0.5, 0.7, 0.01, 0.0])
 LIBERO_ACTIONS = ([0.01, 0.0, -0.03, 0.0, 0.0, 0.001, -0.2], [0.3, 0.4, 0.5, 0.03, 0.05, 0.07, 0.98])
+
+
+def wait_for(condition, timeout: float = 20.0, period: float = 0.05) -> bool:
+    """Poll `condition()` until it holds or `timeout` seconds pass; its last value (for `assert wait_for(...)`)."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while not condition() and time.monotonic() < deadline:
+        time.sleep(period)
+    return bool(condition())

@@ -31,7 +31,9 @@ LIBERO_INSTRUCTIONS = SP_SENTENCES[:2]  # words the test SentencePiece model was
 OFFICIAL_REPO = "physical-intelligence/libero"  # the assets/<repo> folder of the official checkpoint
 
 
-def synthetic_episode(seed: int, length: int, size: int = SIZE, libero: bool = False) -> dict[str, np.ndarray]:
+def synthetic_episode(
+    seed: int, length: int, size: int = SIZE, libero: bool = False
+) -> dict[str, np.ndarray]:
     """One episode's frames; `libero`: state, actions and skill ids in LIBERO's layout (`libero_features`)."""
     rng = np.random.default_rng(seed)
     T = length
@@ -173,8 +175,29 @@ def pi05_checkpoints(folder: Path, data: Path) -> tuple[Path, Path]:
     train_depth_encoder(data, depth, steps=2, batch_size=4, progress=False)
     out = {}
     for name, variant in (("guided05", "all"), ("pi05", "pi0")):
-        cfg = load_train_config("smoke", model="tiny05", variant=variant, threads=1,
-                                depth_encoder=str(depth) if variant == "all" else None)
+        cfg = load_train_config(
+            "smoke",
+            model="tiny05",
+            variant=variant,
+            threads=1,
+            depth_encoder=str(depth) if variant == "all" else None,
+        )
         out[name] = folder / f"{name}.safetensors"
         shutil.copy(train(cfg, data, folder / "runs" / name, progress=False), out[name])
     return out["guided05"], out["pi05"]
+
+
+def open_workbench(data: Path, checkpoints: list[Path], session: Path):
+    """A `workbench.state.Workbench` on a real viser server (a free port) over the dataset `data` with
+    `checkpoints` loaded in order (the first is the primary); no page yet: `.attach(wb.server)` gives one on the
+    server's own handles, a websocket client gets its own."""
+    from sessions import Session
+    from tests.e2e import browser
+    from workbench import analysis, app
+    from workbench.source import DatasetSource
+    from workbench.state import Workbench
+
+    source = DatasetSource(data)
+    models = [analysis.load_model(path, source) for path in checkpoints]
+    server = app.start_server("127.0.0.1", browser.free_port(), verbose=False)
+    return Workbench(server, source, models, Session.open(session, create=True))

@@ -18,12 +18,12 @@ from websockets.exceptions import InvalidStatus
 
 from guidedvla.capture import ScaleHeads
 from guidedvla.errors import UserError
-from sessions import Session
-from tests.e2e import browser
+from tests.e2e import browser, builders
 from tests.e2e.builders import checkpoints, synthetic_dataset
+from tests.helpers import wait_for
 from workbench import analysis, app, export
 from workbench.source import DatasetSource
-from workbench.state import Workbench, resolve_inside
+from workbench.state import resolve_inside
 from workbench.worker import Worker
 
 LENGTH = 6
@@ -39,11 +39,8 @@ def inputs(tmp_path_factory):
 
 def open_workbench(inputs, session_dir):
     data, guided, pi0, _ = inputs
-    source = DatasetSource(data)
-    models = [analysis.load_model(guided, source), analysis.load_model(pi0, source)]
-    server = app.start_server("127.0.0.1", browser.free_port(), verbose=False)
-    wb = Workbench(server, source, models, Session.open(session_dir, create=True))
-    return wb.attach(server)  # the panels on the server's own handles: one view, driven without a browser
+    wb = builders.open_workbench(data, [guided, pi0], session_dir)
+    return wb.attach(wb.server)  # the panels on the server's own handles: one view, driven without a browser
 
 
 @pytest.fixture(scope="module")
@@ -97,13 +94,6 @@ def _origin_verdict(port: int, origin: str | None) -> int:
 def _set(handle, value):
     """The message a page sends when the user (or a script) sets `handle` to `value` (a button: clicks it)."""
     return _messages.GuiUpdateMessage(handle._impl.uuid, {"value": value})
-
-
-def _wait_for(condition, timeout: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while not condition() and time.monotonic() < deadline:
-        time.sleep(0.05)
-    return condition()
 
 
 def test_websocket_refuses_other_web_pages_and_accepts_the_apps_own():
@@ -244,11 +234,18 @@ def test_a_cancelled_job_stops_and_waiting_ones_are_dropped():
 def test_episode_records_have_the_documented_axes(workbench):
     rec, handle = workbench.record(0, 0), workbench.models[0]
     cfg = handle.model.config
-    K, L, N = cfg.num_steps, len(handle.layers), cfg.expert.num_heads  # the workbench records the guided layers
+    K, L, N = (
+        cfg.num_steps,
+        len(handle.layers),
+        cfg.expert.num_heads,
+    )  # the workbench records the guided layers
     assert rec.attn.shape == (LENGTH, K, L, N, cfg.num_cameras, cfg.tokens_per_view)
     assert rec.depth_attn.shape == (LENGTH, K, L, N, handle.model.guidance.depth_grid**2)
     assert rec.actions.shape == (LENGTH, cfg.action_horizon, 4)  # un-normalised to the dataset's 4 dims
-    assert rec.layers == list(handle.layers) == list(handle.model.guided_layers) and rec.num_layers == cfg.expert.depth
+    assert (
+        rec.layers == list(handle.layers) == list(handle.model.guided_layers)
+        and rec.num_layers == cfg.expert.depth
+    )
     guided_rows = [rec.layers.index(layer) for layer in handle.model.guided_layers]
     depth = rec.depth_attn[:, :, guided_rows][:, :, :, [4, 5]].astype(np.float32)
     np.testing.assert_allclose(depth.sum(-1), 1.0, rtol=3e-3)  # float16
@@ -326,13 +323,13 @@ def test_a_sweep_asking_more_rollouts_than_the_slider_offers_is_refused_and_runs
     try:
         for expected, message in crafted.items():
             asyncio.run(_as_a_page(port, [message, _set(panel.launch, True)], f"http://127.0.0.1:{port}"))
-            assert _wait_for(lambda e=expected: e in note.content), note.content
+            assert wait_for(lambda e=expected: e in note.content), note.content
             assert "nothing was run" in note.content
             assert workbench.wait_idle(10) and calls == [] and panel.rows == {}
             panel.episodes.value, panel.factor.value, panel.levels.value = 2, "depth", "0, 0.5, 1"
         # the same path with values the page offers does launch (the crafted clicks reached the handler)
         asyncio.run(_as_a_page(port, [_set(panel.levels, "0.5"), _set(panel.launch, True)]))
-        assert _wait_for(lambda: bool(calls)) and workbench.wait_idle(120)
+        assert wait_for(lambda: bool(calls)) and workbench.wait_idle(120)
         assert calls[0][0] == 0.5
     finally:
         panel.levels.value = "0, 0.5, 1"
@@ -350,7 +347,7 @@ def test_what_if_values_the_page_could_not_offer_compute_nothing(workbench):
             (panel.zero, "../../etc", "Zero head group = '../../etc'", "none"),
         ]:
             asyncio.run(_as_a_page(port, [_set(handle, value), _set(panel.run, True)]))
-            assert _wait_for(lambda e=expected: e in note.content), note.content
+            assert wait_for(lambda e=expected: e in note.content), note.content
             assert workbench.wait_idle(10) and panel.result.content == before
             handle.value = reset
     finally:
@@ -363,14 +360,14 @@ def test_export_names_from_the_browser_stay_inside_the_session(workbench, tmp_pa
     try:
         for name in ("../../escaped", "sub/../../x", ".hidden", "/tmp/abs"):
             asyncio.run(_as_a_page(port, [_set(panel.name, name), _set(panel.rrd, True)]))
-            assert _wait_for(lambda: "must be a plain file name" in note.content), note.content
+            assert wait_for(lambda: "must be a plain file name" in note.content), note.content
             workbench.notify("")
         outside = tmp_path / "victim.rrd"  # a link planted in recordings/ does not lead the export out
         outside.write_bytes(b"keep")
         recordings.mkdir(parents=True, exist_ok=True)
         (recordings / "planted.rrd").symlink_to(outside)
         asyncio.run(_as_a_page(port, [_set(panel.name, "planted"), _set(panel.rrd, True)]))
-        assert _wait_for(lambda: "is not a name inside" in note.content), note.content
+        assert wait_for(lambda: "is not a name inside" in note.content), note.content
         assert workbench.wait_idle(10) and outside.read_bytes() == b"keep"
         assert not list(workbench.session.root.parent.glob("escaped*"))
     finally:
@@ -462,16 +459,16 @@ def test_replay_scene_and_heads_values_the_page_could_not_offer_are_told_and_not
     try:
         # the playback thread reads the speed: a crafted one is told once and reset, and playback survives
         asyncio.run(_as_a_page(port, [_set(replay.speed, "abc")]))
-        assert _wait_for(lambda: "Speed = 'abc'" in note.content), note.content
-        assert _wait_for(lambda: replay.speed.value == "1x") and replay._thread.is_alive()
+        assert wait_for(lambda: "Speed = 'abc'" in note.content), note.content
+        assert wait_for(lambda: replay.speed.value == "1x") and replay._thread.is_alive()
         workbench.notify("")
         asyncio.run(_as_a_page(port, [_set(scene.size, 5.0)]))
-        assert _wait_for(lambda: "Point size = 5.0" in note.content), note.content
+        assert wait_for(lambda: "Point size = 5.0" in note.content), note.content
         assert scene.cloud.point_size <= 0.02
         workbench.notify("")
         group = workbench.view.group
         asyncio.run(_as_a_page(port, [_set(heads.group, "../../etc")]))
-        assert _wait_for(lambda: "not one of the values this page offers" in note.content), note.content
+        assert wait_for(lambda: "not one of the values this page offers" in note.content), note.content
         assert workbench.view.group == group and "../../etc" not in heads.head.options
     finally:
         replay.speed.value, scene.size.value, heads.group.value = "1x", 0.006, workbench.view.group

@@ -13,9 +13,10 @@ from websockets.asyncio.client import connect
 
 from guidedvla.errors import UserError
 from sessions import Session
-from tests.e2e import browser
+from tests.e2e import builders
 from tests.e2e.builders import checkpoints, synthetic_dataset
-from workbench import analysis, app
+from tests.helpers import wait_for
+from workbench import analysis
 from workbench.panels.status import analysis_text
 from workbench.source import DatasetSource
 from workbench.state import Workbench
@@ -74,13 +75,6 @@ class Page:
         assert self.closed.wait(10)
 
 
-def wait_for(condition, timeout: float = 20.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while not condition() and time.monotonic() < deadline:
-        time.sleep(0.05)
-    return bool(condition())
-
-
 @pytest.fixture(scope="module")
 def inputs(tmp_path_factory):
     root = tmp_path_factory.mktemp("clients")
@@ -91,10 +85,7 @@ def inputs(tmp_path_factory):
 
 def open_workbench(inputs, session_dir) -> Workbench:
     data, guided, pi0, _ = inputs
-    source = DatasetSource(data)
-    models = [analysis.load_model(guided, source), analysis.load_model(pi0, source)]
-    server = app.start_server("127.0.0.1", browser.free_port(), verbose=False)
-    return Workbench(server, source, models, Session.open(session_dir, create=True))
+    return builders.open_workbench(data, [guided, pi0], session_dir)
 
 
 def test_each_client_has_its_own_view_and_the_page_counts_them(inputs, tmp_path):

@@ -9,14 +9,11 @@ import numpy as np
 import pytest
 
 from guidedvla.capture import ControlOff, ScaleHeads
-from sessions import Session
-from tests.e2e import browser
+from tests.e2e import builders
 from tests.e2e.builders import checkpoints, synthetic_dataset
-from workbench import analysis, app, inputs, overlay, render
+from workbench import inputs, overlay, render
 from workbench.panels import cameras, whatif
 from workbench.panels import export as export_panel
-from workbench.source import DatasetSource
-from workbench.state import Workbench
 
 LENGTH = 6
 
@@ -26,10 +23,8 @@ def ui(tmp_path_factory):
     root = tmp_path_factory.mktemp("details")
     data = synthetic_dataset(root / "data", episodes=2, length=LENGTH)
     guided, pi0 = checkpoints(root / "ckpt")
-    source = DatasetSource(data)
-    models = [analysis.load_model(guided, source), analysis.load_model(pi0, source)]
-    server = app.start_server("127.0.0.1", browser.free_port(), verbose=False)
-    wb = Workbench(server, source, models, Session.open(root / "session", create=True))
+    wb = builders.open_workbench(data, [guided, pi0], root / "session")
+    server = wb.server
     view = wb.attach(server)  # the panels on the server's own handles: one view, driven without a browser
     assert view.wait_idle(120)
     yield view

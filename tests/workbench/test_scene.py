@@ -14,13 +14,11 @@ import zstandard
 from viser import _messages
 from websockets.asyncio.client import connect
 
-from sessions import Session
-from tests.e2e import browser
+from tests.e2e import builders
 from tests.e2e.builders import checkpoints, synthetic_dataset
-from workbench import analysis, app, lift
+from tests.helpers import wait_for
+from workbench import lift
 from workbench.panels import scene
-from workbench.source import DatasetSource
-from workbench.state import Workbench
 
 LENGTH = 8
 
@@ -102,22 +100,13 @@ class Page:
         self._thread.join(timeout=5)
 
 
-def wait_for(condition, timeout: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout
-    while not condition() and time.monotonic() < deadline:
-        time.sleep(0.02)
-    return bool(condition())
-
-
 @pytest.fixture(scope="module")
 def wb(tmp_path_factory):
     root = tmp_path_factory.mktemp("scene")
     data = synthetic_dataset(root / "data", episodes=2, length=LENGTH)
     guided, pi0 = checkpoints(root / "ckpt")
-    source = DatasetSource(data)
-    models = [analysis.load_model(guided, source), analysis.load_model(pi0, source)]
-    server = app.start_server("127.0.0.1", browser.free_port(), verbose=False)
-    workbench = Workbench(server, source, models, Session.open(root / "session", create=True))
+    workbench = builders.open_workbench(data, [guided, pi0], root / "session")
+    server = workbench.server
     workbench.ensure_records(1)
     assert workbench.wait_idle(300)
     yield workbench

@@ -18,11 +18,8 @@ from viser import _messages
 from websockets.asyncio.client import connect
 
 from probes.sweep import dataset_tasks
-from sessions import Session
-from tests.e2e import browser
+from tests.e2e import builders
 from tests.e2e.builders import checkpoints, synthetic_dataset
-from workbench import analysis, app
-from workbench.source import DatasetSource
 from workbench.state import Workbench
 
 
@@ -39,11 +36,8 @@ def ui(inputs):
     """One page on the server's own handles (as tests/workbench/test_app.py drives the panels). Each test runs its
     sweeps with its own rollouts per task: its own sweep in the shared session."""
     data, guided, root = inputs
-    source = DatasetSource(data)
-    server = app.start_server("127.0.0.1", browser.free_port(), verbose=False)
-    wb = Workbench(
-        server, source, [analysis.load_model(guided, source)], Session.open(root / "s", create=True)
-    )
+    wb = builders.open_workbench(data, [guided], root / "s")
+    server = wb.server
     view = wb.attach(server)
     assert view.wait_idle(120)
     yield view
