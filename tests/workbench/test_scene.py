@@ -277,3 +277,36 @@ def test_a_cloud_keeps_its_length_where_the_depth_has_no_return():
     valid, _ = lift.unproject(holed, cam, 2)
     np.testing.assert_array_equal(points[: len(valid)], valid)
     assert np.all(points[len(valid) :] == valid[0])  # the holes repeat a real point: nothing new is drawn
+
+
+def test_the_3d_view_waits_for_a_scrub_to_rest_but_follows_playback_and_redraws():
+    import types
+
+    from workbench.panels import scene
+
+    panel = object.__new__(scene.ScenePanel)  # the follow loop alone, against a view the test moves
+    panel._wake, panel._stop, panel._moved = threading.Event(), threading.Event(), 0.0
+    updates: list[tuple[int, bool]] = []
+    view = types.SimpleNamespace(playing=False, episode=0, frame=0)
+    panel.update = lambda ui: updates.append((view.frame, view.playing))
+    follow = threading.Thread(target=panel._follow, args=(types.SimpleNamespace(view=view, notify=print),))
+    follow.start()
+    try:
+        for t in range(1, 16):  # scrubbing: a new frame every 0.1 s
+            view.frame = t
+            panel._wake.set()
+            time.sleep(0.1)
+        assert updates == []  # nothing while the timeline moves
+        assert wait_for(lambda: updates == [(15, False)], 3)  # once it rests, the frame it rests on
+        panel._wake.set()  # the same frame redrawn (an analysis batch): followed at once
+        assert wait_for(lambda: len(updates) == 2, 2)
+        view.playing = True
+        for t in range(16, 31):  # playback at 5 frames a second for 3 s
+            view.frame = t
+            panel._wake.set()
+            time.sleep(0.2)
+        assert sum(playing for _, playing in updates) >= 2  # about one per play period
+    finally:
+        panel._stop.set()
+        panel._wake.set()
+        follow.join(3)

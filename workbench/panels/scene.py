@@ -200,7 +200,9 @@ class ScenePanel:
             heat = ui.renderer.heat(0, 0, view)
             if heat is not None:
                 lut = overlay.colormap_lut(view.colormap)
-                return lut[(overlay.normalise(heat, view.normalise).reshape(-1)[pixels] * 255).astype(np.uint8)]
+                return lut[
+                    (overlay.normalise(heat, view.normalise).reshape(-1)[pixels] * 255).astype(np.uint8)
+                ]
         return ui.episode(view.episode).cameras[ui.models[0].cameras[0]][view.frame].reshape(-1, 3)[pixels]
 
     def _paths(self, ui, view) -> dict[str, np.ndarray | None]:
@@ -267,12 +269,16 @@ class ScenePanel:
                 continue
             if ui.view.playing:
                 time.sleep(PLAY_PERIOD_S)
-            else:  # wait for the timeline to rest, but never longer than a play period (playback, analysis)
-                deadline = time.monotonic() + PLAY_PERIOD_S
-                while not ui.view.playing and time.monotonic() < deadline:
+            else:  # wait for the timeline to rest: a wake that moved the frame restarts the wait; one that did
+                # not (an analysis batch or a setting redrawing the same frame) ends it, and so does playback
+                shown = (ui.view.episode, ui.view.frame)
+                while not ui.view.playing:
                     self._wake.clear()
-                    if not self._wake.wait(min(REST_S, max(0.0, deadline - time.monotonic()))):
+                    if not self._wake.wait(REST_S):
                         break  # rested
+                    if (ui.view.episode, ui.view.frame) == shown:
+                        break
+                    shown = (ui.view.episode, ui.view.frame)
             time.sleep(max(0.0, self._moved + DEFER_S - time.monotonic()))
             self._wake.clear()
             if self._stop.is_set():
