@@ -7,7 +7,6 @@ import socket
 import threading
 import time
 
-import msgspec
 import numpy as np
 import pytest
 import torch
@@ -21,6 +20,7 @@ from guidedvla.errors import UserError
 from tests.e2e import browser, builders
 from tests.e2e.builders import checkpoints, synthetic_dataset
 from tests.helpers import wait_for
+from tests.workbench import pages
 from workbench import analysis, app, export
 from workbench.source import DatasetSource
 from workbench.state import resolve_inside
@@ -62,9 +62,7 @@ def test_binds_loopback_by_default_and_warns_when_exposed(capsys):
 async def _as_a_page(port: int, messages=(), origin: str | None = None) -> None:
     """Open the app's websocket as a viser client would (Origin `origin`), register as a client with a camera
     message, then send `messages`: what a crafted page, or any script that reaches the port, can do."""
-    camera = _messages.ViewerCameraMessage(
-        (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 1.0, 0.01, 100.0, 480, 640, (0.0, 0.0, 0.0), (0.0, 0.0, 1.0)
-    )
+    camera = pages.camera_message()
     heard = asyncio.Event()
 
     async def drain(ws):  # read everything the server sends, so that it never waits on us
@@ -77,7 +75,7 @@ async def _as_a_page(port: int, messages=(), origin: str | None = None) -> None:
         reader = asyncio.create_task(drain(ws))
         await asyncio.wait_for(heard.wait(), 10)  # the server talks to us: the connection is really open
         for message in (camera, *messages):
-            await ws.send(msgspec.msgpack.encode(message.as_serializable_dict()))
+            await ws.send(pages.encode(message))
             await asyncio.sleep(0.2)
         reader.cancel()
 

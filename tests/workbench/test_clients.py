@@ -1,21 +1,17 @@
 """Several clients, honest status and the long-job queue, on a real viser server with real websocket clients (what
 a browser tab is to the server), a real dataset and real checkpoints."""
 
-import asyncio
 import threading
 import time
 
-import msgspec
 import pytest
-import viser
-from viser import _messages
-from websockets.asyncio.client import connect
 
 from guidedvla.errors import UserError
 from sessions import Session
 from tests.e2e import builders
 from tests.e2e.builders import checkpoints, synthetic_dataset
 from tests.helpers import wait_for
+from tests.workbench.pages import Page
 from workbench import analysis
 from workbench.panels.status import analysis_text
 from workbench.source import DatasetSource
@@ -23,56 +19,6 @@ from workbench.state import Workbench
 from workbench.worker import JobQueue
 
 LENGTH = 6
-
-
-class Page:
-    """A websocket client that stays connected (a browser tab, as far as the server can tell) and can send the
-    messages a page sends when its user moves a control."""
-
-    def __init__(self, port: int):
-        self.port, self.loop = port, asyncio.new_event_loop()
-        self.ready, self.closed = threading.Event(), threading.Event()
-        self._thread = threading.Thread(target=self.loop.run_until_complete, args=(self._run(),), daemon=True)
-        self._thread.start()
-        assert self.ready.wait(10)
-
-    async def _run(self) -> None:
-        camera = _messages.ViewerCameraMessage(
-            (1.0, 0.0, 0.0, 0.0),
-            (0.0, 0.0, 1.0),
-            1.0,
-            0.01,
-            100.0,
-            480,
-            640,
-            (0.0, 0.0, 0.0),
-            (0.0, 0.0, 1.0),
-        )
-        self._stop = asyncio.Event()
-        async with connect(
-            f"ws://127.0.0.1:{self.port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None
-        ) as ws:
-            self.ws = ws
-            await ws.send(msgspec.msgpack.encode(camera.as_serializable_dict()))
-            reader = asyncio.create_task(self._drain(ws))
-            self.ready.set()
-            await self._stop.wait()
-            reader.cancel()
-        self.closed.set()
-
-    async def _drain(self, ws) -> None:
-        async for _ in ws:
-            pass
-
-    def set(self, handle, value) -> None:
-        """Send what the page sends when its user sets the control `handle` to `value`."""
-        message = _messages.GuiUpdateMessage(handle._impl.uuid, {"value": value})
-        data = msgspec.msgpack.encode(message.as_serializable_dict())
-        asyncio.run_coroutine_threadsafe(self.ws.send(data), self.loop).result(5)
-
-    def close(self) -> None:
-        self.loop.call_soon_threadsafe(self._stop.set)
-        assert self.closed.wait(10)
 
 
 @pytest.fixture(scope="module")

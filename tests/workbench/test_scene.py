@@ -1,103 +1,20 @@
 """The 3D panel as a browser client receives it: real viser clients (websockets that register as a page does and
 decode what the server sends) connect to a real workbench, so each one gets its own `ClientView` and scene."""
 
-import asyncio
-import contextlib
 import threading
 import time
 
-import msgspec
 import numpy as np
 import pytest
-import viser
-import zstandard
-from viser import _messages
-from websockets.asyncio.client import connect
 
 from tests.e2e import builders
 from tests.e2e.builders import checkpoints, synthetic_dataset
 from tests.helpers import wait_for
+from tests.workbench.pages import Page
 from workbench import lift
 from workbench.panels import scene
 
 LENGTH = 8
-
-
-def decode(raw: bytes) -> list[dict]:
-    """The messages of one websocket frame of viser's wire format (zstd msgpack, then 8-byte aligned binary
-    buffers), arrays as numpy arrays."""
-    size, packed = int.from_bytes(raw[:8], "little"), int.from_bytes(raw[8:16], "little")
-    payload = msgspec.msgpack.decode(
-        zstandard.ZstdDecompressor().decompress(raw[16 : 16 + packed], max_output_size=size)
-    )
-    buffers, offset = [], 16 + packed
-    for n in payload["binaryBufferLengths"]:
-        offset += -offset % 8
-        buffers.append(raw[offset : offset + n])
-        offset += n
-
-    def arrays(value):
-        if isinstance(value, dict) and "__binary_index" in value:
-            return np.frombuffer(buffers[value["__binary_index"]], value["dtype"])
-        if isinstance(value, dict):
-            return {k: arrays(v) for k, v in value.items()}
-        if isinstance(value, list):
-            return [arrays(v) for v in value]
-        return value
-
-    return [arrays(m) for m in payload["messages"]]
-
-
-class Page:
-    """A viser client without a browser: it registers with a camera message, as a page does, and keeps every
-    message the server sends it (decoded, in order)."""
-
-    def __init__(self, port: int):
-        self.messages: list[dict] = []
-        self._closing = threading.Event()
-        self._thread = threading.Thread(target=asyncio.run, args=(self._run(port),), daemon=True)
-        self._thread.start()
-
-    async def _run(self, port: int) -> None:
-        camera = _messages.ViewerCameraMessage(
-            (1.0, 0.0, 0.0, 0.0),
-            (0.0, 0.0, 1.0),
-            1.0,
-            0.01,
-            100.0,
-            480,
-            640,
-            (0.0, 0.0, 0.0),
-            (0.0, 0.0, 1.0),
-        )
-        async with connect(
-            f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None
-        ) as ws:
-            await ws.send(msgspec.msgpack.encode(camera.as_serializable_dict()))
-            while not self._closing.is_set():
-                with contextlib.suppress(TimeoutError):
-                    self.messages += decode(await asyncio.wait_for(ws.recv(), 0.1))
-
-    def scene(self, since: int = 0) -> list[dict]:
-        """Scene messages received after the first `since` messages."""
-        return [m for m in self.messages[since:] if m.get("name", "").startswith("/")]
-
-    def last(self, name: str, prop: str):
-        """The last value of a node's property this page received (at its creation or in an update)."""
-        for m in reversed(self.messages):
-            if m.get("name") != name:
-                continue
-            if prop == "visible" and m["type"] == "SetSceneNodeVisibilityMessage":
-                return m["visible"]
-            if prop in m.get("updates", {}):
-                return m["updates"][prop]
-            if prop in m.get("props", {}):
-                return m["props"][prop]
-        return None
-
-    def close(self) -> None:
-        self._closing.set()
-        self._thread.join(timeout=5)
 
 
 @pytest.fixture(scope="module")

@@ -5,21 +5,16 @@ a stand-in (the closed loop is covered by the last test and tests/guidedvla/test
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
-import threading
-import time
 
-import msgspec
 import numpy as np
 import pytest
-import viser
-from viser import _messages
-from websockets.asyncio.client import connect
 
 from probes.sweep import dataset_tasks
 from tests.e2e import builders
 from tests.e2e.builders import checkpoints, synthetic_dataset
+from tests.helpers import wait_for
+from tests.workbench.pages import Page
 from workbench.state import Workbench
 
 
@@ -147,36 +142,14 @@ def _key(ui, level: float, per_task: int):
 def another_page(wb: Workbench):
     """A second browser client: a websocket that stays open (as a page does) until the block ends; yields its
     `ClientView` once its page is built."""
-    port, stop = wb.server.get_port(), threading.Event()
-    camera = _messages.ViewerCameraMessage(
-        (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 1.0, 0.01, 100.0, 480, 640, (0.0, 0.0, 0.0), (0.0, 0.0, 1.0)
-    )
-
-    async def page():
-        async with connect(
-            f"ws://127.0.0.1:{port}",
-            origin=f"http://127.0.0.1:{port}",
-            subprotocols=[f"viser-v{viser.__version__}"],
-            max_size=None,
-        ) as ws:
-            await ws.send(msgspec.msgpack.encode(camera.as_serializable_dict()))
-            while not stop.is_set():
-                with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(ws.recv(), 0.1)
-
     before = set(wb.views())
-    thread = threading.Thread(target=asyncio.run, args=(page(),), daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 30
-    while not (new := set(wb.views()) - before) and time.monotonic() < deadline:
-        time.sleep(0.05)
+    page = Page(wb.server.get_port())
     try:
-        assert new, "the second page was not built"
-        (view,) = new
+        assert wait_for(lambda: set(wb.views()) - before, 30), "the second page was not built"
+        (view,) = set(wb.views()) - before
         yield view
     finally:
-        stop.set()
-        thread.join(10)
+        page.close()
 
 
 def test_a_second_page_shows_the_same_cells_and_follows_their_changes(ui):
