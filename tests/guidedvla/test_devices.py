@@ -100,6 +100,42 @@ def test_bfloat16_sampling_records_float32_close_to_float32(variant):
                 assert float((got - want).abs().max()) < TOLERANCE[field], f"{place}.{field}"
 
 
+@pytest.mark.parametrize(
+    ("variant", "dtype"), [("pi0", "float32"), ("all", "bfloat16"), ("mixture", "float32")]
+)
+def test_no_tensor_is_made_on_the_cpu_inside_the_model(variant, dtype, monkeypatch):
+    """The meta device stands in for CUDA (this machine has none): a tensor the model made on the CPU meets the
+    meta weights and raises, as it would on a GPU. Sampling with captures and interventions whose tensors the
+    caller made on the CPU, and the training loss with guidance targets, run through. Meta tensors hold no
+    data, so the few data-dependent answers (is a camera present, is the input finite) are True here. Two Euler
+    steps: SDPA on meta tensors is slow (0.2 s a call)."""
+    from guidedvla.losses import training_loss
+    from guidedvla.observation import GuidanceTargets, Observation
+
+    is_true, as_float = torch.Tensor.__bool__, torch.Tensor.__float__
+    monkeypatch.setattr(torch.Tensor, "__bool__", lambda t: True if t.is_meta else is_true(t))
+    monkeypatch.setattr(torch.Tensor, "__float__", lambda t: 1.0 if t.is_meta else as_float(t))
+    monkeypatch.setattr(Observation, "check_finite", lambda self: None)
+    model = place_model(guided(variant), "meta", dtype)
+    obs = random_observation().to("meta")
+    maps = torch.ones(2, MINI.num_cameras, MINI.tokens_per_view)
+    intervene = [ScaleHeads("all", 0.5), ClampObjectMass(0.8, maps)]
+    if model.guidance.uses_depth:
+        width = model.depth_encoder.feature_dim
+        intervene.append(MixDepth(0.5, seed=1, mean=torch.zeros(width), std=torch.ones(width)))
+    capture = Capture(heads="all", head_outputs=True, steps="all")
+    actions, trace = model.sample_actions(obs, num_steps=2, capture=capture, intervene=intervene)
+    records = [v for r in trace.steps for f in r.places.values() for v in f.values()]
+    assert {(t.device.type, t.dtype) for t in [actions, *records]} == {("meta", torch.float32)}
+    targets = None
+    if model.guidance.enabled:
+        skills = torch.full((2, model.guidance.skill_num_classes), 0.1)
+        targets = GuidanceTargets(maps, torch.ones(2, MINI.num_cameras, dtype=torch.bool), skills).to("meta")
+    actions = torch.randn(2, MINI.action_horizon, MINI.action_dim)
+    pad = torch.zeros(2, MINI.action_horizon, dtype=torch.bool, device="meta")
+    assert training_loss(model, obs, actions, targets, action_is_pad=pad).total.is_meta
+
+
 def _commands(tmp: Path) -> dict[str, tuple]:
     """Every command family that runs a model, with arguments that would otherwise start its work."""
     data = ["--data", "demo:data"]
