@@ -235,9 +235,15 @@ class Record:
     time: float | None = None
 
     def put(self, place: str, field: str, value: torch.Tensor, heads: Sequence[int] | None = None) -> None:
-        self.places.setdefault(place, {})[field] = value
+        # records are float32 whatever the model computes in (bfloat16 serving, guidedvla.devices)
+        self.places.setdefault(place, {})[field] = value.float()
         if heads is not None:
             self.heads[f"{place}.{field}"] = tuple(heads)
+
+    def to(self, device: torch.device | str) -> Record:
+        """This record with every tensor on `device` (the model records on its own)."""
+        places = {p: {f: v.to(device) for f, v in fields.items()} for p, fields in self.places.items()}
+        return dataclasses.replace(self, places=places)
 
     def get(self, place: str, field: str) -> torch.Tensor:
         try:

@@ -103,7 +103,18 @@ def _load_into(model: Pi0Model, state: dict[str, torch.Tensor], source: Path) ->
             f"checkpoint {source} {what} {len(missing or unexpected)} tensors for this model (e.g. {some}); "
             "it was written for a different architecture"
         )
-    model.load_state_dict(state, strict=True)
+    if not next(model.parameters()).is_meta:
+        model.load_state_dict(state, strict=True)
+        return model.eval()
+    # a model built on the meta device takes the file's tensors as they are (one copy of the weights in memory);
+    # a parameter shared by two modules (lm_head tied to embed_tokens) is shared again after
+    first: dict[int, str] = {}
+    tied = {n: first.setdefault(id(p), n) for n, p in model.named_parameters(remove_duplicate=False)}
+    model.load_state_dict(state, strict=True, assign=True)
+    for alias, name in tied.items():
+        if alias != name:
+            owner, _, attr = alias.rpartition(".")
+            setattr(model.get_submodule(owner), attr, model.get_parameter(name))
     return model.eval()
 
 
@@ -388,6 +399,8 @@ def load_checkpoint(
     except (KeyError, ValueError, TypeError) as err:
         raise UserError(f"checkpoint {path} has an unreadable config in its metadata: {err}") from None
     _fill_tied(state)
-    model = _load_into(Pi0Model(model_cfg, guidance), state, path)
+    with torch.device("meta"):  # no random init of weights the file replaces (twice the memory at pi0 size)
+        model = Pi0Model(model_cfg, guidance)
+    model = _load_into(model, state, path)
     extras = {k: v for k, v in meta.items() if k not in (FORMAT_KEY, CONFIG_KEY)}
     return model, extras

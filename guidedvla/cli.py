@@ -59,14 +59,47 @@ def existing_path(text: str) -> str:
 
 @_argument_type
 def dataset_path(text: str) -> str:
-    """A LeRobot v3 dataset folder to read; `demo:data` resolves to the shipped episodes."""
+    """A LeRobot dataset folder (v3.0 or v2.1) to read; `demo:data` resolves to the shipped episodes."""
     path = resolve(text)
     if not (path / "meta" / "info.json").is_file():
         raise UserError(
-            f"{text} is not a LeRobot v3 dataset (no meta/info.json); pass a folder written by "
-            "`guidedvla collect`, or demo:data"
+            f"{text} is not a LeRobot dataset (no meta/info.json); pass the root folder of a LeRobot v3.0 or "
+            "v2.1 dataset (e.g. one `guidedvla collect` wrote), or demo:data"
         )
     return str(path)
+
+
+@_argument_type
+def camera_map(text: str) -> str:
+    """`SLOT=KEY,...` (checked for form here, for its keys when the dataset opens: `guidedvla.data.open`)."""
+    from guidedvla.data.open import parse_cameras
+
+    parse_cameras(text)
+    return text
+
+
+def add_cameras_argument(parser: argparse.ArgumentParser) -> None:
+    """`--cameras front=KEY,wrist=KEY`: which dataset camera fills which of the model's camera slots."""
+    parser.add_argument(
+        "--cameras",
+        type=camera_map,
+        metavar="SLOT=KEY,...",
+        help="map dataset cameras to the model's camera slots, e.g. front=observation.images.image,"
+        "wrist=observation.images.wrist_image (default: inferred from the camera names, and printed)",
+    )
+
+
+def open_data(data: str, cameras: str | None, quiet: bool = False):
+    """The dataset of `--data` under the mapping of `--cameras` (`guidedvla.data.open_dataset`), with the
+    mapping printed, so a user sees which camera feeds which slot, unless every camera keeps its own name (the
+    suite's `observation.images.X`) and none was mapped."""
+    from guidedvla.data.open import open_dataset
+
+    dataset = open_dataset(data, cameras)
+    renamed = any(dataset.source_key(c) != c for c in dataset.camera_keys)
+    if not quiet and (renamed or cameras is not None):
+        print(dataset.describe_cameras())
+    return dataset
 
 
 def _check_writable(path: Path, folder: bool) -> None:
@@ -160,6 +193,66 @@ def add_tokenizer_argument(parser: argparse.ArgumentParser) -> None:
         type=existing_path,
         help="PaliGemma SentencePiece tokenizer.model of an imported checkpoint (official GuidedVLA, openpi, "
         "lerobot; default: the one beside its weights); checkpoints written by this project carry their own",
+    )
+
+
+@_argument_type
+def _device_name(text: str) -> str:
+    name = text.strip().lower()
+    index = name.removeprefix("cuda:")
+    if name in ("auto", "cpu", "cuda") or (name.startswith("cuda:") and index.isdigit()):
+        return name
+    raise UserError(f"{text!r} is not a device; pass auto, cpu, cuda or cuda:N")
+
+
+def device_arg(text: str) -> str:
+    """`auto` (cuda if torch sees one, else cpu), `cpu`, `cuda` or `cuda:N`, resolved to the device name. A CUDA
+    device torch cannot see is a UserError with the exact sentence (not argparse's "argument --device:" form)."""
+    name = _device_name(text)
+    if name == "cpu":
+        return name
+    import torch
+
+    if not torch.cuda.is_available():
+        if name == "auto":
+            return "cpu"
+        raise UserError(
+            f"--device {name}: no CUDA device is visible to torch (torch.cuda.is_available() is False); "
+            "use --device cpu or auto"
+        )
+    if name == "auto":
+        return "cuda"
+    count = torch.cuda.device_count()
+    if name.startswith("cuda:") and int(name[5:]) >= count:
+        raise UserError(
+            f"--device {name}: torch sees {count} CUDA device(s), cuda:0 to cuda:{count - 1}; "
+            "pass one of them, cuda, or auto"
+        )
+    return name
+
+
+@_argument_type
+def dtype_arg(text: str) -> str:
+    """float32 or bfloat16 (`guidedvla.devices`: what bfloat16 casts, as openpi serves pi0)."""
+    if text in ("float32", "bfloat16"):
+        return text
+    raise UserError(f"{text!r} is not a supported dtype; pass float32 or bfloat16")
+
+
+def add_device_arguments(parser: argparse.ArgumentParser) -> None:
+    """`--device auto|cpu|cuda[:N]` and `--dtype float32|bfloat16`, on every command that runs a model."""
+    parser.add_argument(
+        "--device",
+        type=device_arg,
+        default="auto",
+        help="where the model runs: auto (cuda if torch sees one, else cpu, the default), cpu, cuda or cuda:N",
+    )
+    parser.add_argument(
+        "--dtype",
+        type=dtype_arg,
+        default="float32",
+        help="float32 (default) or bfloat16 (weights and matmuls of the LM and action expert in bfloat16, as "
+        "openpi serves pi0; captures and actions stay float32)",
     )
 
 

@@ -25,7 +25,7 @@ def object_key_mask(object_maps: torch.Tensor, object_valid: torch.Tensor, num_k
     weights, as the official `_build_object_key_weights` does."""
     B, V, P = object_maps.shape
     M = object_maps.to(torch.float32) * object_valid[:, :, None].to(torch.float32)
-    keys = torch.zeros(B, num_keys, dtype=torch.float32)
+    keys = torch.zeros(B, num_keys, dtype=torch.float32, device=object_maps.device)
     keys[:, : V * P] = M.reshape(B, V * P)
     return keys
 
@@ -72,7 +72,7 @@ def gaussian_prior(
     centroid, normalised over all views and patches: [B, V, P] (rows without any valid view are all zero)."""
     B, V, P = object_maps.shape
     ys, xs = torch.meshgrid(
-        torch.arange(grid, dtype=torch.float32), torch.arange(grid, dtype=torch.float32), indexing="ij"
+        *(torch.arange(grid, dtype=torch.float32, device=object_maps.device),) * 2, indexing="ij"
     )
     ys, xs = ys.reshape(-1), xs.reshape(-1)
     w = object_maps.float() * object_valid[..., None].float()

@@ -39,6 +39,7 @@ from PIL import Image
 
 from guidedvla.data import annotate
 from guidedvla.data.annotate import Normalizer
+from guidedvla.data.open import camera_key, camera_name
 from guidedvla.errors import UserError
 from guidedvla.observation import Observation
 from guidedvla.tokenizer import Tokenizer, WordTokenizer, check_vocab, clean_prompt, tokenizer_from_json
@@ -48,22 +49,11 @@ MISSING_KEY = "guidedvla.missing"  # checkpoint extra: what an imported checkpoi
 PALIGEMMA_VOCAB = 257152  # pi0 / pi0.5 at full size read prompts with PaliGemma's SentencePiece tokenizer
 PROCESSOR_KEY = "processor"  # checkpoint extra holding `Processor.to_json()`
 TOKENIZER_KEY = "tokenizer"  # checkpoint extra holding a bare tokenizer (checkpoints without a processor)
-CAMERA_PREFIX = "observation.images."
 SLOT_ORDER = ("front", "wrist", "extra")  # the suite's cameras, in the model's view slots
 # the left edges of lerobot / openpi's 256 state bins over [-1, 1): bin = digitize(x, edges) - 1, so x < -1 gives -1
 STATE_BIN_EDGES = np.linspace(-1, 1, 256 + 1)[:-1]
 # every word a pi0.5 prompt holds besides its task: the template's and each bin's ("-1" .. "255")
 PI05_PROMPT_WORDS = "Task: , State: ;\nAction: " + " ".join(str(b) for b in range(-1, 256))
-
-
-def camera_key(short: str) -> str:
-    """`front` -> `observation.images.front` (the LeRobot feature key of a camera)."""
-    return CAMERA_PREFIX + short
-
-
-def camera_name(key: str) -> str:
-    """`observation.images.front` -> `front` (a key outside `observation.images.` is kept whole)."""
-    return key.removeprefix(CAMERA_PREFIX)
 
 
 def state_bins(state: np.ndarray) -> np.ndarray:
@@ -388,9 +378,15 @@ def dataset_cameras(dataset) -> list[str]:
     return known + [c for c in names if c not in known]
 
 
+def _describe(dataset) -> str:
+    describe = getattr(dataset, "describe_cameras", None)
+    return describe() if describe else f"its cameras: {dataset_cameras(dataset)}"
+
+
 def processor_for(config, extras: Mapping[str, str], dataset) -> Processor:
     """The processor of a checkpoint (model `config`, its string `extras`) reading `dataset` (a
-    `LeRobotV3Dataset`): the one training wrote into the checkpoint (`saved_processor`), else the dataset's own
+    `guidedvla.data.open_dataset`, cameras by slot name): the one training wrote into the checkpoint
+    (`saved_processor`), else the dataset's own
     stats, the checkpoint's bare tokenizer or the word tokenizer training would build over the dataset's tasks,
     and the dataset's cameras (`dataset_cameras`), as lerobot's pi05 pipeline (`Processor.pi05`) for a pi0.5
     model; a saved processor naming no cameras (an imported checkpoint) takes the dataset's first ones, at most
@@ -408,7 +404,9 @@ def processor_for(config, extras: Mapping[str, str], dataset) -> Processor:
         missing = [c for c in processor.cameras if c not in cameras]
         if missing:
             raise UserError(
-                f"the checkpoint reads cameras {list(processor.cameras)}; dataset {dataset.root} lacks {missing}"
+                f"the checkpoint reads cameras {list(processor.cameras)}; dataset {dataset.root} as opened lacks "
+                f"{missing} ({_describe(dataset)}); map them with --cameras "
+                + ",".join(f"{c}=KEY" for c in processor.cameras)
             )
         return processor
     if extras.get(SOURCE_KEY) == "official":

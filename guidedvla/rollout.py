@@ -271,8 +271,6 @@ def evaluate(
         "env_build_s": 0.0,
     }
     policy_steps = chunks = reported = 0
-    parameter = next(policy.parameters(), None) if isinstance(policy, torch.nn.Module) else None
-    device = parameter.device if parameter is not None and parameter.device.type != "cpu" else None
     bar = tqdm(total=len(specs), disable=not progress, unit="ep")
     try:
         while queue or any(slots):
@@ -299,7 +297,7 @@ def evaluate(
             if hasattr(policy, "on_batch"):
                 policy.on_batch([slots[w]["spec"] for w in active])
             with torch.no_grad():
-                chunk = policy.sample_actions(obs.to(device) if device else obs)
+                chunk = policy.sample_actions(obs)  # the model moves it to its device (guidedvla.devices)
             t2 = time.perf_counter()
             states = np.stack([slots[w]["frame"].state for w in active])  # delta actions are added to it
             actions = processor.env_action(chunk, states)[:, :replan_every]
@@ -457,16 +455,18 @@ def check_suite_fit(processor: Processor) -> None:
         )
 
 
-def load_policy(ckpt: str | Path, tokenizer: str | Path | None = None):
+def load_policy(ckpt: str | Path, tokenizer: str | Path | None = None, device=None, dtype=None):
     """(policy, processor) from a checkpoint: the model through `guidedvla.checkpoint`, the processor from the
     checkpoint's `processor` extra (written at training time with `Processor.to_json()`, or an official
-    checkpoint's serving pipeline with the SentencePiece model `tokenizer`, `load_checkpoint`)."""
+    checkpoint's serving pipeline with the SentencePiece model `tokenizer`, `load_checkpoint`), on `device` in
+    `dtype` (`guidedvla.devices.place_model`; default cpu, float32)."""
     from guidedvla.checkpoint import load_checkpoint
+    from guidedvla.devices import place_model
 
     path = resolve(ckpt)
     if not path.exists():
         raise UserError(f"--ckpt {path} does not exist; pass a checkpoint written by `guidedvla train`.")
     model, extras = load_checkpoint(path, tokenizer)
     processor = saved_processor(model.config, extras, f"--ckpt {path}")
-    model.eval()
+    place_model(model.eval(), device or "cpu", dtype)
     return model, processor

@@ -31,6 +31,7 @@ from guidedvla.atomic import atomic_write_json, save_tensors
 from guidedvla.checkpoint import load_checkpoint, read_safetensors, save_checkpoint
 from guidedvla.config import OFFICIAL_GUIDANCE, GuidanceConfig, preset
 from guidedvla.demo import resolve
+from guidedvla.devices import model_device, place_model
 from guidedvla.errors import UserError
 from guidedvla.losses import LossTerms, training_loss
 from guidedvla.model import Pi0Model
@@ -84,6 +85,8 @@ class TrainConfig:
     depth_encoder: str | None = None  # frozen depth encoder (.safetensors from `guidedvla train-depth`)
     # the PaliGemma SentencePiece tokenizer of an imported --init / stage1_init checkpoint (default: beside it)
     tokenizer: str | None = None
+    # which dataset camera fills which model camera slot (`--cameras front=KEY,...`); None: inferred from the names
+    cameras: str | None = None
     # stage 1 starts from this checkpoint's weights (fresh optimizer, warmup and cosine), e.g. to continue a
     # stage 1 on a grown dataset; None: from the preset's random init
     stage1_init: str | None = None
@@ -216,19 +219,22 @@ class Batches:
         return batch
 
 
-def open_data(data: str | Path, model_cfg, skill_classes: int, seed: int, extras: dict | None = None):
+def open_data(
+    data, model_cfg, skill_classes: int, seed: int, extras: dict | None = None, cameras: str | None = None
+):
     """The training data through the processor the checkpoint will carry (`processor_for` with no saved one:
     the dataset's cameras in slot order and stats, the word tokenizer over its tasks or the `tokenizer` extra
     of an imported model; for pi0.5 quantile norms and the state in the prompt): frames, train / validation
     items, the processor, its collate, the split."""
     from guidedvla.data.batches import Collate, FrameDataset, split_episodes
-    from guidedvla.data.lerobot import LeRobotV3Dataset
+    from guidedvla.data.open import open_dataset
     from guidedvla.processor import processor_for
 
-    processor = processor_for(model_cfg, extras or {}, LeRobotV3Dataset(data, cache_episodes=1))
+    source = open_dataset(data, cameras, cache_episodes=1)
+    processor = processor_for(model_cfg, extras or {}, source)
     # the policy never reads the depth column (the depth heads read the frozen encoder's features of the RGB)
     frames = FrameDataset.for_model(
-        data, model_cfg, processor=processor, num_skills=skill_classes, cache_episodes=10**6, depth=False
+        source, model_cfg, processor=processor, num_skills=skill_classes, cache_episodes=10**6, depth=False
     )
     train_eps, val_eps = split_episodes(frames.source.num_episodes, 0.07, seed)
     items = {e: np.array(frames.episode_items(e)) for e in frames.episodes}
@@ -344,7 +350,9 @@ class JsonlLog:
 
 
 def _loss(model, batch, action_dims: int, guided: bool, bf16: bool) -> LossTerms:
-    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+    """The loss of `batch` on the model's device; bf16: autocast over float32 master weights."""
+    batch = batch.to(model.device)
+    with torch.autocast(model.device.type, dtype=torch.bfloat16, enabled=bf16):
         return training_loss(
             model,
             batch.observation,
@@ -546,8 +554,10 @@ def train(
     out: str | Path,
     init: str | Path | None = None,
     progress: bool = True,
+    device: str | torch.device | None = None,
 ) -> Path:
-    """The whole recipe into `out`: stage1/ (unless `init` is given), stage2/, and `model.safetensors`.
+    """The whole recipe into `out`: stage1/ (unless `init` is given), stage2/, and `model.safetensors`, trained
+    on `device` (default cpu; `cfg.bf16`: bfloat16 autocast over float32 master weights).
 
     `out` is resumed when it was started with the same settings (`out/run.json`) and refused otherwise;
     `data`, `init` and the config's checkpoints may be `demo:NAME`."""
@@ -584,7 +594,7 @@ def train(
         base, base_extras = None, {}
     model_cfg = preset(cfg.model) if base is None else base.config
     frames, train_items, val_items, processor, collate, (train_eps, val_eps) = open_data(
-        data, model_cfg, skill_classes, cfg.seed, base_extras
+        data, model_cfg, skill_classes, cfg.seed, base_extras, cfg.cameras
     )
     frames.preload()
     action_dims = int(frames.source.features["action"]["shape"][0])
@@ -621,7 +631,7 @@ def train(
             torch.manual_seed(cfg.seed)
             base = Pi0Model(model_cfg)
         base = run_stage(
-            base,
+            place_model(base, device or "cpu"),
             1,
             cfg.stage1_steps,
             cfg.lr,
@@ -636,6 +646,7 @@ def train(
         save_checkpoint(stage1, base, extras)
     torch.manual_seed(cfg.seed + 1)
     model = Pi0Model.from_pi0(base, guidance, encoder) if guidance.enabled else base
+    place_model(model, device or "cpu")
     if cfg.freeze_prefix_stage2:
         _freeze_prefix(model)
     model = run_stage(
@@ -673,6 +684,7 @@ def finetune(
     import tempfile
 
     cfg = TrainConfig(
+        bf16=model.compute_dtype == torch.bfloat16,  # a bfloat16 model: autocast over float32 master weights
         variant=guidance.variant,
         stage1_steps=0,
         stage2_steps=steps,
@@ -700,6 +712,7 @@ def finetune(
             ) from None
     else:
         tuned = Pi0Model.from_pi0(model, guidance, encoder)
+    place_model(tuned, model.device)
     _freeze_prefix(tuned)
     tuned.depth_noise = model.depth_noise
     workdir = Path(out) if out is not None else Path(tempfile.mkdtemp(prefix="guidedvla-finetune-"))
@@ -729,8 +742,10 @@ def train_depth_encoder(
     lr: float = 2e-3,
     seed: int = 0,
     progress: bool = True,
+    device: str | torch.device | None = None,
 ) -> dict[str, float]:
-    """Train TinyDepthNet (front RGB -> metric depth, L1) on a suite dataset, then freeze and save it; returns
+    """Train TinyDepthNet (front RGB -> metric depth, L1) on `device` (default cpu) on a suite dataset, then
+    freeze and save it; returns
     held-out (validation-episode) depth errors: abs_rel, rmse (m), delta1 (share within 1.25x)."""
     from guidedvla.data.batches import FrameDataset, split_episodes
 
@@ -748,13 +763,13 @@ def train_depth_encoder(
         idx = rng.choice(items, size=batch_size)
         return depth_pairs([frames[int(i)] for i in idx])
 
-    net = TinyDepthNet()
+    net = TinyDepthNet().to(device or "cpu")
     opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=1e-4)
     rng = np.random.default_rng(seed)
     for step in tqdm(range(steps), desc="depth encoder", disable=not progress, dynamic_ncols=True):
         for g in opt.param_groups:
             g["lr"] = lr_at(step, steps, lr, min(100, steps // 10 + 1))
-        rgb, depth = batch(train_items, rng)
+        rgb, depth = (t.to(model_device(net)) for t in batch(train_items, rng))
         loss = (net(rgb) - depth).abs().mean()
         opt.zero_grad()
         loss.backward()
@@ -764,7 +779,7 @@ def train_depth_encoder(
     out = Path(out)
     save_tensors(
         out,
-        {k: v.contiguous() for k, v in net.state_dict().items()},
+        {k: v.cpu().contiguous() for k, v in net.state_dict().items()},
         {
             "feature_dim": str(net.feature_dim),
             "max_depth": str(net.max_depth),
@@ -792,7 +807,7 @@ def depth_errors(net: TinyDepthNet, frames, items: np.ndarray, max_items: int = 
     pred, true = [], []
     for start in range(0, len(items), 64):
         rgb, depth = depth_pairs([frames[int(i)] for i in items[start : start + 64]])
-        pred.append(net(rgb))
+        pred.append(net(rgb.to(model_device(net))).cpu())
         true.append(depth)
     p, t = torch.cat(pred).clamp_min(1e-3), torch.cat(true)
     valid = t > 1e-3

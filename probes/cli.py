@@ -10,16 +10,20 @@ import argparse
 import functools
 import json
 import sys
+from pathlib import Path
 
 import torch
 
 from guidedvla.cli import (
     Parser,
+    add_cameras_argument,
+    add_device_arguments,
     add_tokenizer_argument,
     dataset_path,
     dispatch,
     existing_path,
     non_negative_int,
+    open_data,
     output_folder,
     positive_int,
 )
@@ -83,9 +87,12 @@ def _sets_threads(command):
 def cmd_report(args) -> int:
     from probes.report import build_report
 
+    data = open_data(args.data, args.cameras, args.quiet)
+    # with --ray the cluster fills the session first; the driver's models are held so the report reuses them
+    held = _on_ray(args, args.session or Path(args.out) / "session", [args.ckpt, args.compare], data)
     results = build_report(
         args.ckpt,
-        args.data,
+        data,
         args.out,
         compare=args.compare,
         session_dir=args.session,
@@ -96,22 +103,58 @@ def cmd_report(args) -> int:
         tsne_method=args.tsne,
         progress=not args.quiet,
         tokenizer=args.tokenizer,
+        device=args.device,
+        dtype=args.dtype,
     )
     for label, m in results["models"].items():
-        obj = m["grounding"]["object"]
+        gr = m["grounding"]
+        grounded = (
+            f"{gr['missing']}, heads ranked by {m['head_ranking']['by']}"
+            if "missing" in gr
+            else f"object heads mass {gr['object']['mass']:.3f} hit {gr['object']['hit']:.3f} "
+            f"(chance {gr['mask_fraction']:.3f})"
+        )
         print(
-            f"{label} {m['checkpoint']['variant']}: object heads mass {obj['mass']:.3f} hit {obj['hit']:.3f} "
-            f"(chance {m['grounding']['mask_fraction']:.3f}); head-group kNN {m['decoupling']['knn_accuracy']:.3f}"
+            f"{label} {m['checkpoint']['variant']}: {grounded}; "
+            f"head-group kNN {m['decoupling']['knn_accuracy']:.3f}"
         )
     print(f"wrote {args.out}/report.html and results.json")
+    del held
     return 0
+
+
+def _on_ray(args, session_dir, checkpoints, data) -> list:
+    """With --ray, the episodes the session lacks extracted on the cluster (`probes.distributed`); returns
+    the driver's models, to be held while the records are read back."""
+    if args.ray is None:
+        return []
+    from probes.distributed import fill_session
+
+    session = Session.open(session_dir, create=True)
+    models, computed = fill_session(
+        args.ray,
+        [c for c in checkpoints if c is not None],
+        data,
+        session,
+        _spec(args),
+        episodes=_episodes(args.episodes),
+        tokenizer=args.tokenizer,
+        device=args.device,
+        dtype=args.dtype,
+        threads=args.threads,
+        progress=not args.quiet,
+    )
+    print(f"{computed} episodes extracted on the Ray cluster {args.ray}")
+    return models
 
 
 @_sets_threads
 def cmd_extract(args) -> int:
     session = Session.open(args.session, create=True)
-    model = load_model(session, args.ckpt, args.tokenizer)
-    frames = open_frames(args.data, model)
+    data = open_data(args.data, args.cameras, args.quiet)
+    model = load_model(session, args.ckpt, args.tokenizer, args.device, args.dtype)
+    frames = open_frames(data, model)
+    _on_ray(args, session.root, [args.ckpt], data)  # the cluster fills the session; `extract` reads it back
     records = extract(
         model, frames, session, _spec(args), episodes=_episodes(args.episodes), progress=not args.quiet
     )
@@ -126,8 +169,9 @@ def _common(p: argparse.ArgumentParser) -> None:
         "--data",
         required=True,
         type=dataset_path,
-        help="LeRobot v3 dataset with object masks and skill labels",
+        help="LeRobot dataset (v3.0 or v2.1); object masks and skill labels where the probes need them",
     )
+    add_cameras_argument(p)
     p.add_argument("--episodes", help="episodes to use: 0,1,2 or 0..9 (default: all)")
     p.add_argument(
         "--capture-steps",
@@ -139,6 +183,13 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=positive_int, default=16)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     _threads(p)
+    add_device_arguments(p)
+    p.add_argument(
+        "--ray",
+        metavar="ADDRESS",
+        help="extract the episodes the session lacks on this Ray cluster, one model per worker ('local': a "
+        "local one; HOST:PORT or ray://HOST:PORT: the session folder must be shared by every node)",
+    )
 
 
 def probe_parser() -> argparse.ArgumentParser:
@@ -203,6 +254,8 @@ def cmd_sweep(args) -> int:
         finetune_steps=args.steps,
         batch_size=args.batch_size,
         seed=args.seed,
+        device=args.device,
+        dtype=args.dtype,
     )
     rows = run_sweep(config, args.ckpt, args.data, args.session, workers=args.workers, ray_address=args.ray)
     for row in rows:
@@ -259,6 +312,7 @@ def sweep_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--json", action="store_true", help="also print the rows as JSON")
     _threads(parser)
+    add_device_arguments(parser)
     parser.set_defaults(func=cmd_sweep)
     return parser
 

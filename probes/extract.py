@@ -47,13 +47,16 @@ from guidedvla.capture import (
     Capture,
     ClampObjectMass,
     Intervention,
+    KeyLayout,
     MixDepth,
     Record,
     place,
 )
 from guidedvla.checkpoint import load_checkpoint, save_checkpoint
-from guidedvla.data.batches import Collate, FrameDataset, TrainingBatch, mask_key
+from guidedvla.data.batches import PRIMARY_DEPTH, Collate, FrameDataset, TrainingBatch
+from guidedvla.data.open import Dataset, mask_key, open_dataset
 from guidedvla.demo import resolve
+from guidedvla.devices import place_model, resolve_device, resolve_dtype
 from guidedvla.errors import UserError
 from guidedvla.model import Pi0Model
 from guidedvla.model.depth import channel_stats
@@ -61,7 +64,8 @@ from guidedvla.processor import Processor, processor_for
 from sessions import Session, check_no_nan
 
 NAMESPACE = "episode-record"
-SCHEMA = 3  # bump when EpisodeRecord's arrays change (2: num_layers, layer subsets; 3: a place per head)
+SCHEMA = 4  # bump when EpisodeRecord's arrays change (2: num_layers, layer subsets; 3: a place per head;
+#             4: key_mass and entropy over the joint keys)
 SKILL_KEY = "observation.skill_id"
 STATE_KEY = "observation.state"
 
@@ -135,6 +139,9 @@ class StepRecord:
     skill_soft: np.ndarray | None  # [T, C] soft skill labels (histogram over the action chunk)
     skill_id: np.ndarray | None  # [T] int64 the skill id at the frame
     depth_target: np.ndarray | None  # [T, Td] mean depth (m) of camera 0 in each depth-token cell
+    # [T, L, N, Y] attention mass on each token type of the joint keys (`token_types`), mean over action queries
+    key_mass: np.ndarray | None = None
+    entropy: np.ndarray | None = None  # [T, L, N] entropy (nats) of that attention over the joint keys
 
     @property
     def num_frames(self) -> int:
@@ -143,6 +150,11 @@ class StepRecord:
     def rows(self, layers: Sequence[int]) -> list[int]:
         """The positions of expert `layers` on this record's layer axis (UserError for one it lacks)."""
         return layer_rows(self.layers, layers)
+
+
+def token_types(layout: KeyLayout) -> tuple[str, ...]:
+    """The token types of a model's joint key axis, in `key_mass` order (pi0.5 has no state token)."""
+    return ("image", "language", "state", "action") if layout.state_token else ("image", "language", "action")
 
 
 def layer_rows(recorded: Sequence[int], layers: Sequence[int]) -> list[int]:
@@ -154,7 +166,7 @@ def layer_rows(recorded: Sequence[int], layers: Sequence[int]) -> list[int]:
 
 
 # the arrays of an EpisodeRecord with a step axis K (StepRecord reads one step of them, or their mean)
-_STEP_FIELDS = ("attn", "argmax", "head_out", "depth_attn", "skill_logits")
+_STEP_FIELDS = ("attn", "argmax", "head_out", "depth_attn", "skill_logits", "key_mass", "entropy")
 
 
 @dataclasses.dataclass
@@ -180,6 +192,8 @@ class EpisodeRecord:
     skill_soft: np.ndarray | None  # [T, C]
     skill_id: np.ndarray | None  # [T] int64
     depth_target: np.ndarray | None  # [T, Td]
+    key_mass: np.ndarray | None = None  # [T, K, L, N, Y] float32
+    entropy: np.ndarray | None = None  # [T, K, L, N] float32
 
     @property
     def num_frames(self) -> int:
@@ -196,7 +210,8 @@ class EpisodeRecord:
     def select_layers(self, layers: Sequence[int]) -> EpisodeRecord:
         """The record of some of its layers only (every per-layer array cut on its layer axis)."""
         rows = self.rows(layers)
-        per_layer = {name: getattr(self, name) for name in ("attn", "argmax", "head_out", "depth_attn")}
+        names = ("attn", "argmax", "head_out", "depth_attn", "key_mass", "entropy")
+        per_layer = {name: getattr(self, name) for name in names}
         return dataclasses.replace(
             self,
             layers=[self.layers[i] for i in rows],
@@ -278,11 +293,14 @@ def _stamp(path: Path) -> tuple[Path | int, ...]:
     return tuple(part for f in files for part in _stamp(f))
 
 
-def load_model(session: Session | None, path: str | Path, tokenizer: str | Path | None = None) -> Pi0Model:
-    """The checkpoint at `path` (`demo:NAME` resolves to a shipped asset) in eval mode, loaded once per process
-    (a second call for the same unchanged file and `tokenizer` returns the same object); bound to `session` (if
-    given) by content id. `tokenizer`: the SentencePiece model of an official checkpoint folder
-    (`load_checkpoint`). Do not change its weights in place: fine-tune a copy."""
+def load_model(
+    session: Session | None, path: str | Path, tokenizer: str | Path | None = None, device=None, dtype=None
+) -> Pi0Model:
+    """The checkpoint at `path` (`demo:NAME` resolves to a shipped asset) in eval mode on `device` in `dtype`
+    (`guidedvla.devices.place_model`; default cpu, float32), loaded once per process (a second call for the
+    same unchanged file, `tokenizer` and placement returns the same object); bound to `session` (if given) by
+    content id. `tokenizer`: the SentencePiece model of an official checkpoint folder (`load_checkpoint`). Do
+    not change its weights in place: fine-tune a copy."""
     path = resolve(path).expanduser().resolve()
     if path.is_file() and path.suffix != ".safetensors":
         raise UserError(
@@ -290,12 +308,13 @@ def load_model(session: Session | None, path: str | Path, tokenizer: str | Path 
         )
     # the tokenizer makes the processor: the same weights with another tokenizer are another model object
     tok = Path(tokenizer).expanduser().resolve() if tokenizer is not None else None
-    key = (*_stamp(path), *(_stamp(tok) if tok is not None else ()))
+    placement = (resolve_device(device or "cpu"), resolve_dtype(dtype))
+    key = (*_stamp(path), *(_stamp(tok) if tok is not None else ()), *map(str, placement))
     with _MODELS_LOCK:
         model = _MODELS.get(key)
         if model is None:
             model, extras = load_checkpoint(path, tokenizer)
-            model.eval()
+            place_model(model.eval(), *placement)
             _MODELS[key] = model
             _EXTRAS[model], _PATHS[model] = extras, path
     if session is not None:
@@ -341,14 +360,30 @@ def skill_names(root: str | Path) -> list[str] | None:
     return list(json.loads(suite.read_text())["skills"]) if suite.is_file() else None
 
 
-def open_frames(root: str | Path, model: Pi0Model) -> FrameDataset:
-    """The dataset at `root` (`demo:data` resolves) as the model sees it, through the checkpoint's processor
-    (`guidedvla.processor.processor_for`: its camera slots, tokenizer and training stats), with object targets
-    and soft skill labels where the dataset has masks and skill ids (the probes that need them say so)."""
-    from guidedvla.data.lerobot import LeRobotV3Dataset
+def missing_labels(dataset, cameras: Sequence[str | None] | None = None) -> dict[str, str]:
+    """The annotations a dataset (`open_dataset`, or a FrameDataset's `source`) lacks, each with the sentence
+    that says so: "object" (no mask column for any of `cameras`, default the dataset's), "skill" (no skill ids),
+    "depth" (no depth); {} when it has them all."""
+    features = dataset.features
+    slots = [c for c in (dataset.camera_keys if cameras is None else cameras) if c is not None]
+    missing = {}
+    if not any(mask_key(c) in features for c in slots):
+        columns = ", ".join(mask_key(c) for c in slots)
+        missing["object"] = f"no object masks in this dataset ({columns})"
+    if SKILL_KEY not in features:
+        missing["skill"] = f"no skill ids in this dataset ({SKILL_KEY})"
+    if PRIMARY_DEPTH not in features:
+        missing["depth"] = f"no depth in this dataset ({PRIMARY_DEPTH})"
+    return missing
 
+
+def open_frames(root: str | Path | Dataset, model: Pi0Model) -> FrameDataset:
+    """The dataset at `root` (`demo:data` resolves; an opened `guidedvla.data.open_dataset` keeps its camera
+    mapping) as the model sees it, through the checkpoint's processor (`guidedvla.processor.processor_for`: its
+    camera slots, tokenizer and training stats), with object targets and soft skill labels where the dataset has
+    masks and skill ids (the probes that need them say so)."""
     cfg = model.config
-    source = LeRobotV3Dataset(root, cache_episodes=1)
+    source = open_dataset(root, cache_episodes=1)
     processor = processor_for(cfg, model_extras(model), source)
     num_skills = None
     if SKILL_KEY in source.features:
@@ -356,7 +391,7 @@ def open_frames(root: str | Path, model: Pi0Model) -> FrameDataset:
         num_skills = num_skills or len(skill_names(source.root) or ()) or model.guidance.skill_num_classes
     has_masks = any(k is not None and mask_key(k) in source.features for k in processor.slot_keys)
     return FrameDataset.for_model(
-        source.root, cfg, processor=processor, num_skills=num_skills, object_targets=has_masks
+        source, cfg, processor=processor, num_skills=num_skills, object_targets=has_masks
     )
 
 
@@ -404,6 +439,10 @@ def _reduce(model: Pi0Model, rec: Record, layers: list[int]) -> dict[str, torch.
     heads_out = None
     attn_heads = torch.zeros(len(layers), N, dtype=torch.bool)
     depth, depth_heads = None, torch.zeros(len(layers), N, dtype=torch.bool)
+    state = [layout.state] if layout.state_token else []
+    types = [layout.images, layout.language, *state, layout.actions]  # `token_types` order
+    key_mass = torch.zeros(B, len(layers), N, len(types))
+    entropy = torch.zeros(B, len(layers), N)
     for i, layer in enumerate(layers):
         # each head from the place its factor lives in (official: object and skill heads in the origin)
         for where in (place(layer, kind) for kind in LAYER_KINDS):
@@ -420,6 +459,10 @@ def _reduce(model: Pi0Model, rec: Record, layers: list[int]) -> dict[str, torch.
                 attn[:, i, hs] = image.mean(2)
                 argmax[:, i, hs] = image.argmax(-1).to(torch.int16)
                 attn_heads[i, hs] = True
+                joint = fields["pattern"][:, :, q0:].float()  # [B, n, A, S] over the joint keys
+                for y, keys in enumerate(types):
+                    key_mass[:, i, hs, y] = joint[..., keys].reshape(*joint.shape[:3], -1).sum(-1).mean(2)
+                entropy[:, i, hs] = -torch.special.xlogy(joint, joint).sum(-1).mean(2)
             if "depth_pattern" in fields:
                 hs = list(rec.heads[f"{where}.depth_pattern"])
                 dp = fields["depth_pattern"][:, :, q0:].float().mean(2)  # [B, n, Td]
@@ -432,6 +475,8 @@ def _reduce(model: Pi0Model, rec: Record, layers: list[int]) -> dict[str, torch.
         "argmax": argmax,
         "head_out": heads_out,
         "attn_heads": attn_heads,
+        "key_mass": key_mass,
+        "entropy": entropy,
     }
     if depth is not None:
         out |= {"depth_attn": depth, "depth_heads": depth_heads}
@@ -490,7 +535,7 @@ def run_batch(
         # the first Euler step alone: v(x_1 = noise, t = 1) against the cached prefix
         cache = model.encode_prefix(obs, intervene)
         _, rec = model.denoise_step(obs.state, cache, noise, torch.ones(obs.batch_size), capture, intervene)
-        records = [rec]
+        records = [rec.to(obs.images.device)]  # recorded on the model's device
     else:
         actions, trace = model.sample_actions(
             obs, noise, spec.num_steps or model.config.num_steps, capture=capture, intervene=intervene
@@ -579,8 +624,103 @@ def _targets(batch: TrainingBatch, model: Pi0Model) -> dict[str, torch.Tensor]:
     return targets
 
 
-# on_batch(done, total, partial) after each batch; returning False stops the extraction (nothing is saved)
+# on_batch(done, total, partial) after each batch (done: frames computed; partial: every frame, zeros where not
+# computed yet); returning False stops the extraction (nothing is saved)
 OnBatch = Callable[[int, int, EpisodeRecord], bool | None]
+
+
+class EpisodeBuffer:
+    """An episode's record filled block by block, in any order (the workbench analyses the frames on screen
+    first): the per-frame reductions of the frames computed so far, never their activations. The blocks are
+    fixed by the spec (`first_batch` frames, then `spec.batch_size` each), so a buffer filled in any order holds
+    exactly, bit for bit, what one filled in order holds (a batch's composition changes float32 sums)."""
+
+    def __init__(
+        self,
+        model: Pi0Model,
+        frames: FrameDataset,
+        episode: int,
+        spec: ExtractSpec,
+        first_batch: int | None = None,
+    ):
+        items = frames.episode_items(episode)
+        self.model, self.frames, self.episode, self.spec = model, frames, episode, spec
+        self.start, self.num_frames = items.start, items.stop - items.start
+        layers = recorded_layers(model, spec)
+        self.meta = {
+            "episode": episode,
+            "task": frames.source.task(episode),
+            "num_layers": model.config.expert.depth,
+            "layers": layers,
+            "places": head_places(model, layers),
+        }
+        T = self.num_frames
+        # `first_batch` frames first (a first overlay in a fraction of a batch's time), then batch_size each
+        head = min(first_batch, T) if 0 < (first_batch or 0) < spec.batch_size and T else 0
+        self.blocks = ([(0, head)] if head else []) + [
+            (b, min(b + spec.batch_size, T)) for b in range(head, T, spec.batch_size)
+        ]
+        self.done = np.zeros(T, dtype=bool)  # the frames whose reductions are in the buffer
+        self._per_frame: dict[str, np.ndarray] = {}  # [T, ...] each, allocated at the first block
+        self._fixed: dict[str, np.ndarray] = {}
+        self._states: np.ndarray | None = None  # the raw states, read once where the chunks need them
+        if SKILL_KEY in frames.source.features:
+            ids = frames.source.read_episode(episode, [SKILL_KEY])[SKILL_KEY]
+            self._per_frame["skill_id"] = np.asarray(ids, dtype=np.int64).reshape(-1)
+
+    @property
+    def complete(self) -> bool:
+        return bool(self.done.all())
+
+    def block_of(self, t: int) -> int:
+        """The index of the block holding frame t (episode-relative)."""
+        return next(i for i, (lo, hi) in enumerate(self.blocks) if lo <= t < hi)
+
+    def compute(self, i: int) -> None:
+        """Run block i through the model and keep its reductions (its prefix K/V and captures are freed)."""
+        lo, hi = self.blocks[i]
+        frames, model, spec = self.frames, self.model, self.spec
+        batch = collate(frames, range(self.start + lo, self.start + hi))
+        noise = batch_noise(model, spec.seed, self.episode, batch.frame_index.tolist())
+        maps = batch.targets.object_maps * batch.targets.object_valid[..., None]
+        out = run_batch(model, batch.observation, noise, spec, maps)
+        if "actions" in out:
+            if self._states is None:
+                self._states = raw_states(frames, self.episode)
+            chunk = frames_processor(frames).env_action(out["actions"], self._states[lo:hi])
+            out["actions"] = torch.from_numpy(chunk)
+        for key, value in (out | _targets(batch, model)).items():
+            if key in ("attn_heads", "depth_heads"):
+                self._fixed[key] = value.numpy()
+                continue
+            # attention maps are probabilities: float16 keeps them (~1 MB per frame for a full pi0 otherwise)
+            dtype = np.float16 if key.endswith("attn") else value.numpy().dtype
+            if key not in self._per_frame:
+                self._per_frame[key] = np.zeros((self.num_frames, *value.shape[1:]), dtype)
+            self._per_frame[key][lo:hi] = value.numpy()
+        self.done[lo:hi] = True
+
+    def tensors(self, frames: int | None = None) -> dict[str, np.ndarray]:
+        """Views (no copy) of the arrays over the first `frames` frames (all); only `done` frames hold values."""
+        return {k: v[:frames] for k, v in self._per_frame.items()} | self._fixed
+
+    def record(self, frames: int | None = None) -> EpisodeRecord:
+        """The record so far over the first `frames` frames (all): a frame not `done` holds zeros."""
+        return EpisodeRecord.from_tensors(self.tensors(frames), self.meta)
+
+    def result(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """(tensors, meta) of the complete record, as the session stores it (ValueError while frames are
+        missing: a partial record is never stored as the episode's)."""
+        if not self.complete:
+            raise ValueError(f"episode {self.episode}: {int((~self.done).sum())} frames are not computed yet")
+        tensors = self.tensors()
+        check_no_nan(tensors, f"the extraction of episode {self.episode}")
+        return tensors, self.meta
+
+
+def in_order(buffer: EpisodeBuffer) -> int:
+    """The first block of `buffer` not computed yet."""
+    return next(i for i, (lo, _) in enumerate(buffer.blocks) if not buffer.done[lo])
 
 
 def _compute_episode(
@@ -591,61 +731,18 @@ def _compute_episode(
     progress: bool,
     on_batch: OnBatch | None,
     first_batch: int | None = None,
+    buffer: EpisodeBuffer | None = None,
+    next_block: Callable[[EpisodeBuffer], int] = in_order,
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]] | None:
-    items = frames.episode_items(episode)
-    start, stop = items.start, items.stop
-    processor = frames_processor(frames)
-    cfg = model.config
-    layers = recorded_layers(model, spec)
-    places = head_places(model, layers)
-    meta = {
-        "episode": episode,
-        "task": frames.source.task(episode),
-        "num_layers": cfg.expert.depth,
-        "layers": layers,
-        "places": places,
-    }
-    T = stop - start
-    per_frame: dict[str, np.ndarray] = {}  # [T, ...] each, filled batch by batch
-    fixed: dict[str, np.ndarray] = {}
-    if SKILL_KEY in frames.source.features:
-        ids = frames.source.read_episode(episode, [SKILL_KEY])[SKILL_KEY]
-        per_frame["skill_id"] = np.asarray(ids, dtype=np.int64).reshape(-1)
-
-    def first(done: int) -> dict[str, np.ndarray]:  # views of the first `done` frames: no copy per batch
-        return {k: v[:done] for k, v in per_frame.items()} | fixed
-
-    # batch bounds: `first_batch` frames first (a first overlay in a fraction of a batch's time), then batch_size
-    small = 0 < (first_batch or 0) < spec.batch_size and stop > start
-    head = [(start, min(start + first_batch, stop))] if small else []
-    rest = head[0][1] if head else start
-    bounds = head + [(b, min(b + spec.batch_size, stop)) for b in range(rest, stop, spec.batch_size)]
-    states = None  # the raw states, read once where the chunks need them (delta actions)
-    for b0, b1 in tqdm(bounds, desc=f"episode {episode}", disable=not progress, leave=False, unit="batch"):
-        batch = collate(frames, range(b0, b1))
-        noise = batch_noise(model, spec.seed, episode, batch.frame_index.tolist())
-        maps = batch.targets.object_maps * batch.targets.object_valid[..., None]
-        out = run_batch(model, batch.observation, noise, spec, maps)
-        if "actions" in out:
-            if states is None:
-                states = raw_states(frames, episode)
-            chunk_states = states[b0 - start : b0 - start + len(batch.frame_index)]
-            out["actions"] = torch.from_numpy(processor.env_action(out["actions"], chunk_states))
-        lo, hi = b0 - start, b1 - start
-        for key, value in (out | _targets(batch, model)).items():
-            if key in ("attn_heads", "depth_heads"):
-                fixed[key] = value.numpy()
-                continue
-            # attention maps are probabilities: float16 keeps them (~1 MB per frame for a full pi0 otherwise)
-            dtype = np.float16 if key.endswith("attn") else value.numpy().dtype
-            if key not in per_frame:
-                per_frame[key] = np.zeros((T, *value.shape[1:]), dtype)
-            per_frame[key][lo:hi] = value.numpy()
-        if on_batch is not None and on_batch(hi, T, EpisodeRecord.from_tensors(first(hi), meta)) is False:
-            return None
-    tensors = first(T)
-    check_no_nan(tensors, f"the extraction of episode {episode}")
-    return tensors, meta
+    buffer = buffer or EpisodeBuffer(model, frames, episode, spec, first_batch)
+    T = buffer.num_frames
+    with tqdm(total=len(buffer.blocks), desc=f"episode {episode}", disable=not progress, leave=False) as bar:
+        while not buffer.complete:
+            buffer.compute(next_block(buffer))
+            bar.update()
+            if on_batch is not None and on_batch(int(buffer.done.sum()), T, buffer.record()) is False:
+                return None
+    return buffer.result()
 
 
 def _check_episode(frames: FrameDataset, episode: int) -> None:
@@ -660,11 +757,13 @@ def _cache(model: Pi0Model, frames: FrameDataset, episode: int, session: Session
         "checkpoint": model_id(session, model),
         "dataset": session.bind_dataset(frames.source.root),
         "episode": int(episode),
-        "cameras": [c or "" for c in frames.cameras],
+        "cameras": [frames.source.source_key(c) if c else "" for c in frames.cameras],  # the dataset's keys
         # what the model sees of the data: stats, tokenizer (an official checkpoint's may come from --tokenizer,
         # outside the checkpoint's files), camera slots, resize
         "processor": hashlib.sha256(frames_processor(frames).to_json().encode()).hexdigest()[:16],
         "capture": spec.key(),
+        # a bfloat16 model's records are another extraction (float32 ones keep their key)
+        **({"dtype": "bfloat16"} if model.compute_dtype == torch.bfloat16 else {}),
     }
     return session.cache(NAMESPACE, key, schema=SCHEMA)
 
@@ -695,19 +794,26 @@ def extract_episode(
     progress: bool = False,
     on_batch: OnBatch | None = None,
     first_batch: int | None = None,
+    buffer: EpisodeBuffer | None = None,
+    next_block: Callable[[EpisodeBuffer], int] = in_order,
 ) -> EpisodeRecord | None:
     """The `EpisodeRecord` of one episode under `model`, computed once and cached in `session` (or read back:
     `cached_episode`). `on_batch` sees the partial record after each batch; when it returns False the
     extraction stops, nothing is saved and None is returned. `first_batch` frames go first in a batch of their
     own (the workbench's first overlay); the record differs from one batched by `spec.batch_size` alone by
-    float32 rounding only (batches change the order of sums).
+    float32 rounding only (batches change the order of sums). `buffer` (an `EpisodeBuffer` of this episode,
+    made with the same `first_batch`) resumes an extraction stopped before: the frames it holds are not computed
+    again; `next_block(buffer)` picks each next block (the workbench: the frame on screen first). The record is
+    the same, bit for bit, in any order.
 
     Raises UserError for an episode out of range or a computation that produced NaNs."""
     spec = spec or ExtractSpec()
     cached = cached_episode(model, frames, episode, session, spec)
     if cached is not None:
         return cached
-    computed = _compute_episode(model, frames, episode, spec, progress, on_batch, first_batch)
+    computed = _compute_episode(
+        model, frames, episode, spec, progress, on_batch, first_batch, buffer, next_block
+    )
     if computed is None:
         return None
     record = _cache(model, frames, episode, session, spec).save(*computed)

@@ -78,6 +78,58 @@ def _require_masks(records: Sequence[StepRecord]) -> None:
         )
 
 
+def attention_measures(
+    records: Sequence[StepRecord], guidance: GuidanceConfig, types: Sequence[str], cameras: Sequence[str]
+) -> dict:
+    """What the heads do, measured without labels over every frame of `records`: the entropy (nats) of the
+    action queries' attention over the joint keys (lower: more focused), its mass on each token type (`types`,
+    `probes.extract.token_types`) and on each camera slot (`cameras`; None for a slot no frame fills).
+
+    Returns {"frames", "per_head": rows (layer, head, group, place, entropy, mass_<type>..., mass_camera:
+    {camera: mass}) ranked by entropy, lowest first, "per_group": the same over `probe_layers` per group}."""
+    if not records:
+        raise UserError("no episodes were extracted; pass a dataset with at least one episode")
+    entropy = np.concatenate([r.entropy for r in records])  # [F, L, N]
+    key_mass = np.concatenate([r.key_mass for r in records])  # [F, L, N, Y]
+    present = np.concatenate([r.image_masks for r in records])  # [F, V]
+    camera = np.concatenate([r.attn.astype(np.float32).sum(-1) for r in records])  # [F, L, N, V]
+    first = records[0]
+    heads_ok, N = first.attn_heads, first.attn_heads.shape[1]
+    groups = head_groups(guidance, N)
+
+    def row(sel_layers, heads) -> dict:
+        pick = np.ix_(np.arange(len(entropy)), sel_layers, heads)
+        cams = {  # over the frames the camera fills
+            name: float(camera[fills][:, sel_layers][:, :, heads, v].mean()) if fills.any() else None
+            for v, (name, fills) in enumerate(zip(cameras, present.T, strict=True))
+        }
+        return {
+            "entropy": float(entropy[pick].mean()),
+            **{f"mass_{t}": float(key_mass[pick][..., y].mean()) for y, t in enumerate(types)},
+            "mass_camera": cams,
+        }
+
+    per_head = [
+        {"layer": int(layer), "head": h, "group": groups[h], "place": first.places[i][h]} | row([i], [h])
+        for i, layer in enumerate(first.layers)
+        for h in range(N)
+        if heads_ok[i, h]
+    ]
+    per_head.sort(key=lambda r: r["entropy"])
+    layers = probe_layers(guidance, first.num_layers)
+    rows = first.rows(layers)
+    per_group = []
+    for name in GROUPS:
+        hs = [h for h in range(N) if groups[h] == name and heads_ok[rows, h].all()]
+        if hs:
+            per_group.append({"group": name, "layers": list(layers), "heads": hs} | row(rows, hs))
+    return {
+        "frames": int(len(entropy)),
+        "per_head": per_head,
+        "per_group": per_group,
+    }
+
+
 def grounding(records: Sequence[StepRecord], guidance: GuidanceConfig) -> dict:
     """Mass inside the mask and argmax-hit accuracy over the valid frames of `records`.
 

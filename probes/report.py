@@ -21,12 +21,24 @@ import numpy as np
 import torch
 
 from guidedvla.capture import parse_place
+from guidedvla.data.open import Dataset, open_dataset
 from guidedvla.demo import resolve
 from guidedvla.errors import UserError
 from guidedvla.model import Pi0Model
+from guidedvla.processor import camera_name
 from probes.embed import DEFAULT_TSNE, decoupling
-from probes.extract import ExtractSpec, StepRecord, extract, load_model, open_frames, skill_names
-from probes.grounding import GROUPS, grounding, head_groups, probe_layers
+from probes.extract import (
+    SKILL_KEY,
+    ExtractSpec,
+    StepRecord,
+    extract,
+    load_model,
+    missing_labels,
+    open_frames,
+    skill_names,
+    token_types,
+)
+from probes.grounding import GROUPS, attention_measures, grounding, head_groups, probe_layers
 from probes.skill import fit_linear_probe, skill_features, skill_head, skill_probes
 from probes.sweep import sweep_rows
 from sessions import Session, atomic_path, atomic_write_json, atomic_write_text
@@ -56,18 +68,29 @@ def _save(fig, out: Path, name: str) -> str:
 # --- figures ---------------------------------------------------------------------------------------------------
 
 
-def head_heatmaps(records: Sequence[StepRecord], table: dict, label: str, out: Path) -> str:
-    """Layer x head heatmaps of the mass inside the mask and of the argmax-hit accuracy."""
+# the per-head heatmaps: (row key, title, colour range) with object masks, and the label-free ones without
+MASK_PANELS = (("mass", "mass inside mask m", (0, 1)), ("hit", "argmax-hit", (0, 1)))
+LABEL_FREE_PANELS = (
+    ("entropy", "attention entropy (nats)", (None, None)),
+    ("mass_image", "mass on images", (0, 1)),
+)
+
+
+def head_heatmaps(
+    records: Sequence[StepRecord], table: dict, label: str, out: Path, panels=MASK_PANELS
+) -> str:
+    """Layer x head heatmaps of two per-head measures of `table["per_head"]` (`panels`; by default the mass
+    inside the mask and the argmax-hit accuracy)."""
     plt = _plt()
     L, N = records[0].attn_heads.shape
-    grids = {k: np.full((L, N), np.nan) for k in ("mass", "hit")}
+    grids = {k: np.full((L, N), np.nan) for k, _, _ in panels}
     for row in table["per_head"]:
         i = records[0].layers.index(row["layer"])
         for k in grids:
             grids[k][i, row["head"]] = row[k]
     fig, axes = plt.subplots(1, 2, figsize=(3 + 1.3 * N, 1.5 + 0.35 * L), layout="constrained")
-    for ax, (k, title) in zip(axes, (("mass", "mass inside mask m"), ("hit", "argmax-hit")), strict=True):
-        im = ax.imshow(grids[k], vmin=0, vmax=1, cmap="viridis", aspect="auto")
+    for ax, (k, title, (lo, hi)) in zip(axes, panels, strict=True):
+        im = ax.imshow(grids[k], vmin=lo, vmax=hi, cmap="viridis", aspect="auto")
         ax.set(title=f"{label}: {title}", xlabel="head", ylabel="layer", xticks=range(N), yticks=range(L))
         ax.set_yticklabels([layer_label(heads) for heads in records[0].places], fontsize=7)
         fig.colorbar(im, ax=ax, fraction=0.046)
@@ -195,18 +218,26 @@ def skill_timeline(
     records, episode: int, model: Pi0Model, names: list[str] | None, label: str, out: Path
 ) -> str:
     plt = _plt()
+    """The skill labels over the episode above the predicted distribution (the skill head's alone, with a note,
+    for a dataset without skill ids)."""
     rec = next(r for r in records if r.episode == episode)
     pred, source = predicted_skills(records, episode, model)
     K = pred.shape[1]
     names = names if names and len(names) == K else [f"skill {k}" for k in range(K)]
-    fig, axes = plt.subplots(2, 1, figsize=(8, 4), sharex=True)
+    labelled = rec.skill_soft is not None
+    fig, axes = plt.subplots(1 + labelled, 1, figsize=(8, 2 + 2 * labelled), sharex=True, squeeze=False)
+    axes = axes[:, 0]
     t = np.arange(rec.num_frames)
     colours = plt.get_cmap("tab10")(np.arange(K) % 10)
-    axes[0].stackplot(t, rec.skill_soft.T, colors=colours)
-    axes[0].set(ylabel="label", ylim=(0, 1), title=f"{label}: skill over episode {episode}")
-    axes[1].stackplot(t, pred.T, colors=colours, labels=names)
-    axes[1].set(ylabel=source, ylim=(0, 1), xlabel="frame")
-    axes[1].legend(fontsize=6, ncol=min(K, 5), loc="upper right")
+    title = f"{label}: skill over episode {episode}"
+    if labelled:
+        axes[0].stackplot(t, rec.skill_soft.T, colors=colours)
+        axes[0].set(ylabel="label", ylim=(0, 1), title=title)
+    else:
+        axes[0].set_title(f"{title} (no skill ids in this dataset ({SKILL_KEY}): no label row)", fontsize=9)
+    axes[-1].stackplot(t, pred.T, colors=colours, labels=names)
+    axes[-1].set(ylabel=source, ylim=(0, 1), xlabel="frame")
+    axes[-1].legend(fontsize=6, ncol=min(K, 5), loc="upper right")
     return _save(fig, out, f"{label}_skills")
 
 
@@ -245,11 +276,13 @@ def analyse(
     tsne_method: str,
     progress: bool,
     tokenizer: str | Path | None = None,
+    device=None,
+    dtype=None,
 ) -> dict:
-    """Every probe on one checkpoint (`tokenizer`: an official checkpoint's SentencePiece model, `load_model`);
-    returns its results.json section (figure names included)."""
+    """Every probe on one checkpoint (`tokenizer`: an official checkpoint's SentencePiece model; `device`,
+    `dtype`: its placement, `load_model`); returns its results.json section (figure names included)."""
     path = resolve(path)
-    model = load_model(session, path, tokenizer)
+    model = load_model(session, path, tokenizer, device, dtype)
     frames = open_frames(data, model)
     num_steps = 1 if spec.steps == "first" else spec.num_steps or model.config.num_steps
     if isinstance(step, int) and not 0 <= step < num_steps:  # said before the extraction, not after it
@@ -263,13 +296,26 @@ def analyse(
             f"{[r.episode for r in records]}; pass one of them"
         )
     g = model.guidance
-    table = grounding(records, g)
+    missing = missing_labels(frames.source, frames.cameras)
+    cameras = [camera_name(k) if k else f"slot {v}" for v, k in enumerate(frames.cameras)]
+    attention = attention_measures(records, g, token_types(model.key_layout()), cameras)
+    if "object" in missing:
+        table = {"missing": missing["object"]}
+        ranking = {"by": "attention entropy over the joint keys, lowest first", "because": missing["object"]}
+        ranked, measure = attention["per_head"], "entropy"
+        heads_figure = head_heatmaps(records, attention, label, out, LABEL_FREE_PANELS)
+    else:
+        table = grounding(records, g)
+        ranking = {"by": "object mass inside the mask, highest first", "because": None}
+        ranked, measure = table["per_head"], "mass"
+        heads_figure = head_heatmaps(records, table, label, out)
+    skill_section = {"missing": missing.get("skill")}
+    ranking["top"] = [{k: r[k] for k in ("layer", "head", "group", measure)} for r in ranked[:5]]
     dec = decoupling(records, g, method=tsne_method, seed=spec.seed)
-    figures = {
-        "heads": head_heatmaps(records, table, label, out),
-        "tsne": embedding_figure(dec, label, out),
-        "skills": skill_timeline(records, keyframe_episode, model, skill_names(data), label, out),
-    }
+    figures = {"heads": heads_figure, "tsne": embedding_figure(dec, label, out)}
+    if "skill" not in missing or all(r.skill_logits is not None for r in records):
+        names = skill_names(frames.source.root)
+        figures["skills"] = skill_timeline(records, keyframe_episode, model, names, label, out)
     figures["keyframes"], picks = keyframe_grid(
         model, frames, next(r for r in records if r.episode == keyframe_episode), label, out
     )
@@ -287,9 +333,12 @@ def analyse(
             "frames": sum(r.num_frames for r in records),
             "seconds": extract_seconds,
         },
+        "missing": missing,
         "grounding": table,
-        "skill_probe": skill_probes(records, g, seed=spec.seed),
-        "skill_head": skill_head(records),
+        "attention": attention,
+        "head_ranking": ranking,
+        "skill_probe": skill_section if "skill" in missing else skill_probes(records, g, seed=spec.seed),
+        "skill_head": skill_section if "skill" in missing and g.uses_skill else skill_head(records),
         "decoupling": _jsonable(dec),
         "keyframes": {"episode": keyframe_episode, "frames": picks},
         "figures": figures,
@@ -298,7 +347,7 @@ def analyse(
 
 def build_report(
     checkpoint: str | Path,
-    data: str | Path,
+    data: str | Path | Dataset,
     out: str | Path,
     *,
     compare: str | Path | None = None,
@@ -310,6 +359,8 @@ def build_report(
     tsne_method: str = DEFAULT_TSNE,
     progress: bool = True,
     tokenizer: str | Path | None = None,
+    device=None,
+    dtype=None,
 ) -> dict:
     """Write OUT/report.html, OUT/results.json and the figures for checkpoint A (and B with `compare`), every
     probe read at denoising `step` of the session's records (`EpisodeRecord.at`); returns the results dict.
@@ -318,7 +369,8 @@ def build_report(
     out.mkdir(parents=True, exist_ok=True)
     spec = spec or ExtractSpec()
     session = Session.open(session_dir or out / "session", create=True)
-    dataset_id = session.bind_dataset(data)
+    data = open_dataset(data, cache_episodes=1)  # v3.0 or v2.1; an opened Dataset keeps its camera mapping
+    dataset_id = session.bind_dataset(data.root)
     if keyframe_episode is None:
         keyframe_episode = episodes[0] if episodes else 0
     models = {}
@@ -326,14 +378,14 @@ def build_report(
         if path is not None:
             models[label] = analyse(
                 label, path, data, session, out, spec, step, episodes, keyframe_episode, tsne_method, progress,
-                tokenizer,
+                tokenizer, device, dtype,
             )
     sweeps = sweep_rows(session)
     sweep_figures = {name: sweep_figure(name, rows, out) for name, rows in sweeps.items()}
     results = {
         "schema": RESULTS_SCHEMA,
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "dataset": {"path": str(Path(data).resolve()), "id": dataset_id},
+        "dataset": {"path": str(data.root), "id": dataset_id, "version": data.version, "cameras": data.camera_map},
         "extraction": dataclasses.asdict(spec) | {"step": step},
         "session": str(session.root),
         "models": models,
@@ -380,6 +432,19 @@ def _probe_rows(section: dict) -> list[dict]:
     ]
 
 
+def _missing(sentence: str) -> str:
+    return f"<p><em>{html.escape(sentence)}.</em></p>"
+
+
+def _attention_rows(rows: list[dict]) -> list[dict]:
+    """`attention_measures` rows with their camera masses as columns (None: the camera fills no frame)."""
+    return [
+        {k: v for k, v in r.items() if k not in ("mass_camera", "layers")}
+        | {f"mass {c}": "-" if v is None else v for c, v in r["mass_camera"].items()}
+        for r in rows
+    ]
+
+
 def render_html(results: dict, out: Path) -> str:
     """A self-contained page (inline CSS, base64 images) for `results`."""
     parts = [
@@ -394,27 +459,44 @@ def render_html(results: dict, out: Path) -> str:
     for label, m in results["models"].items():
         ck, gr = m["checkpoint"], m["grounding"]
         parts.append(f"<h2>{label}: {html.escape(ck['path'])} ({ck['variant']})</h2>")
-        parts.append(
-            f"<p>{m['extraction']['frames']} frames of episodes {m['extraction']['episodes']}; "
-            f"{gr['frames']} frames with a labelled mask; chance mass (uniform attention) "
-            f"{gr['mask_fraction']:.3f}</p><h3>Object grounding by head group (layers {ck['probe_layers']})</h3>"
-        )
-        parts.append(_table(gr["per_group"], ["group", "heads", "mass", "hit"]))
-        parts.append(
-            _img(out, m["figures"]["heads"], f"{label}: per-head mass inside the mask and argmax-hit")
-        )
-        parts.append("<details><summary>every head, ranked by mass</summary>")
-        parts.append(
-            _table(gr["per_head"], ["layer", "head", "group", "place", "mass", "hit"]) + "</details>"
-        )
+        parts.append(f"<p>{m['extraction']['frames']} frames of episodes {m['extraction']['episodes']}</p>")
+        parts.append(f"<h3>Object grounding by head group (layers {ck['probe_layers']})</h3>")
+        if "missing" in gr:
+            parts.append(_missing(f"{gr['missing']}: object grounding needs them"))
+        else:
+            parts.append(
+                f"<p>{gr['frames']} frames with a labelled mask; chance mass (uniform attention) "
+                f"{gr['mask_fraction']:.3f}</p>" + _table(gr["per_group"], ["group", "heads", "mass", "hit"])
+            )
+        ranking = m["head_ranking"]
+        parts.append(f"<h3>Heads ranked by {html.escape(ranking['by'])}</h3>")
+        if ranking["because"]:
+            parts.append(_missing(f"{ranking['because']}: the ranking needs no labels"))
+        parts.append(_img(out, m["figures"]["heads"], f"{label}: per-head measures of the ranking"))
+        attention = _attention_rows(m["attention"]["per_group"])
+        parts.append("<h4>Label-free: entropy (nats), mass per token type and camera, by head group</h4>")
+        parts.append(_table(attention, list(attention[0])) if attention else "")
+        if "missing" in gr:
+            rows = _attention_rows(m["attention"]["per_head"])
+            columns = list(rows[0])
+        else:
+            rows, columns = gr["per_head"], ["layer", "head", "group", "place", "mass", "hit"]
+        parts.append(f"<details><summary>every head, ranked by {html.escape(ranking['by'])}</summary>")
+        parts.append(_table(rows, columns) + "</details>")
         parts.append("<h3>Skill probes (held-out episodes)</h3>")
-        if m["skill_head"]:
-            sh = m["skill_head"]
+        sh, probe = m["skill_head"], m["skill_probe"]
+        if sh and "missing" not in sh:
             parts.append(
                 f"<p>skill head: soft accuracy {sh['soft_accuracy']:.3f}, top-1 {sh['top1']:.3f}</p>"
             )
-        parts.append(_table(_probe_rows(m["skill_probe"]), list(_probe_rows(m["skill_probe"])[0])))
-        parts.append(_img(out, m["figures"]["skills"], f"{label}: predicted skill distribution vs labels"))
+        if "missing" in probe:
+            parts.append(_missing(f"{probe['missing']}: the skill probes and the head's score need them"))
+        else:
+            parts.append(_table(_probe_rows(probe), list(_probe_rows(probe)[0])))
+        if "skills" in m["figures"]:
+            parts.append(_img(out, m["figures"]["skills"], f"{label}: predicted skill distribution"))
+        if "depth" in m["missing"]:
+            parts.append(_missing(f"{m['missing']['depth']}: the keyframes show no depth rows"))
         d = m["decoupling"]
         parts.append(
             f"<h3>Decoupling</h3><p>silhouette {d['silhouette']:.3f}, kNN accuracy of the head group "

@@ -38,12 +38,14 @@ from guidedvla.errors import UserError
 from guidedvla.model import Pi0Model
 from guidedvla.model.depth import mix_with_noise
 from guidedvla.processor import saved_processor
+from probes.cluster import connect, user_error
 from probes.extract import (
     ExtractSpec,
     depth_feature_stats,
     depth_mix,
     extract,
     load_model,
+    missing_labels,
     model_extras,
     open_frames,
 )
@@ -93,6 +95,8 @@ class SweepConfig:
     finetune_steps: int = 300
     batch_size: int = 16
     seed: int = 0
+    device: str = "cpu"  # where each cell's model runs (guidedvla.devices); not part of a cell's identity
+    dtype: str = "float32"  # a bfloat16 cell is another cell; fine-tuning autocasts over float32 weights
 
     def __post_init__(self):
         if self.factor not in FACTORS:
@@ -234,11 +238,31 @@ class InterventionPolicy(torch.nn.Module):
         return self.model.sample_actions(obs, noise, num_steps, capture, [*self.intervene, *intervene])
 
 
+# what each factor's quality is measured with (`measure`)
+FACTOR_MEASURES = {
+    "object": "object mass inside the mask",
+    "skill": "skill soft accuracy",
+    "depth": "a depth probe's R^2",
+}
+
+
+def factor_labels(factor: str, data: str | Path) -> str | None:
+    """The sentence saying which column the dataset (a folder or an opened `Dataset`) lacks for the `factor`
+    sweep's quality, or None when it has it (read from the dataset's header: no model is loaded)."""
+    from guidedvla.data.open import Dataset, open_dataset
+
+    dataset = data if isinstance(data, Dataset) else open_dataset(data, cache_episodes=1)
+    missing = missing_labels(dataset).get(factor)
+    if missing is None:
+        return None
+    return f"the {factor} sweep cannot measure {FACTOR_MEASURES[factor]}: {missing}; add it or sweep another factor"
+
+
 def dataset_tasks(data: str | Path) -> tuple[str, ...]:
     """The suite tasks a dataset was collected on (its episodes' `task_name`)."""
-    from guidedvla.data.lerobot import LeRobotV3Dataset
+    from guidedvla.data.open import open_dataset
 
-    source = LeRobotV3Dataset(data, cache_episodes=1)
+    source = open_dataset(data, cache_episodes=1)
     names = {source.episode(e).get("task_name") for e in range(source.num_episodes)}
     if None in names or not names:
         raise UserError(
@@ -352,7 +376,7 @@ def run_cell(
             raise
 
     try:
-        model = load_model(session, checkpoint)
+        model = load_model(session, checkpoint, device=config.device, dtype=config.dtype)
         extras = model_extras(model)
         frames = open_frames(data, model)  # the tuned model below shares the config, so the same frames
         stats = None  # the depth noise's statistics: the clean features' over the measured episodes
@@ -363,7 +387,7 @@ def run_cell(
             if not tuned.exists():  # else an interrupted cell resumes after its fine-tuning
                 fitted = _finetune(finetune_fn or default_finetune, model, data, config, level, stats)
                 save_checkpoint(tuned, fitted.eval(), extras)
-            model = load_model(session, tuned)
+            model = load_model(session, tuned, device=config.device, dtype=config.dtype)
         quality = measure(config, model, frames, session, level, stats)
         evaluate = evaluate_fn or rollout_success
         outcome = evaluate(
@@ -398,7 +422,9 @@ def run_cell(
 
 def cell_params(session: Session, checkpoint: str, data: str, config: SweepConfig, level: float) -> dict:
     """Everything a cell's result depends on (content ids, not paths)."""
-    params = {k: v for k, v in dataclasses.asdict(config).items() if k != "levels"}
+    params = {k: v for k, v in dataclasses.asdict(config).items() if k not in ("levels", "device", "dtype")}
+    if config.dtype != "float32":  # float32 cells keep the key they had before dtypes existed
+        params["dtype"] = config.dtype
     return (
         params
         | {
@@ -440,6 +466,9 @@ def run_sweep(
             f"{checkpoint} is an official GuidedVLA checkpoint: the sweeps fine-tune on and roll out in the "
             "built-in suite, whose robot and data pipeline it was not trained for"
         )
+    lacking = factor_labels(config.factor, data)
+    if lacking is not None:
+        raise UserError(lacking)
     session = Session.open(session_dir, create=True)
     pending = [
         level
@@ -485,17 +514,7 @@ def run_sweep(
 
 
 def _run_ray(address: str, args: list[tuple]) -> list[str]:
-    try:
-        import ray
-    except ImportError:
-        raise UserError("--ray needs the ray package; pip install 'guidedvla-workbench[dev]'") from None
-    started = not ray.is_initialized()
-    if started:
-        if address == "local":
-            ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-        else:
-            ray.init(address=address, log_to_driver=False)
-    try:
+    with connect(address) as ray:
         task = ray.remote(num_cpus=1)(run_cell)
         refs = {task.remote(*a): a[4] for a in args}
         errors = []
@@ -503,14 +522,11 @@ def _run_ray(address: str, args: list[tuple]) -> list[str]:
             try:
                 ray.get(ref)
             except Exception as err:
-                cause = getattr(err, "cause", None)
-                if isinstance(cause, UserError):
+                cause = user_error(err)
+                if cause is not None:
                     raise cause from None
                 errors.append(f"level {level}: {type(err).__name__}: {err}")
         return errors
-    finally:
-        if started:
-            ray.shutdown()
 
 
 def sweep_rows(session: Session) -> dict[str, list[dict]]:

@@ -112,16 +112,21 @@ def checkpoint_id(path: str | os.PathLike, memo: HashMemo | None = None) -> str:
 
 
 def dataset_id(root: str | os.PathLike) -> str:
-    """Identity of a LeRobot v3 dataset: the hash of the bytes of `meta/info.json` and `meta/episodes/`."""
+    """Identity of a LeRobot dataset: the hash of the bytes of `meta/info.json` and its episode metadata (v3.0:
+    `meta/episodes/`; v2.1: `meta/episodes.jsonl`, `tasks.jsonl` and the stats files)."""
     root = Path(root)
     info = root / "meta" / "info.json"
     if not info.is_file():
-        raise UserError(f"dataset {root} has no meta/info.json; pass the root folder of a LeRobot v3 dataset")
+        raise UserError(f"dataset {root} has no meta/info.json; pass the root folder of a LeRobot dataset")
     episodes = root / "meta" / "episodes"
     episode_files = _visible_files(episodes) if episodes.is_dir() else []
     if not episode_files:
+        names = ("episodes.jsonl", "tasks.jsonl", "episodes_stats.jsonl", "stats.json")
+        episode_files = [root / "meta" / n for n in names if (root / "meta" / n).is_file()]
+    if not episode_files or not (root / "meta" / "episodes.jsonl").is_file() and not episodes.is_dir():
         raise UserError(
-            f"dataset {root} has no meta/episodes/ files; it is not a complete LeRobot v3 dataset, rewrite it"
+            f"dataset {root} has neither meta/episodes/ (v3.0) nor meta/episodes.jsonl (v2.1); it is not a "
+            "complete LeRobot dataset, copy or rewrite it"
         )
     return digest([[p.relative_to(root).as_posix(), file_sha256(p)] for p in [info, *episode_files]])
 

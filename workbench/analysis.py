@@ -25,6 +25,8 @@ from probes import extract
 from probes.grounding import head_groups, object_mass_by_view, probe_layers
 from workbench.source import DatasetSource
 
+ONE_FRAME_PARAMS = 500_000_000  # a model this big is analysed one frame per batch (`ModelHandle.spec`)
+
 
 @dataclasses.dataclass
 class ModelHandle:
@@ -50,11 +52,14 @@ class ModelHandle:
         so two models compare on the same layers)."""
         return probe_layers(self.model.guidance, self.model.config.expert.depth)
 
-    @property
+    @functools.cached_property
     def spec(self) -> extract.ExtractSpec:
         """What the workbench records: every denoising step of the guided layers (the report's default spec but
-        for the layers; a session the report filled with every layer serves it, `extract.cached_episode`)."""
-        return extract.ExtractSpec(layers=self.layers)
+        for the layers; a session the report filled with every layer serves it, `extract.cached_episode`). A big
+        model runs one frame per batch: a frame on screen then waits for itself alone (about 80 s for a pi0 on a
+        2-core CPU, not 8 frames' 10 minutes), and batching gains a model of that size little."""
+        big = sum(p.numel() for p in self.model.parameters()) >= ONE_FRAME_PARAMS
+        return extract.ExtractSpec(layers=self.layers, batch_size=1 if big else 8)
 
     @functools.cached_property
     def depth_feature_shape(self) -> tuple[int, int] | None:
@@ -69,6 +74,12 @@ class ModelHandle:
             else:
                 feats = self.model.depth_encoder.features(images)
         return int(feats.shape[-2]), int(feats.shape[-1])
+
+    @functools.cached_property
+    def missing(self) -> dict[str, str]:
+        """The annotations the dataset lacks for this checkpoint's cameras ("object", "skill", "depth"), each
+        with the sentence the panels that need it show (`probes.extract.missing_labels`)."""
+        return extract.missing_labels(self.frames.source, self.frames.cameras)
 
     @property
     def image_size(self) -> int:
@@ -99,15 +110,20 @@ class ModelHandle:
 
 
 def load_model(
-    path: str | Path, source: DatasetSource, name: str | None = None, tokenizer: str | Path | None = None
+    path: str | Path,
+    source: DatasetSource,
+    name: str | None = None,
+    tokenizer: str | Path | None = None,
+    device=None,
+    dtype=None,
 ) -> ModelHandle:
     """Load a safetensors checkpoint (`demo:NAME` resolves; an official GuidedVLA folder with its SentencePiece
-    `tokenizer`, `load_checkpoint`) and fit it to `source` through its processor (UserError when it cannot read
-    the dataset)."""
-    model = extract.load_model(None, path, tokenizer)
+    `tokenizer`, `load_checkpoint`) on `device` in `dtype` (`guidedvla.devices`; default cpu, float32) and fit
+    it to `source` through its processor (UserError when it cannot read the dataset)."""
+    model = extract.load_model(None, path, tokenizer, device, dtype)
     path = resolve(path).expanduser().resolve()
     return ModelHandle(
-        name=name or path.stem, path=path, model=model, frames=extract.open_frames(source.root, model)
+        name=name or path.stem, path=path, model=model, frames=extract.open_frames(source.dataset, model)
     )
 
 

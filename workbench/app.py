@@ -32,9 +32,12 @@ from typing import TYPE_CHECKING
 from guidedvla import demo
 from guidedvla.cli import (
     Parser,
+    add_cameras_argument,
+    add_device_arguments,
     add_tokenizer_argument,
     dataset_path,
     existing_path,
+    open_data,
     output_folder,
     port_number,
     run,
@@ -64,8 +67,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="checkpoint (.safetensors file, lerobot or official GuidedVLA folder, or demo:NAME)",
     )
     parser.add_argument(
-        "--data", type=dataset_path, help="LeRobot v3 dataset folder (what `guidedvla collect` writes)"
+        "--data",
+        type=dataset_path,
+        help="LeRobot dataset folder, v3.0 or v2.1 (e.g. what `guidedvla collect` writes, or a hub dataset)",
     )
+    add_cameras_argument(parser)
     parser.add_argument("--compare", type=existing_path, help="a second checkpoint to show side by side")
     add_tokenizer_argument(parser)
     parser.add_argument(
@@ -86,6 +92,13 @@ def build_parser() -> argparse.ArgumentParser:
         "in front of it; repeatable. By default only the app's own pages may",
     )
     parser.add_argument("--demo", action="store_true", help="open the shipped demo checkpoints and episodes")
+    add_device_arguments(parser)
+    parser.add_argument(
+        "--ray",
+        metavar="ADDRESS",
+        help="also analyse every episode in the background on this Ray cluster, one model per worker, into the "
+        "session ('local': a local one; HOST:PORT: the session folder must be shared by every node)",
+    )
     return parser
 
 
@@ -100,7 +113,7 @@ def resolve_inputs(args: argparse.Namespace) -> tuple[Path, Path, Path | None]:
     if not ckpt:
         raise UserError("no checkpoint given: pass --ckpt PATH (a .safetensors file) or --demo")
     if not data:
-        raise UserError("no dataset given: pass --data DIR (a LeRobot v3 dataset folder) or --demo")
+        raise UserError("no dataset given: pass --data DIR (a LeRobot v3.0 or v2.1 dataset folder) or --demo")
     return Path(ckpt), Path(data), Path(compare) if compare else None
 
 
@@ -250,11 +263,16 @@ def launch(args: argparse.Namespace):
     from workbench.state import Workbench
 
     policy = OriginPolicy.for_host(args.host, args.allow_origin)
+    if args.ray is not None:  # a bad address is said before anything loads
+        from probes.cluster import check_address
+
+        check_address(args.ray)
     ckpt, data, compare = resolve_inputs(args)
-    source = DatasetSource(data)
-    models = [load_model(ckpt, source, tokenizer=args.tokenizer)]
+    source = DatasetSource(open_data(str(data), args.cameras))
+    placement = {"tokenizer": args.tokenizer, "device": args.device, "dtype": args.dtype}
+    models = [load_model(ckpt, source, **placement)]
     if compare is not None:
-        models.append(load_model(compare, source, tokenizer=args.tokenizer))
+        models.append(load_model(compare, source, **placement))
         if models[1].name == models[0].name:
             models[1].name += " (compare)"
     session = Session.open(args.session or DEFAULT_SESSION, create=True)
@@ -264,6 +282,10 @@ def launch(args: argparse.Namespace):
     wb = Workbench(server, source, models, session)
     host = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
     wb.url = f"http://{host}:{server.get_port()}/"
+    if args.ray is not None:
+        from workbench.cluster_job import analyse_on_cluster
+
+        analyse_on_cluster(wb, args.ray, tokenizer=args.tokenizer, device=args.device)
     return wb
 
 

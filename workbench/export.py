@@ -96,7 +96,7 @@ def _log_episode(stream, ui, e, episode, handle, rec, view, camera, progress) ->
         stream.set_time("frame", sequence=t)
         stream.set_time("time", duration=t / ui.source.fps)
         frame_view = dataclasses.replace(view, frame=t)
-        analysed = rec is not None and t < rec.num_frames
+        analysed = rec is not None and ui.analysed(0, e, t)
         mass = frame_object_mass(rec, handle, t, view.step) if analysed else None  # [V], every camera
         for v, cam in enumerate(cams):
             rgb = episode.cameras[cam][t]
@@ -123,7 +123,7 @@ def _log_episode(stream, ui, e, episode, handle, rec, view, camera, progress) ->
             stream.log("world/cloud", rr.Points3D(points, colors=colours, radii=0.003))
         hand = episode.state[:, :3]
         strips, colours = [hand[t : t + A + 1]], [(40, 200, 80)]
-        if rec is not None and t < rec.num_frames and rec.actions is not None:
+        if analysed and rec.actions is not None:
             strips.append(lift.chunk_trajectory(hand[t], rec.actions[t]))
             colours.append((255, 140, 0))
             for d, name in enumerate(dims):

@@ -32,11 +32,13 @@ class Declared:
     options: tuple[str, ...] | None = None
     disabled: bool = False
     initial: Any = None
+    hint: str | None = None  # a disabled control's hint says why it is disabled
 
     @classmethod
     def of(cls, handle: viser.GuiInputHandle) -> Declared:
         kind = type(handle.value)
         common = {"label": handle.label, "kind": kind, "disabled": handle.disabled, "initial": handle.value}
+        common["hint"] = handle.hint
         if isinstance(handle, viser.GuiSliderHandle | viser.GuiNumberHandle):
             return cls(low=handle.min, high=handle.max, **common)
         if isinstance(handle, viser.GuiDropdownHandle):
@@ -49,9 +51,8 @@ class Declared:
         """`value` if the control could have offered it, else UserError naming the control and what it offers."""
         if self.disabled:
             if value != self.initial:
-                raise UserError(
-                    f"{self.label} is disabled for this checkpoint; it cannot be set to {value!r}"
-                )
+                why = f"({self.hint})" if self.hint else "for this checkpoint"
+                raise UserError(f"{self.label} is disabled {why}; it cannot be set to {value!r}")
             return value
         if self.kind is bool:
             ok, offers = isinstance(value, bool), "on or off"

@@ -70,7 +70,7 @@ class Renderer:
         has nothing on this camera."""
         wb = self.wb
         handle, rec = wb.models[m], wb.record(m, view.episode)
-        if rec is None or view.frame >= rec.num_frames:
+        if rec is None or not wb.analysed(m, view.episode, view.frame):
             return None
         episode = wb.episode(view.episode)
         H, W = episode.cameras[handle.cameras[cam]].shape[1:3]

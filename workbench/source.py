@@ -1,4 +1,5 @@
-"""Where episodes come from: a LeRobot v3 dataset folder (what `guidedvla collect` writes), read lazily.
+"""Where episodes come from: a LeRobot v3.0 or v2.1 dataset folder (`guidedvla.data.open_dataset`: what `guidedvla
+collect` writes, or a hub dataset under canonical names), read lazily.
 
 An `Episode` holds what one replay needs, at the dataset's own resolution: RGB per camera, front depth in
 metres, the stage-aware object mask per camera, raw state / action vectors, skill ids and the episode's
@@ -14,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from guidedvla.data.batches import PRIMARY_DEPTH, mask_key
-from guidedvla.data.lerobot import LeRobotV3Dataset
+from guidedvla.data.batches import PRIMARY_DEPTH
+from guidedvla.data.open import Dataset, camera_name, mask_key, open_dataset
 from guidedvla.errors import UserError
 
 SKILL_KEY = "observation.skill_id"
@@ -56,20 +57,22 @@ class Episode:
 
 
 class DatasetSource:
-    """Episodes of one LeRobot v3 dataset; decoded episodes are kept in a small LRU (thread-safe)."""
+    """Episodes of one LeRobot dataset; decoded episodes are kept in a small LRU (thread-safe)."""
 
-    def __init__(self, root: str | Path):
-        self.root = Path(root).expanduser().resolve()
-        if not (self.root / "meta" / "info.json").is_file():
-            raise UserError(
-                f"{self.root} is not a LeRobot v3 dataset (no meta/info.json); pass the folder "
-                "`guidedvla collect` wrote, or use --demo"
-            )
-        self.dataset = LeRobotV3Dataset(self.root, cache_episodes=4)
+    def __init__(self, root: str | Path | Dataset, cameras: str | None = None):
+        if not isinstance(root, Dataset):
+            root = Path(root).expanduser().resolve()
+            if not (root / "meta" / "info.json").is_file():
+                raise UserError(
+                    f"{root} is not a LeRobot dataset (no meta/info.json); pass a LeRobot v3.0 or v2.1 dataset "
+                    "folder (e.g. what `guidedvla collect` wrote), or use --demo"
+                )
+        self.dataset = open_dataset(root, cameras, cache_episodes=4)
+        self.root = self.dataset.root
         if self.dataset.num_episodes == 0:
             raise UserError(f"{self.root} holds no episodes yet; collect some first")
         self.camera_keys = list(self.dataset.camera_keys)
-        self.cameras = [k.rsplit(".", 1)[-1] for k in self.camera_keys]
+        self.cameras = [camera_name(k) for k in self.camera_keys]
         self.fps = self.dataset.fps
         suite = self.root / "meta" / "suite.json"
         self.skill_names: list[str] = json.loads(suite.read_text())["skills"] if suite.is_file() else []
@@ -109,12 +112,11 @@ class DatasetSource:
             }
             keys = ["observation.state", "action"]
             keys += [k for k in (PRIMARY_DEPTH, SKILL_KEY) if k in ds.features]
-            keys += [mask_key(k) for k in self.camera_keys if mask_key(k) in ds.features]
             cols = ds.read_episode(e, keys)
-            masks = {
-                name: cols[mask_key(key)]
+            masks = {  # pixel masks at the camera's resolution (a patch map drawn as its cells)
+                name: ds.mask_pixels(e, key)
                 for name, key in zip(self.cameras, self.camera_keys, strict=True)
-                if mask_key(key) in cols
+                if mask_key(key) in ds.features
             }
             skill = cols.get(SKILL_KEY)
             return Episode(

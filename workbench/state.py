@@ -37,9 +37,8 @@ from workbench.worker import Job, JobCancelledError, JobQueue, Ticket, Worker
 
 log = logging.getLogger("workbench")
 FIRST_FRAME_GAP_S = 0.15  # between a page's first frame and the rest of its page (`flush_first_frame`)
-FIRST_BATCH = (
-    2  # frames analysed first, in a batch of their own: the first overlay comes in ~1/8 of a batch's time
-)
+# an episode's first frames form a block of their own: the overlay of frame 0 comes in ~1/4 of a batch's time
+FIRST_BATCH = 2
 
 
 @dataclasses.dataclass
@@ -89,8 +88,10 @@ class Workbench:
             session.bind_checkpoint(m.path, name=m.name)
         self.camera = None  # front PinholeCamera, made on first 3D use
         self._episode_cache: collections.OrderedDict[int, Episode] = collections.OrderedDict()
-        self._records: dict[tuple[int, int], EpisodeRecord] = {}
-        self._progress: dict[tuple[int, int], tuple[int, int]] = {}
+        self._records: dict[tuple[int, int], EpisodeRecord] = {}  # complete ones only
+        # analyses under way, block by block in the order of what is on screen (kept across a stop: a return
+        # resumes them); the reductions of the frames computed so far, never activations
+        self._buffers: dict[tuple[int, int], extract.EpisodeBuffer] = {}
         self._analysis: dict[tuple[int, int], tuple[str, str]] = {}  # (m, e) -> (state, error)
         self.renderer = Renderer(self)
         self.clients: dict[int, ClientView] = {}
@@ -167,17 +168,44 @@ class Workbench:
         return loaded
 
     def record(self, m: int, e: int) -> EpisodeRecord | None:
-        """The (possibly still partial) record of model m on episode e, or None if nothing is computed yet."""
+        """The record of model m on episode e, or None if nothing is computed yet. While the analysis is under
+        way it holds every frame but only the `analysed` ones hold values (the others are zeros)."""
         with self.lock:
-            return self._records.get((m, e))
+            if (m, e) in self._records:
+                return self._records[(m, e)]
+            buffer = self._buffers.get((m, e))
+        return buffer.record() if buffer is not None and buffer.done.any() else None
 
     def analysed(self, m: int, e: int, t: int) -> bool:
         """Model m's record of episode e covers frame t."""
-        rec = self.record(m, e)
-        return rec is not None and t < rec.num_frames
+        with self.lock:
+            if (m, e) in self._records:
+                return 0 <= t < self._records[(m, e)].num_frames
+            buffer = self._buffers.get((m, e))
+        return buffer is not None and 0 <= t < buffer.num_frames and bool(buffer.done[t])
+
+    def analysed_ranges(self, m: int, e: int) -> list[tuple[int, int]]:
+        """The runs of analysed frames of model m on episode e, as (first, last) pairs in frame order."""
+        with self.lock:
+            if (m, e) in self._records:
+                return [(0, self._records[(m, e)].num_frames - 1)]
+            buffer = self._buffers.get((m, e))
+        if buffer is None:
+            return []
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], buffer.done.astype(np.int8), [0]])))
+        return [(int(lo), int(hi) - 1) for lo, hi in zip(edges[::2], edges[1::2], strict=True)]
 
     def record_complete(self, m: int, e: int) -> bool:
-        return self.analysed(m, e, self.episodes[e].length - 1)
+        with self.lock:
+            return (m, e) in self._records
+
+    def _done(self, m: int, e: int) -> int:
+        """Frames of episode e model m has analysed."""
+        with self.lock:
+            if (m, e) in self._records:
+                return self._records[(m, e)].num_frames
+            buffer = self._buffers.get((m, e))
+        return 0 if buffer is None else int(buffer.done.sum())
 
     def analysis_state(self, m: int, e: int) -> tuple[str, int, int, str]:
         """(state, frames done, frames in the episode, error) of model m's analysis of episode e; state is one of
@@ -185,11 +213,10 @@ class Workbench:
         "not started"."""
         T = self.episodes[e].length
         with self.lock:
-            done = self._progress.get((m, e), (0, T))[0]
             state, error = self._analysis.get((m, e), ("not started", ""))
         if self.record_complete(m, e):
             return "analysed", T, T, ""
-        return state, done, T, error
+        return state, self._done(m, e), T, error
 
     def ensure_records(self, e: int, first: bool = False) -> None:
         """Load episode e's records from the session (what the probe report or an earlier run extracted), or
@@ -204,7 +231,7 @@ class Workbench:
             if cached is not None:
                 with self.lock:
                     self._records[(m, e)] = cached
-                    self._progress[(m, e)] = (cached.num_frames, cached.num_frames)
+                    self._buffers.pop((m, e), None)
                 self._record_done(m, e)
         with self.lock:  # atomic with `stop_unwatched`: another client's stop cannot drop what is queued here
             jobs = []
@@ -228,26 +255,47 @@ class Workbench:
                     del self._analysis[(m, e)]
         self.ensure_records(e, first=True)
 
+    def _focus(self, e: int) -> list[int]:
+        """The frames of episode e on screen, the one moved to last first (frame 0 before any page shows it)."""
+        with self.lock:
+            views = sorted((ui for ui in self.views() if ui.view.episode == e), key=lambda ui: -ui.moved)
+            return [ui.view.frame for ui in views] or [0]
+
+    def _next_block(self, buffer: extract.EpisodeBuffer, e: int) -> int:
+        """The block to analyse next: the one holding a frame on screen (the latest moved first), then its
+        neighbours outwards, the frames ahead before those behind at equal distance."""
+        focus = self._focus(e)
+
+        def order(i: int) -> tuple:
+            lo, hi = buffer.blocks[i]
+            return min((max(lo - f, f - hi + 1, 0), rank, lo < f) for rank, f in enumerate(focus))
+
+        return min((i for i, (lo, _) in enumerate(buffer.blocks) if not buffer.done[lo]), key=order)
+
     def _analyse(self, ticket: Ticket, m: int, e: int) -> None:
+        """One block of model m's analysis of episode e, the one nearest what is on screen now (a scrub moves
+        the next block, latest wins; the block under way finishes and is kept); then the job queues itself
+        again behind the work waiting (the other checkpoint's block, a what-if) until the record is complete,
+        stored in the session by `extract.extract_episode` (a partial one never is)."""
+        handle = self.models[m]
         with self.lock:
             if ticket.stale:  # stopped before it started
                 return
+            started = self._analysis.get((m, e), ("",))[0] != "analysing"
             self._analysis[(m, e)] = ("analysing", "")
-        self._status_changed(e)
+            buffer = self._buffers.get((m, e))
+        if started:
+            self._status_changed(e)
 
         def on_batch(done: int, total: int, partial: EpisodeRecord) -> bool:
-            with self.lock:
-                if ticket.stale:
-                    return False
-                old = self._records.get((m, e))
-                if old is None or partial.num_frames >= old.num_frames:  # a restart never hides overlays
-                    self._records[(m, e)] = partial
-                    self._progress[(m, e)] = (done, total)
             self._status_changed(e, render=True)
-            return True
+            return done == total  # one block per job, until the last
 
-        handle = self.models[m]
         try:
+            if buffer is None:
+                buffer = extract.EpisodeBuffer(handle.model, handle.frames, e, handle.spec, FIRST_BATCH)
+                with self.lock:
+                    buffer = self._buffers.setdefault((m, e), buffer)
             record = extract.extract_episode(
                 handle.model,
                 handle.frames,
@@ -256,6 +304,8 @@ class Workbench:
                 handle.spec,
                 on_batch=on_batch,
                 first_batch=FIRST_BATCH,
+                buffer=buffer,
+                next_block=lambda buffer: self._next_block(buffer, e),
             )
         except Exception as err:
             message = str(err) if isinstance(err, UserError) else f"{type(err).__name__}: {err}"
@@ -263,12 +313,13 @@ class Workbench:
                 self._analysis[(m, e)] = ("failed", message)
             self._status_changed(e)
             raise
-        if record is None:  # stopped (`stop_unwatched` marked it; a newer analysis may be queued already)
-            self._status_changed(e)
-            return
         with self.lock:
+            if record is None:  # the block is kept; stopped (`stop_unwatched` marked it) or more to do
+                if not ticket.stale:
+                    self.worker.submit(ticket.key, lambda ticket: self._analyse(ticket, m, e))
+                return
             self._records[(m, e)] = record
-            self._progress[(m, e)] = (record.num_frames, record.num_frames)
+            self._buffers.pop((m, e), None)
             self._analysis[(m, e)] = ("analysed", "")
         self._record_done(m, e)
 
@@ -301,15 +352,15 @@ class Workbench:
         return [r.at("first") for r in out]
 
     def progress(self, e: int) -> list[tuple[int, int]]:
-        with self.lock:
-            return [self._progress.get((m, e), (0, self.episodes[e].length)) for m in range(len(self.models))]
+        return [(self._done(m, e), self.episodes[e].length) for m in range(len(self.models))]
 
     def watched(self, e: int) -> bool:
         """Some client is looking at episode e."""
         return any(ui.view.episode == e for ui in self.views())
 
     def stop_unwatched(self) -> None:
-        """Stop analyses of episodes no client looks at (their partial records are not saved)."""
+        """Stop analyses of episodes no client looks at (their frames analysed so far are kept for a return,
+        never saved to the session as the episode's record)."""
         with self.lock:
             watched = {ui.view.episode for ui in self.views()}
             self.worker.cancel(
@@ -363,6 +414,7 @@ class ClientView:
         self.record_listeners: list[Any] = []  # callables(ui, model_index) run when a record completes
         self._render_lock = threading.Lock()
         self._generation = 0
+        self.moved = 0.0  # when this page last moved its frame or episode (the analysis follows the latest)
         self.ready = self.closed = False
 
     def start(self) -> None:
@@ -451,13 +503,16 @@ class ClientView:
 
     # --- selection ----------------------------------------------------------------------------------------
 
-    def select_episode(self, e: int) -> None:
+    def select_episode(self, e: int, frame: int = 0) -> None:
+        """Show episode e at `frame` (its analysis starts at that frame)."""
         if not 0 <= e < len(self.episodes):
             raise UserError(
                 f"episode {e} is out of range; this dataset has episodes 0..{len(self.episodes) - 1}"
             )
         with self.lock:
-            self.view.episode, self.view.frame = e, 0
+            self.view.episode = e
+            self.view.frame = int(np.clip(frame, 0, self.episodes[e].length - 1))
+            self.moved = time.monotonic()
         # the episodes on screen come first: analyses of episodes no client shows stop
         self.wb.stop_unwatched()
         self.episode(e)
@@ -471,12 +526,13 @@ class ClientView:
     def set_frame(self, t: int) -> None:
         with self.lock:
             self.view.frame = int(np.clip(t, 0, self.episodes[self.view.episode].length - 1))
+            self.moved = time.monotonic()
         self.render()
 
     def go_to(self, e: int, t: int) -> None:
         """Show episode e at frame t; panels with `on_frame(ui)` move their controls with it."""
         if e != self.view.episode:
-            self.select_episode(e)
+            self.select_episode(e, t)  # its analysis starts at frame t, not at 0
         self.set_frame(t)
         for panel in self.panels.values():
             if hasattr(panel, "on_frame"):

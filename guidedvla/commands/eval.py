@@ -4,7 +4,14 @@ from __future__ import annotations
 
 import argparse
 
-from guidedvla.cli import add_tokenizer_argument, existing_path, non_negative_int, output_file, positive_int
+from guidedvla.cli import (
+    add_device_arguments,
+    add_tokenizer_argument,
+    existing_path,
+    non_negative_int,
+    output_file,
+    positive_int,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -38,6 +45,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--seed", type=non_negative_int, help="episode i uses seed SEED+i (default 100000)")
     p.add_argument("--max-steps", type=positive_int, help="episode horizon (default: the task's)")
+    add_device_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -48,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
 
     tasks = resolve_tasks(args.suite, args.tasks)
     conditions = [NONE] + parse_conditions(args.perturb, all_levels_for_bare=True)
-    policy, processor = rollout.load_policy(args.ckpt, args.tokenizer)
+    policy, processor = rollout.load_policy(args.ckpt, args.tokenizer, args.device, args.dtype)
     result = rollout.evaluate(
         policy,
         processor,
@@ -60,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
         workers=rollout.DEFAULT_EVAL_WORKERS if args.workers is None else args.workers,
         max_steps=args.max_steps,
     )
-    result.config["ckpt"] = str(args.ckpt)
+    result.config.update(ckpt=str(args.ckpt), device=args.device, dtype=args.dtype)
     result.write(args.out)
     print(result.table())
     t = result.timing

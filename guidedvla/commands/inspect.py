@@ -8,7 +8,15 @@ import json
 import torch
 
 from guidedvla.capture import SKILL, Capture, Record, parse_place
-from guidedvla.cli import add_tokenizer_argument, dataset_path, existing_path, non_negative_int
+from guidedvla.cli import (
+    add_cameras_argument,
+    add_device_arguments,
+    add_tokenizer_argument,
+    dataset_path,
+    existing_path,
+    non_negative_int,
+    open_data,
+)
 from guidedvla.config import GuidanceConfig, Pi0Config, preset
 from guidedvla.errors import UserError
 from guidedvla.observation import Observation, require_finite
@@ -27,24 +35,29 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--data",
         type=dataset_path,
-        help="a LeRobot v3 dataset (e.g. demo:data): inspect a real frame instead of noise",
+        help="a LeRobot dataset, v3.0 or v2.1 (e.g. demo:data): inspect a real frame instead of noise",
     )
+    add_cameras_argument(p)
     p.add_argument("--episode", type=non_negative_int, default=0)
     p.add_argument("--frame", type=non_negative_int, default=0)
     p.add_argument("--seed", type=non_negative_int, default=0)
+    add_device_arguments(p)
     p.set_defaults(func=run)
 
 
-def dataset_observation(model, extras: dict, root: str, episode: int, frame: int) -> tuple[Observation, str]:
-    """One frame of a dataset as the model sees it: through the checkpoint's processor (its camera slots,
-    tokenizer and training statistics; `guidedvla.processor.processor_for`)."""
+def dataset_observation(
+    model, extras: dict, root: str, episode: int, frame: int, cameras: str | None = None
+) -> tuple[Observation, str]:
+    """One frame of a dataset (v3.0 or v2.1, `cameras` mapped as `open_dataset` maps them) as the model sees it:
+    through the checkpoint's processor (its camera slots, tokenizer and training statistics;
+    `guidedvla.processor.processor_for`)."""
     from guidedvla.data.batches import Collate, FrameDataset
-    from guidedvla.data.lerobot import LeRobotV3Dataset
     from guidedvla.processor import processor_for
 
     cfg = model.config
-    processor = processor_for(cfg, extras, LeRobotV3Dataset(root, cache_episodes=1))
-    frames = FrameDataset.for_model(root, cfg, processor=processor, object_targets=False)
+    source = open_data(root, cameras)
+    processor = processor_for(cfg, extras, source)
+    frames = FrameDataset.for_model(source, cfg, processor=processor, object_targets=False)
     items = frames.episode_items(episode) if 0 <= episode < frames.source.num_episodes else None
     if items is None or not 0 <= frame < len(items):
         raise UserError(
@@ -151,8 +164,12 @@ def run(args: argparse.Namespace) -> int:
         model = Pi0Model(cfg, guidance).eval()
         source = f"random {args.preset} model, variant {args.variant}"
     extras = extras if args.ckpt else {}
+    from guidedvla.devices import place_model
+
+    place_model(model, args.device, args.dtype)
+    source += f" ({args.device}, {args.dtype})"
     if args.data:
-        obs, what = dataset_observation(model, extras, args.data, args.episode, args.frame)
+        obs, what = dataset_observation(model, extras, args.data, args.episode, args.frame, args.cameras)
     else:
         obs, what = random_observation(model.config, args.seed), "a random observation"
     capture = Capture(heads="all", path="auto")

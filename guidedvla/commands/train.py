@@ -7,8 +7,11 @@ import json
 from pathlib import Path
 
 from guidedvla.cli import (
+    add_cameras_argument,
+    add_device_arguments,
     add_tokenizer_argument,
     dataset_path,
+    device_arg,
     existing_path,
     finite_float,
     non_negative_int,
@@ -30,7 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--data",
         required=True,
         type=dataset_path,
-        help="LeRobot v3 dataset folder (from `guidedvla collect`)",
+        help="LeRobot dataset folder, v3.0 or v2.1 (e.g. from `guidedvla collect`)",
     )
     p.add_argument(
         "--out",
@@ -73,7 +76,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="frozen depth encoder (.safetensors, demo:depth); the depth, all and mixture variants need one",
     )
     add_tokenizer_argument(p)
-    p.add_argument("--bf16", action="store_true", default=None, help="bf16 autocast (mixed precision)")
+    add_cameras_argument(p)
+    p.add_argument("--bf16", action="store_true", default=None, help="bf16 autocast (as --dtype bfloat16)")
+    add_device_arguments(p)
     p.add_argument(
         "--threads", type=positive_int, help="torch threads (1 is faster on a busy 2-core machine)"
     )
@@ -93,6 +98,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--steps", type=positive_int, default=2000)
     d.add_argument("--batch-size", type=positive_int, default=32)
     d.add_argument("--seed", type=non_negative_int, default=0)
+    d.add_argument(
+        "--device",
+        type=device_arg,
+        default="auto",
+        help="where the depth encoder trains: auto (cuda if torch sees one, else cpu), cpu, cuda or cuda:N",
+    )
     d.set_defaults(func=run_depth)
 
 
@@ -112,13 +123,15 @@ def run_train(args: argparse.Namespace) -> int:
         augment_shift=args.augment_shift,
         depth_encoder=args.depth_encoder,
         tokenizer=None if args.tokenizer is None else str(args.tokenizer),
+        cameras=args.cameras,
         stage1_init=args.stage1_init,
-        bf16=args.bf16,
+        # training in bfloat16 is autocast over float32 master weights (pure bf16 training broke pi0 in the paper)
+        bf16=True if args.dtype == "bfloat16" else args.bf16,
         threads=args.threads,
         seed=args.seed,
     )
     finished = (Path(args.out) / "model.safetensors").exists()  # train() checks the settings match
-    path = train(cfg, args.data, args.out, init=args.init)
+    path = train(cfg, args.data, args.out, init=args.init, device=args.device)
     print(f"{path} was already trained with these settings; nothing to do" if finished else f"wrote {path}")
     return 0
 
@@ -127,7 +140,7 @@ def run_depth(args: argparse.Namespace) -> int:
     from guidedvla.train import train_depth_encoder
 
     metrics = train_depth_encoder(
-        args.data, args.out, steps=args.steps, batch_size=args.batch_size, seed=args.seed
+        args.data, args.out, steps=args.steps, batch_size=args.batch_size, seed=args.seed, device=args.device
     )
     print(f"wrote {args.out}; held-out depth error: {json.dumps(metrics)}")
     return 0

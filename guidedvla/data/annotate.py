@@ -241,12 +241,46 @@ class Normalizer:
         return self._inverse(head, offset, divisor)
 
 
+def patch_map_coverage(
+    maps: np.ndarray, height: int, width: int, image_size: int, patch_size: int, pad: bool = False
+) -> np.ndarray:
+    """Coverage [..., P] of each model patch from patch maps [..., g_h, g_w] over a camera frame of (height,
+    width): each map cell is a constant value over its share of the frame (the official GuidedVLA columns: 1.0 on
+    a 16 x 16 grid's object patches), resampled by area exactly as `patch_coverage` resamples pixels; a map on
+    the model's own grid comes back unchanged."""
+    if image_size % patch_size:
+        raise UserError(
+            f"image_size={image_size} is not a multiple of patch_size={patch_size}; fix the config."
+        )
+    gh, gw = maps.shape[-2:]
+    geometry = resize_geometry(height, width, image_size, pad)
+    grid = image_size // patch_size
+    # model pixels per map cell: the frame's scale times the pixels per cell
+    rows = _patch_weights(gh, geometry.scale_y * height / gh, geometry.offset_y, grid, patch_size)
+    cols = _patch_weights(gw, geometry.scale_x * width / gw, geometry.offset_x, grid, patch_size)
+    values = np.clip(np.nan_to_num(np.asarray(maps, np.float32)), 0.0, 1.0)
+    coverage = rows.astype(np.float32) @ values @ cols.T.astype(np.float32)
+    return coverage.reshape(*maps.shape[:-2], grid * grid)
+
+
 def views_coverage(
-    masks: Sequence[np.ndarray | None], length: int, image_size: int, patch_size: int, pad: bool = False
+    masks: Sequence[np.ndarray | None],
+    length: int,
+    image_size: int,
+    patch_size: int,
+    pad: bool = False,
+    patch_map_frames: Sequence[tuple[int, int] | None] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Coverage [T, V, P] and labelled [V] from per-camera mask stacks [T, H, W] (None: the view has none)."""
+    """Coverage [T, V, P] and labelled [V] from per-camera mask stacks [T, H, W] (None: the view has none); a view
+    whose `patch_map_frames` entry is its camera's (H, W) holds patch maps [T, g_h, g_w] instead
+    (`patch_map_coverage`)."""
     coverage = np.zeros((length, len(masks), (image_size // patch_size) ** 2), dtype=np.float32)
-    for v, mask in enumerate(masks):
-        if mask is not None:
+    frames = patch_map_frames or [None] * len(masks)
+    for v, (mask, frame) in enumerate(zip(masks, frames, strict=True)):
+        if mask is None:
+            continue
+        if frame is None:
             coverage[:, v] = patch_coverage(mask, image_size, patch_size, pad)
+        else:
+            coverage[:, v] = patch_map_coverage(mask, *frame, image_size, patch_size, pad)
     return coverage, np.array([m is not None for m in masks])

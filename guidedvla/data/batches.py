@@ -1,4 +1,5 @@
-"""Training samples from a LeRobot v3.0 dataset: one item per frame, collated into model inputs and targets.
+"""Training samples from a LeRobot dataset (v3.0 or v2.1, `guidedvla.data.open_dataset`): one item per frame,
+collated into model inputs and targets.
 
 Each episode is decoded and annotated once (videos resized to the model size, state/actions normalised,
 patch coverage and soft skill labels computed for every step) and kept in a bounded LRU cache; `preload()`
@@ -16,18 +17,13 @@ import numpy as np
 import torch
 
 from guidedvla.data import annotate
-from guidedvla.data.lerobot import LeRobotV3Dataset
+from guidedvla.data.open import DEPTH_KEY, SKILL_KEY, Dataset, mask_key, open_dataset
 from guidedvla.errors import UserError
 from guidedvla.observation import GuidanceTargets, Observation
-from guidedvla.processor import camera_name, resize_frames, to_model_range
+from guidedvla.processor import resize_frames, to_model_range
 
 DEFAULT_CAMERAS = ("observation.images.front", "observation.images.wrist", "observation.images.extra")
-PRIMARY_DEPTH = "observation.depth"
-
-
-def mask_key(camera: str) -> str:
-    """`observation.images.front` -> `observation.object_mask.front`."""
-    return "observation.object_mask." + camera_name(camera)
+PRIMARY_DEPTH = DEPTH_KEY
 
 
 def split_episodes(
@@ -77,7 +73,7 @@ class FrameDataset(torch.utils.data.Dataset):
 
     def __init__(
         self,
-        root: str | Path,
+        root: str | Path | Dataset,
         cameras: Sequence[str] = DEFAULT_CAMERAS,
         image_size: int = 112,
         patch_size: int = 14,
@@ -92,7 +88,7 @@ class FrameDataset(torch.utils.data.Dataset):
         depth: bool = True,
         processor=None,
     ):
-        self.source = LeRobotV3Dataset(root, cache_episodes=1)
+        self.source = open_dataset(root, cache_episodes=1)
         # False: skip the depth column (policy training never reads it; it is 40% of a preloaded dataset)
         self.load_depth = depth
         # a checkpoint's processor fixes the camera slots and the normalisation (its training data's stats)
@@ -114,7 +110,7 @@ class FrameDataset(torch.utils.data.Dataset):
                 "object_targets=False."
             )
         if num_skills is not None:
-            self.source.require("observation.skill_id")
+            self.source.require(SKILL_KEY)
         if processor is not None:
             self.state_norm, self.action_norm = processor.state_norm, processor.action_norm
         else:
@@ -132,7 +128,7 @@ class FrameDataset(torch.utils.data.Dataset):
         self.cache_episodes = cache_episodes
 
     @classmethod
-    def for_model(cls, root: str | Path, config, **kwargs) -> FrameDataset:
+    def for_model(cls, root: str | Path | Dataset, config, **kwargs) -> FrameDataset:
         """The dataset as a model with this `Pi0Config` sees it: its camera slots, image and patch size, and
         action horizon; other FrameDataset arguments (e.g. the checkpoint's `processor`) pass through."""
         if kwargs.get("processor") is None:
@@ -192,16 +188,21 @@ class FrameDataset(torch.utils.data.Dataset):
         keys = ["observation.state", "action"]
         masks = [mask_key(c) if c is not None and mask_key(c) in source.features else None for c in self.cameras]
         keys += [m for m in masks if m is not None]
-        keys += ["observation.skill_id"] if self.num_skills is not None else []
+        keys += [SKILL_KEY] if self.num_skills is not None else []
         keys += [PRIMARY_DEPTH] if self.load_depth and PRIMARY_DEPTH in source.features else []
         columns = source.read_episode(episode, keys)
+        # a patch map [g, g] is resampled onto the model's grid over its camera's frame (H, W)
+        frames_hw = [
+            tuple(source.features[c]["shape"][:2]) if m in source.patch_grids else None
+            for c, m in zip(self.cameras, masks, strict=True)
+        ]
         coverage, labelled = annotate.views_coverage(
-            [None if m is None else columns[m] for m in masks], T, S, self.patch_size, self.pad
+            [None if m is None else columns[m] for m in masks], T, S, self.patch_size, self.pad, frames_hw
         )
         skill_soft = None
         if self.num_skills is not None:
             skill_soft = annotate.soft_skill_labels(
-                columns["observation.skill_id"], self.horizon, self.num_skills
+                columns[SKILL_KEY], self.horizon, self.num_skills
             )
         state, actions = columns["observation.state"], columns["action"]
         deltas = self.processor is not None and self.processor.delta_action_dims > 0

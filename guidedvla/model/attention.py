@@ -82,7 +82,7 @@ def fused_attention_with_probs(
     v_rows = v if v.shape[1] == 1 else expand_kv(v, n)[:, rows]
     probs = eager_probs(q[:, rows], k_rows, mask, scale)  # [B, len(need), Q, S]
     if edit_and_record(site, probs, need, mask, depth_keys):
-        out = out.index_copy(1, torch.tensor(rows), torch.matmul(probs, v_rows))
+        out = out.index_copy(1, torch.tensor(rows, device=out.device), torch.matmul(probs, v_rows))
     return out
 
 
@@ -120,7 +120,7 @@ def attend_joint_and_depth(
     n, num_depth = q.shape[1], depth_k.shape[2]
     keys = torch.cat([expand_kv(k, n), depth_k], 2)
     values = torch.cat([expand_kv(v, n), depth_v], 2)
-    full_mask = torch.cat([mask, torch.zeros(*mask.shape[:3], num_depth)], -1)
+    full_mask = torch.cat([mask, mask.new_zeros(*mask.shape[:3], num_depth)], -1)
     return attend(q, keys, values, full_mask, scale, site, tuple(range(n)), eager, depth_keys=num_depth)
 
 
@@ -148,5 +148,5 @@ def attend_depth_heads_apart(
     depth = attend(
         depth_q, depth_k, depth_v, None, scale, site, depth_heads, eager, depth_keys=depth_k.shape[2]
     )
-    order = torch.tensor([(joint_heads + depth_heads).index(h) for h in all_heads])
+    order = torch.tensor([(joint_heads + depth_heads).index(h) for h in all_heads], device=q.device)
     return torch.cat([joint, depth], 1)[:, order]

@@ -147,9 +147,9 @@ def mix_with_noise(
         return feats
     if mean is None or std is None:
         mean, std = channel_stats(feats)
-    gen = torch.Generator().manual_seed(seed)
-    eps = torch.randn(feats.shape, generator=gen, dtype=feats.dtype)
-    eps = eps * std.to(feats.dtype)[None, :, None, None] + mean.to(feats.dtype)[None, :, None, None]
+    gen = torch.Generator().manual_seed(seed)  # on the CPU: the same noise on every device
+    eps = torch.randn(feats.shape, generator=gen, dtype=feats.dtype).to(feats.device)
+    eps = eps * std.to(feats)[None, :, None, None] + mean.to(feats)[None, :, None, None]
     if delta == 0.0:
         return eps
     return delta * feats + (1.0 - delta) * eps

@@ -142,7 +142,8 @@ class GemmaForCausalLM(nn.Module):
 
 def rope_tables(positions: torch.Tensor, head_dim: int, theta: float) -> tuple[torch.Tensor, torch.Tensor]:
     """cos/sin [B, T, H] for integer positions [B, T] (HF Gemma rotary embedding, float32)."""
-    inv_freq = 1.0 / (theta ** (torch.arange(0, head_dim, 2, dtype=torch.int64).float() / head_dim))
+    steps = torch.arange(0, head_dim, 2, dtype=torch.int64, device=positions.device)
+    inv_freq = 1.0 / (theta ** (steps.float() / head_dim))
     freqs = (inv_freq[None, :, None] @ positions[:, None, :].float()).transpose(1, 2)  # [B, T, H/2]
     emb = torch.cat((freqs, freqs), dim=-1)
     return emb.cos(), emb.sin()
@@ -178,6 +179,8 @@ def eager_probs(q: torch.Tensor, k: torch.Tensor, mask: torch.Tensor | None, sca
 def sdpa(q, k, v, mask, scale: float) -> torch.Tensor:
     """Fused attention; k/v are broadcast from G kv heads to the N query heads."""
     n = q.shape[1]
+    if mask is not None:  # SDPA wants an additive mask in the query's dtype (bfloat16 serving)
+        mask = mask.to(q.dtype)
     return F.scaled_dot_product_attention(q, expand_kv(k, n), expand_kv(v, n), attn_mask=mask, scale=scale)
 
 

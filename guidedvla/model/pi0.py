@@ -54,7 +54,7 @@ def create_sinusoidal_pos_embedding(
 ) -> torch.Tensor:
     """[B] -> [B, dim]: sin half then cos half, periods log-spaced in [min, max], computed in float64
     (openpi `create_sinusoidal_pos_embedding`)."""
-    fraction = torch.linspace(0.0, 1.0, dim // 2, dtype=torch.float64)
+    fraction = torch.linspace(0.0, 1.0, dim // 2, dtype=torch.float64, device=time.device)
     period = min_period * (max_period / min_period) ** fraction
     scaling = 1.0 / period * 2 * math.pi
     x = scaling[None, :] * time[:, None].to(torch.float64)
@@ -81,8 +81,9 @@ def suffix_attention_mask(prefix_pad: torch.Tensor, suffix_ar: torch.Tensor) -> 
     query i sees key j iff c[j] <= c[i] and both are valid. Suffix tokens are always valid."""
     B, P = prefix_pad.shape
     Q = suffix_ar.shape[0]
-    pad = torch.cat([prefix_pad, torch.ones(B, Q, dtype=torch.bool)], dim=1)
-    ar = torch.cat([torch.zeros(P, dtype=torch.long), suffix_ar.long()])
+    device = prefix_pad.device
+    pad = torch.cat([prefix_pad, torch.ones(B, Q, dtype=torch.bool, device=device)], dim=1)
+    ar = torch.cat([torch.zeros(P, dtype=torch.long, device=device), suffix_ar.to(device).long()])
     c = torch.cumsum(ar, 0)
     allowed = (c[None, :] <= c[P:, None])[None] & pad[:, None, :]
     return additive_mask(allowed)
@@ -246,6 +247,16 @@ class Pi0Model(nn.Module):
             self.depth_module.da3_model.eval()
         return self
 
+    @property
+    def device(self) -> torch.device:
+        """Where the weights are (`guidedvla.devices.place_model` moves them)."""
+        return self.action_in_proj.weight.device
+
+    @property
+    def compute_dtype(self) -> torch.dtype:
+        """The dtype the LM and the action expert compute in (bfloat16 after `place_model(..., "bfloat16")`)."""
+        return self.paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight.dtype
+
     def key_layout(self) -> KeyLayout:
         cfg = self.config
         return KeyLayout(
@@ -257,7 +268,8 @@ class Pi0Model(nn.Module):
     def embed_prefix(self, obs: Observation) -> tuple[torch.Tensor, torch.Tensor]:
         """[camera 0 tokens, ..., camera V-1 tokens, language tokens] -> embeddings [B, P, D] and validity [B, P].
         Image tokens are SigLIP + projector with no scaling; language tokens are embed * sqrt(width). A camera
-        masked for the whole batch is not encoded (its tokens are never attended)."""
+        masked for the whole batch is not encoded (its tokens are never attended). On the model's device."""
+        obs = obs.to(self.device)
         cfg = self.config
         B, V = obs.images.shape[:2]
         if cfg.num_cameras != V:
@@ -269,7 +281,9 @@ class Pi0Model(nn.Module):
             if present.any():
                 img = pali.multi_modal_projector.linear(pali.vision_tower(obs.images[:, v]))
             else:
-                img = torch.zeros(B, cfg.tokens_per_view, cfg.lm.width, dtype=obs.images.dtype)
+                img = torch.zeros(
+                    B, cfg.tokens_per_view, cfg.lm.width, dtype=self.compute_dtype, device=obs.images.device
+                )
             tokens.append(img)
             pads.append(present[:, None].expand(B, cfg.tokens_per_view))
         lm = pali.language_model
@@ -279,7 +293,9 @@ class Pi0Model(nn.Module):
         return torch.cat(tokens, dim=1), torch.cat(pads, dim=1)
 
     def encode_prefix(self, obs: Observation, intervene: Sequence[Intervention] = ()) -> PrefixCache:
-        """Prefix K/V of every layer (computed once per observation) and the depth heads' K/V."""
+        """Prefix K/V of every layer (computed once per observation) and the depth heads' K/V, on the model's
+        device (the observation may be anywhere)."""
+        obs = obs.to(self.device)
         embs, pad = self.embed_prefix(obs)
         positions = torch.cumsum(pad.long(), dim=1) - 1
         kv = lm_prefix_forward(
@@ -295,11 +311,12 @@ class Pi0Model(nn.Module):
     def depth_features(self, obs: Observation) -> torch.Tensor:
         """Frozen depth encoder on the primary camera (camera 0): [B, C, h, w]. DA3's per-layer features are
         stacked on the channel axis (`stack_layer_features`), so the noise mixing and its per-channel
-        statistics work on them unchanged."""
+        statistics work on them unchanged. On the model's device."""
+        images = obs.images[:, 0].to(self.device)
         with torch.no_grad():
             if self.uses_da3:
-                return stack_layer_features(self.depth_module.features(obs.images[:, 0]))
-            return self.depth_encoder.features(obs.images[:, 0])
+                return stack_layer_features(self.depth_module.features(images))
+            return self.depth_encoder.features(images)
 
     def depth_kv(self, obs: Observation, intervene: Sequence[Intervention] = ()):
         if not self.guidance.uses_depth:
@@ -312,8 +329,11 @@ class Pi0Model(nn.Module):
             feats = mix_with_noise(feats, mix.delta, mix.seed, mix.mean, mix.std)
         if self.uses_da3:
             tokens = self.depth_module.merge(split_layer_features(feats, len(self.guided_layers)))
-            return [self.depth_token_proj(t, g) for g, t in enumerate(tokens)]
-        return self.depth_branch(feats)
+            kv = [self.depth_token_proj(t, g) for g, t in enumerate(tokens)]
+        else:
+            kv = self.depth_branch(feats)
+        # the depth pathway stays float32 (guidedvla.devices); its K/V meet the expert in the expert's dtype
+        return [(k.to(self.compute_dtype), v.to(self.compute_dtype)) for k, v in kv]
 
     # --- suffix --------------------------------------------------------------------------------------------
 
@@ -328,7 +348,7 @@ class Pi0Model(nn.Module):
         time_emb = time_emb.to(action_emb.dtype)
         if cfg.family == "pi05":
             cond = F.silu(self.time_mlp_out(F.silu(self.time_mlp_in(time_emb))))
-            ar = torch.zeros(cfg.action_horizon, dtype=torch.bool)
+            ar = torch.zeros(cfg.action_horizon, dtype=torch.bool, device=x_t.device)
             ar[0] = True  # the actions open one block after the prefix
             return action_emb, ar, cond
         state_emb = self.state_proj(state)[:, None]
@@ -337,7 +357,7 @@ class Pi0Model(nn.Module):
             F.silu(self.action_time_mlp_in(torch.cat([action_emb, time_emb], -1)))
         )
         # the state token and the first action token open new blocks: prefix | state | actions
-        ar = torch.zeros(1 + cfg.action_horizon, dtype=torch.bool)
+        ar = torch.zeros(1 + cfg.action_horizon, dtype=torch.bool, device=x_t.device)
         ar[:2] = True
         return torch.cat([state_emb, action_time], dim=1), ar, None
 
@@ -354,9 +374,9 @@ class Pi0Model(nn.Module):
         cfg = self.config.expert
         B, Q, _ = suffix.shape
         mask = suffix_attention_mask(cache.pad, ar)
-        positions = cache.pad.long().sum(-1, keepdim=True) + torch.arange(Q)[None]  # suffix always valid
-        rope = rope_tables(positions, cfg.head_dim, cfg.rope_theta)
-        x = suffix
+        positions = cache.pad.long().sum(-1, keepdim=True) + torch.arange(Q, device=suffix.device)[None]
+        rope = rope_tables(positions, cfg.head_dim, cfg.rope_theta)  # the suffix is always valid
+        x = suffix.to(self.compute_dtype)  # the projections into the expert stay float32, as in openpi
         for layer_idx, layer in enumerate(self.expert_layers):
             h, gate = norm(layer.input_layernorm, x, cond)
             x = gated_residual(x, self._expert_attention(layer_idx, layer, h, cache, mask, rope, tap), gate)
@@ -432,7 +452,7 @@ class Pi0Model(nn.Module):
         if not feats:
             return None
         # paper eq. skill pooling: mean over guided layers of the (heads, action queries)-pooled outputs
-        return self.skill_head(torch.stack(feats).mean(0))
+        return self.skill_head(torch.stack(feats).mean(0).to(self.skill_head.weight.dtype))
 
     def forward(
         self,
@@ -444,12 +464,15 @@ class Pi0Model(nn.Module):
         intervene: Sequence[Intervention] = (),
         guidance_losses: bool = False,
     ) -> ForwardOutput:
-        """Training forward: x_t = t*noise + (1-t)*actions, target u = noise - actions (openpi: t=1 is noise)."""
+        """Training forward: x_t = t*noise + (1-t)*actions, target u = noise - actions (openpi: t=1 is noise).
+        Inputs may be on any device; the outputs are on the model's. Noise and time are drawn on the CPU."""
         B = actions.shape[0]
         if noise is None:
-            noise = torch.randn_like(actions)
+            noise = torch.randn(actions.shape)
         if time is None:
             time = sample_time(B)
+        obs, actions = obs.to(self.device), actions.to(self.device)
+        noise, time = noise.to(self.device), time.to(self.device)
         t = time[:, None, None]
         x_t = t * noise + (1 - t) * actions
         u_t = noise - actions
@@ -485,8 +508,14 @@ class Pi0Model(nn.Module):
         intervene: Sequence[Intervention] = (),
     ) -> torch.Tensor | tuple[torch.Tensor, Trace]:
         """Euler from t=1 (noise) to t=0 in `num_steps` steps with t_k = float32(1 + k*dt); the prefix K/V are
-        computed once. With `capture`, returns (actions, Trace) with one Record per captured step."""
+        computed once. With `capture`, returns (actions, Trace) with one Record per captured step.
+
+        The observation may be on any device: the model moves it to its own, and returns the actions and the
+        records on the observation's device in float32. Noise is drawn on the CPU (the same seeded noise on
+        every device)."""
         obs.check_finite()
+        home = obs.images.device
+        obs = obs.to(self.device)
         cfg = self.config
         num_steps = num_steps or cfg.num_steps
         B = obs.batch_size
@@ -494,10 +523,10 @@ class Pi0Model(nn.Module):
             noise = torch.randn(B, cfg.action_horizon, cfg.action_dim)
         cache = self.encode_prefix(obs, intervene)
         dt = -1.0 / num_steps
-        x = noise
+        x = noise.to(self.device, torch.float32)
         records = []
         for k in range(num_steps):
-            time = torch.tensor(1.0 + k * dt, dtype=torch.float32).expand(B)
+            time = torch.tensor(1.0 + k * dt, dtype=torch.float32, device=self.device).expand(B)
             record = capture is not None and capture.wants_step(k)
             v, rec = self.denoise_step(obs.state, cache, x, time, capture if record else None, intervene)
             if rec is not None:
@@ -505,11 +534,13 @@ class Pi0Model(nn.Module):
                 records.append(rec)
             x = x + dt * v
         if capture is None:
-            return x
-        return x, Trace(records)
+            return x.to(home)
+        return x.to(home), Trace([r.to(home) for r in records])
 
     def denoise_step(self, state, cache: PrefixCache, x_t, time, capture=None, intervene=()):
-        """One velocity evaluation v(x_t, t) against the cached prefix; returns (v [B, A, 32], Record | None)."""
+        """One velocity evaluation v(x_t, t) against the cached prefix; returns (v [B, A, 32], Record | None) on
+        the model's device (`state`, `x_t` and `time` may be anywhere)."""
+        state, x_t, time = (None if t is None else t.to(self.device) for t in (state, x_t, time))
         tap = self._tap(capture, intervene, training_losses=False)
         suffix, ar, cond = self.embed_suffix(state, x_t, time)
         suffix_out = self.expert_forward(suffix, ar, cache, tap, cond)

@@ -20,7 +20,7 @@ class SiglipEmbeddings(nn.Module):
         self.position_embedding = nn.Embedding(cfg.tokens_per_view, cfg.width)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        patches = self.patch_embedding(images)  # [B, D, g, g]
+        patches = self.patch_embedding(images.to(self.patch_embedding.weight.dtype))  # [B, D, g, g]
         tokens = patches.flatten(2).transpose(1, 2)  # [B, T, D], patches in row-major raster order
         return tokens + self.position_embedding.weight[None]
 
@@ -82,7 +82,8 @@ class SiglipVisionModel(nn.Module):
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         """images [B, 3, S, S] in [-1, 1] -> tokens [B, T, D]."""
-        x = self.embeddings(images)
+        # bfloat16 serving keeps the embeddings float32 (guidedvla.devices); the layers run in their own dtype
+        x = self.embeddings(images).to(self.post_layernorm.weight.dtype)
         for layer in self.encoder.layers:
             x = layer(x)
         return self.post_layernorm(x)

@@ -116,7 +116,7 @@ class Site:
     def finish_heads(self, heads_out: torch.Tensor) -> torch.Tensor:
         """Head-output interventions and records on [B, N, Q, H] (suffix queries)."""
         for heads, scale in self.scales:
-            factor = torch.ones(heads_out.shape[1], dtype=heads_out.dtype)
+            factor = heads_out.new_ones(heads_out.shape[1])
             factor[list(heads)] = scale
             heads_out = heads_out * factor[None, :, None, None]
         if self.skill_heads:
@@ -134,8 +134,8 @@ def clamp_mass(probs: torch.Tensor, clamp: ClampObjectMass, layout: KeyLayout, m
     inside and outside the mask. A row with (almost) no mass on one side spreads that side's share uniformly
     over its attendable keys. Rows of samples with an empty mask are left as they are."""
     B, n, Q, S = probs.shape
-    maps = clamp.object_maps.to(probs.dtype).reshape(B, -1)
-    inside = torch.zeros(B, S, dtype=probs.dtype)
+    maps = clamp.object_maps.to(probs).reshape(B, -1)  # the intervention's maps may be on the CPU
+    inside = probs.new_zeros(B, S)
     inside[:, : maps.shape[1]] = (maps > 0).to(probs.dtype)
     inside = inside[:, None, None, :]  # [B, 1, 1, S]
     attendable = (
@@ -154,7 +154,7 @@ def clamp_mass(probs: torch.Tensor, clamp: ClampObjectMass, layout: KeyLayout, m
         (1 - alpha) * uniform_out,
     )
     clamped = new_in + new_out
-    rows = torch.zeros(1, 1, Q, 1, dtype=torch.bool)
+    rows = torch.zeros(1, 1, Q, 1, dtype=torch.bool, device=probs.device)
     rows[:, :, layout.action_rows] = True
     has_mask = (maps.sum(-1) > 0)[:, None, None, None]
     return torch.where(rows & has_mask, clamped, probs)

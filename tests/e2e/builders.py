@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import shutil
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +19,7 @@ from guidedvla.config import GuidanceConfig
 from guidedvla.data.lerobot import LeRobotV3Writer
 from guidedvla.model import Pi0Model
 from guidedvla.sim.collect import dataset_features, write_suite_meta
+from guidedvla.sim.env import CAMERAS
 from guidedvla.sim.tasks import SKILLS
 from guidedvla.tokenizer import WordTokenizer
 from tests.helpers import MINI, SP_SENTENCES, perturb_weights, sentencepiece_model, write_openpi_norm_stats
@@ -89,17 +91,42 @@ def libero_features(size: int = SIZE) -> dict[str, dict]:
     return features
 
 
-def synthetic_dataset(root: Path, episodes: int = 2, length: int = 12, libero: bool = False) -> Path:
+ANNOTATIONS = ("mask", "skill", "depth")  # the annotation columns a dataset may lack
+
+
+def annotation_keys(kinds: Sequence[str]) -> set[str]:
+    """The feature keys of some annotation kinds ("mask": every camera's object mask, "skill", "depth")."""
+    unknown = set(kinds) - set(ANNOTATIONS)
+    if unknown:
+        raise ValueError(f"unknown annotation kinds {sorted(unknown)}; choose among {ANNOTATIONS}")
+    keys = {"mask": [f"observation.object_mask.{cam}" for cam in CAMERAS]}
+    keys |= {"skill": ["observation.skill_id"], "depth": ["observation.depth"]}
+    return {key for kind in kinds for key in keys[kind]}
+
+
+def synthetic_dataset(
+    root: Path,
+    episodes: int = 2,
+    length: int = 12,
+    libero: bool = False,
+    annotations: bool | Sequence[str] = True,
+) -> Path:
     """A dataset with the suite's feature table (`libero`: LIBERO's state, actions and instructions, skill ids
     0..3 and no suite vocabulary); features the synthetic scene does not make (e.g. a per-frame success flag)
-    are zeros, set on the last frame."""
+    are zeros, set on the last frame. `annotations`: True keeps the mask, skill and depth columns, False drops
+    them all and meta/suite.json (a plain LeRobot v3 dataset: cameras, state, action, task), a subset of
+    `ANNOTATIONS` keeps those kinds only."""
+    kept = ANNOTATIONS if annotations is True else () if annotations is False else tuple(annotations)
+    dropped = annotation_keys(ANNOTATIONS) - annotation_keys(kept)
     features = libero_features(SIZE) if libero else dataset_features(SIZE)
+    features = {k: v for k, v in features.items() if k not in dropped}
     instructions = LIBERO_INSTRUCTIONS if libero else INSTRUCTIONS
     with LeRobotV3Writer.open_or_create(root, fps=FPS, features=features) as writer:
-        if not libero:
+        if not libero and annotations is not False:
             write_suite_meta(root)
         for e in range(episodes):
             frames = synthetic_episode(e, length, libero=libero)
+            frames = {k: v for k, v in frames.items() if k not in dropped}
             for key, feature in features.items():
                 if key not in frames:
                     shape = [] if list(feature["shape"]) == [1] else list(feature["shape"])

@@ -94,7 +94,7 @@ def test_probe_and_sweep_scripts_refuse_bad_numbers_and_paths_in_one_sentence(tm
         probe_main(["report", "--ckpt", "demo:pi0", "--data", str(tmp_path), "--out", str(tmp_path / "o")])
         == 2
     )
-    _one_line_error(capsys, "--data", "is not a LeRobot v3 dataset")
+    _one_line_error(capsys, "--data", "is not a LeRobot dataset")
     assert not list(tmp_path.iterdir())
 
 

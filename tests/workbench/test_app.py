@@ -149,7 +149,7 @@ def test_bad_input_is_one_sentence_not_a_traceback(inputs, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 3 and all(line.startswith("error: ") for line in err)
     assert (
-        "does not exist" in err[0] and "safetensors only" in err[1] and "not a LeRobot v3 dataset" in err[2]
+        "does not exist" in err[0] and "safetensors only" in err[1] and "not a LeRobot dataset" in err[2]
     )
 
 

@@ -38,11 +38,13 @@ class ComparePanel:
         chunks = []
         for m, handle in enumerate(ui.models):
             rec = ui.record(m)
-            if rec is None or t >= rec.num_frames:
+            if rec is None or not ui.analysed(m, view.episode, t):
                 rows.append(f"| {handle.name} | analysing… |")
                 continue
-            by_view = frame_object_mass(rec, handle, t, view.step)
-            if by_view is None:
+            by_view = None if "object" in handle.missing else frame_object_mass(rec, handle, t, view.step)
+            if "object" in handle.missing:  # no mask to measure m in: said, not shown as 0
+                rows.append(f"| {handle.name} | {handle.missing['object']} |")
+            elif by_view is None:
                 rows.append(f"| {handle.name} | unlabelled frame |")
             else:
                 cells = [f"{by_view.sum():.3f}"] + [f"{x:.3f}" for x in by_view]

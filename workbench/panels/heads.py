@@ -29,7 +29,13 @@ class HeadsPanel:
         self.opacity = gui.add_slider("Opacity", min=0.0, max=1.0, step=0.05, initial_value=ui.view.opacity)
         self.normalise = gui.add_dropdown("Scale", ("frame", "absolute"), initial_value="frame")
         self.show_overlay = gui.add_checkbox("Attention overlay", True)
-        self.show_mask = gui.add_checkbox("Object mask outline", True)
+        self.no_masks = handle.missing.get("object")  # attention overlays need none: only the outline does
+        self.show_mask = gui.add_checkbox(
+            "Object mask outline",
+            self.no_masks is None,
+            disabled=self.no_masks is not None,
+            hint=f"needs object masks: {self.no_masks}" if self.no_masks else None,
+        )
         self.legend = gui.add_markdown("")
 
         def on_group(_):
@@ -64,7 +70,9 @@ class HeadsPanel:
             if group == "depth" and ui.models[0].model.guidance.uses_depth
             else "image patches of each camera"
         )
-        self.legend.content = f"{group} heads {heads}: mean attention of the action queries over the {where}."
+        outline = f"  \nno mask outline: {self.no_masks}" if self.no_masks else ""
+        what = f"mean attention of the action queries over the {where}"
+        self.legend.content = f"{group} heads {heads}: {what}.{outline}"
 
 
 def build(ui) -> HeadsPanel:

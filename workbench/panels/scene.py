@@ -168,6 +168,9 @@ class ScenePanel:
             self.cloud = scene.add_point_cloud(
                 "/cloud", points, self._colours(ui, ui.view, pixels), point_size=self.size.value
             )
+        no_depth = ui.models[0].missing.get("depth")
+        if no_depth:  # the action paths are drawn all the same
+            self.legend.content = f"no point cloud: {no_depth}  \n" + self.legend.content
         self.paths = {kind: _Path(scene, kind, style) for kind, style in PATHS.items()}
         self._wake = threading.Event()
         self._stop = threading.Event()
@@ -216,7 +219,7 @@ class ScenePanel:
             wanted = m == 0 or view.compare
             out[kind] = (
                 lift.chunk_trajectory(hand[t], rec.actions[t])
-                if wanted and rec and t < rec.num_frames
+                if wanted and rec and ui.analysed(m, view.episode, t)
                 else None
             )
         whatif = self.whatif

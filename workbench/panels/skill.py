@@ -9,6 +9,7 @@ import numpy as np
 import plotly.graph_objects as go
 
 from workbench.analysis import skill_probs
+from workbench.source import SKILL_KEY
 
 TITLE = "Skill"
 
@@ -20,15 +21,23 @@ class SkillPanel:
         self.plot = gui.add_plotly(go.Figure(), aspect=1.6)
         self._lock = threading.Lock()  # the figure is rebuilt (records, step) and its marker moved (frames)
         self._marked: tuple[int, int] | None = None  # (episode, frame) the marker shows; None: no marker
+        no_ids = ui.models[0].missing.get("skill")
+        self.needs = f"the linear skill probe needs skill ids: {no_ids}" if no_ids else ""
         self.run = gui.add_button(
-            "Run linear skill probe", hint="logistic regression on each head group's outputs"
+            "Run linear skill probe",
+            hint=self.needs or "logistic regression on each head group's outputs",
+            disabled=bool(no_ids),
         )
-        self.result = gui.add_markdown("")
-        self.run.on_click(
-            lambda _: ui.submit("linear skill probe", self._probe, key="skill-probe", result=self.result)
-        )
+        self.result = gui.add_markdown(self.needs)
+        self.run.on_click(lambda _: self._launch())
         ui.record_listeners.append(lambda ui, m: self.refresh(ui) if m == 0 else None)
         ui.frame_listeners.append(self.follow_frame)
+
+    def _launch(self) -> None:
+        if self.needs:  # a disabled button a crafted page clicks: said again, nothing run
+            self.result.content = self.needs
+            return
+        self.ui.submit("linear skill probe", self._probe, key="skill-probe", result=self.result)
 
     def class_names(self, ui, k: int) -> list[str]:
         names = ui.source.skill_names
@@ -44,7 +53,7 @@ class SkillPanel:
     def refresh(self, ui) -> None:
         """The timeline of the view's episode at its denoising step, its marker at the view's frame."""
         with self._lock:
-            rec, episode = ui.record(0), ui.episode()
+            rec, episode = ui.record(0) if ui.record_complete(0) else None, ui.episode()
             fig = go.Figure()
             e, t, step = ui.view.episode, ui.view.frame, ui.view.step
             self._marked = None
@@ -64,8 +73,9 @@ class SkillPanel:
                             name="label",
                         )
                     )
+                label = "vs label" if episode.skill_ids is not None else f"(no {SKILL_KEY}: no label)"
                 fig.update_layout(
-                    title=f"skill head p(skill | frame) at denoising step {step} vs label",
+                    title=f"skill head p(skill | frame) at denoising step {step} {label}",
                     xaxis_title="frame",
                 )
                 fig.add_vline(x=t, line={"color": "red", "width": 2})  # the frame on screen: `follow_frame`

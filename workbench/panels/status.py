@@ -9,12 +9,23 @@ from workbench.inputs import plain
 TITLE = "Status"
 
 
-def analysis_text(name: str, state: str, done: int, total: int, error: str) -> str:
-    """One checkpoint's analysis of the episode on screen, as the page says it."""
+def frame_runs(runs: list[tuple[int, int]], most: int = 3) -> str:
+    """Runs of frames as the page says them: "frames 0-1, 148-155" (the first `most`, then how many more)."""
+    shown = ", ".join(f"{lo}-{hi}" if hi > lo else f"{lo}" for lo, hi in runs[:most])
+    more = f" and {len(runs) - most} more runs" if len(runs) > most else ""
+    return f"frame{'s' if len(runs) > 1 or runs[0][1] > runs[0][0] else ''} {shown}{more}"
+
+
+def analysis_text(
+    name: str, state: str, done: int, total: int, error: str, runs: list[tuple[int, int]] | None = None
+) -> str:
+    """One checkpoint's analysis of the episode on screen, as the page says it; `runs`: the (first, last) runs
+    of frames analysed (None: the first `done` frames)."""
+    runs = runs if runs is not None else [(0, done - 1)] if done else []
     return {
         "analysed": f"{name}: analysed ({total} frames with overlays)",
-        "analysing": f"{name}: analysing {done}/{total} frames (overlays on frames 0-{done - 1})"
-        if done
+        "analysing": f"{name}: analysing {done}/{total} frames (overlays on {frame_runs(runs)})"
+        if runs
         else f"{name}: analysing 0/{total} frames (no overlays yet)",
         "queued": f"{name}: queued (no overlays yet)",
         "stopped": f"{name}: stopped at {done}/{total} frames (press Retry to finish)",
@@ -65,7 +76,8 @@ class StatusPanel:
         self.bar.value = min(100.0, 100.0 * done / total)
         self.bar.animated = any(s in ("queued", "analysing") for s, *_ in states)
         self.progress.content = "  \n".join(
-            analysis_text(m.name, *s) for m, s in zip(ui.models, states, strict=True)
+            analysis_text(m.name, *s, ui.wb.analysed_ranges(i, e))
+            for i, (m, s) in enumerate(zip(ui.models, states, strict=True))
         )
         self.retry.visible = any(s in ("failed", "stopped") for s, *_ in states)
 

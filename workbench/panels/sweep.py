@@ -75,7 +75,7 @@ def cell_row(cell) -> dict | str:
 
 class SweepPanel:
     def __init__(self, ui):
-        from probes.sweep import dataset_tasks
+        from probes.sweep import FACTORS, dataset_tasks, factor_labels
 
         gui = ui.gui
         self.ui = ui
@@ -107,6 +107,9 @@ class SweepPanel:
         )
         self.reload.on_click(lambda _: self.refresh())
         self.episodes.on_update(lambda _: self._show_total())
+        self.factor.on_update(lambda _: self._show_total())
+        # per factor, the sentence naming the column its quality needs and the dataset lacks (None: has it)
+        self.lacking = {f: factor_labels(f, ui.source.dataset) for f in FACTORS}
         self.evaluate_fn = None  # probes' closed-loop rollout by default; tests put a stand-in here
         try:
             self.tasks: tuple[str, ...] | str = dataset_tasks(ui.source.root)
@@ -123,6 +126,8 @@ class SweepPanel:
         from probes.sweep import SweepConfig
 
         values = self.controls.values()
+        if self.lacking[values["factor"]]:
+            raise UserError(self.lacking[values["factor"]])
         return SweepConfig(
             factor=values["factor"],
             levels=parse_levels(values["levels"]),
@@ -133,9 +138,12 @@ class SweepPanel:
     def _show_total(self) -> None:
         """How many rollouts one cell makes: the rollouts per task times the dataset's tasks."""
         try:
-            per_task = self.controls.value("episodes")
+            per_task, factor = self.controls.value("episodes"), self.controls.value("factor")
         except UserError:
             return  # a value the page could not offer: the launch refuses it and says so
+        if self.lacking[factor]:
+            self.total.content = self.lacking[factor]
+            return
         if isinstance(self.tasks, str):
             self.total.content = self.tasks
             return

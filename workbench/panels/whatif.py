@@ -21,7 +21,11 @@ class WhatIfPanel:
         g = handle.model.guidance
         groups = ["none"] + [x for x in handle.groups if x != "all"]
         self.zero = gui.add_dropdown("Zero head group", groups, initial_value="none")
-        self.clamp = gui.add_checkbox("Clamp object mass", False, disabled=not g.enabled)
+        no_masks = handle.missing.get("object")
+        needs = f"needs object masks: {no_masks}" if no_masks else None  # the hint says why it is disabled
+        self.clamp = gui.add_checkbox(
+            "Clamp object mass", False, disabled=not g.enabled or bool(no_masks), hint=needs
+        )
         self.alpha = gui.add_slider("Object mass α", min=0.0, max=1.0, step=0.05, initial_value=1.0)
         self.delta = gui.add_slider(
             "Depth mix δ",
@@ -37,7 +41,7 @@ class WhatIfPanel:
             zero=self.zero, clamp=self.clamp, alpha=self.alpha, delta=self.delta, control_off=self.control_off
         )
         self.run = gui.add_button("Recompute action chunk")
-        self.result = gui.add_markdown("")
+        self.result = gui.add_markdown(f"Clamp object mass {needs}" if needs else "")
         self.plot = gui.add_plotly(go.Figure(), aspect=1.4)
         self.run.on_click(
             lambda _: inputs.submit_checked(

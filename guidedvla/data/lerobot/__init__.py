@@ -10,10 +10,12 @@ from guidedvla.data.lerobot.reader import (
     read_info,
     read_tasks,
 )
+from guidedvla.data.lerobot.reader_v21 import LeRobotV21Dataset
 from guidedvla.data.lerobot.stats import aggregate_stats, feature_stats
 from guidedvla.data.lerobot.writer import LeRobotV3Writer
 
 __all__ = [
+    "LeRobotV21Dataset",
     "LeRobotV3Dataset",
     "LeRobotV3Writer",
     "aggregate_stats",

@@ -51,6 +51,8 @@ def _reading(path: Path, what: str) -> Iterator[None]:
 def _column_to_numpy(column: pa.ChunkedArray, feature: Mapping, key: str, path: Path) -> np.ndarray:
     """A data-parquet column as a [T, *shape] array (shape-[1] features as [T])."""
     array = column.combine_chunks()
+    if isinstance(array, pa.ExtensionArray):  # `datasets`' Array2D, when something registered its type
+        array = array.storage
     shape = [int(s) for s in feature["shape"]]
     while (
         pa.types.is_list(array.type)
@@ -119,6 +121,8 @@ class LeRobotV3Dataset:
     by task_index, `stats` the dataset stats as arrays. `read_episode(e)` returns its non-video features and
     `read_video(e, camera)` its decoded frames; both keep a bounded LRU cache of recent episodes.
     """
+
+    version = CODEBASE_VERSION
 
     def __init__(self, root: str | Path, cache_episodes: int = 16):
         root = resolve(root)  # `demo:data`: the shipped demo episodes

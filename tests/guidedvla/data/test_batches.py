@@ -161,7 +161,7 @@ def test_dataset_without_masks_or_skill_labels_is_refused_clearly(tmp_path):
     (root / "meta" / "info.json").write_text(json.dumps(info))
     with pytest.raises(UserError, match="has no object masks"):
         FrameDataset(root, cameras=CAMERAS)
-    with pytest.raises(UserError, match="no feature 'observation.skill_id'"):
+    with pytest.raises(UserError, match="has no 'observation.skill_id' column"):
         FrameDataset(root, cameras=CAMERAS, num_skills=13, object_targets=False)
     assert FrameDataset(root, cameras=CAMERAS, horizon=4, object_targets=False)[0]["object_valid"].sum() == 0
 
