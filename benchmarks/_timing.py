@@ -23,3 +23,18 @@ def interleaved_medians(fns: dict[str, Callable[[], object]], repeats: int = 7, 
             fn()
             times[name].append(time.perf_counter() - t0)
     return {k: statistics.median(v) for k, v in times.items()}
+
+
+def matmul_gflops(n: int = 4096, repeats: int = 5) -> float:
+    """This machine's float32 matmul rate now (median of `repeats`), 2 n^3 FLOPs per product: what a big model's
+    speed is measured against, in the same run."""
+    import torch
+
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    a @ b  # warm-up
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        a @ b
+        times.append(time.perf_counter() - t0)
+    return 2 * n**3 / statistics.median(times) / 1e9

@@ -37,6 +37,8 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from _timing import matmul_gflops  # noqa: E402
 
 TARGET_S, TARGET_GB = 90.0, 16.0
 NEED_GB = 17.0  # free memory the pi0 part needs (14 GB of weights, activations, the app)
@@ -155,18 +157,6 @@ def first_overlay_of_the_app(ckpt: Path, data: Path, workdir: Path) -> tuple[flo
         child.terminate()
         child.wait(30)
     return ready_s[0], overlay_s, peak
-
-
-def matmul_gflops(n: int = 4096, repeats: int = 5) -> float:
-    """This machine's float32 matmul rate (median of `repeats`), 2 n^3 FLOPs per product."""
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    a @ b  # warm-up
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        a @ b
-        times.append(time.perf_counter() - t0)
-    return 2 * n**3 / statistics.median(times) / 1e9
 
 
 def sample_actions_rate(ckpt: Path, data: Path) -> tuple[float, float]:

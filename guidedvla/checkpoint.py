@@ -110,6 +110,9 @@ def _load_into(model: Pi0Model, state: dict[str, torch.Tensor], source: Path) ->
     # a parameter shared by two modules (lm_head tied to embed_tokens) is shared again after
     first: dict[int, str] = {}
     tied = {n: first.setdefault(id(p), n) for n, p in model.named_parameters(remove_duplicate=False)}
+    # in the model's own dtypes, as a copy into built parameters would give (a file saved from a bfloat16-placed
+    # model holds bfloat16 tensors)
+    state = {k: v if v.dtype == expected[k].dtype else v.to(expected[k].dtype) for k, v in state.items()}
     model.load_state_dict(state, strict=True, assign=True)
     for alias, name in tied.items():
         if alias != name:

@@ -110,3 +110,31 @@ def test_workbench_in_chromium_on_a_v21_video_dataset_without_annotations(bench,
     log = (ARTIFACTS / "app.log").read_text()
     assert "cameras of" in log and "front <- image, wrist <- wrist_image (from --cameras)" in log
     assert "Traceback" not in log, log
+
+
+def test_workbench_on_a_v21_dataset_with_patch_maps_measures_mass_and_draws_the_mask(bench, tmp_path):
+    """The annotated v2.1 dataset through a browserless page: the 16x16 patch maps become the mask outline at
+    the camera's resolution and the object mass in the Compare tab, at the frame on screen."""
+    from tests.e2e.builders import open_workbench
+    from tests.helpers import wait_for
+    from tests.workbench.pages import Page
+
+    data, guided = bench
+    wb = open_workbench(data["v21_png"], [guided, guided], tmp_path / "session")
+    page = Page(wb.server.get_port())
+    try:
+        assert wait_for(lambda: len(wb.views()) == 1, 30)
+        (ui,) = wb.views()
+        assert ui.models[0].missing == {"depth": "no depth in this dataset (observation.depth)"}
+        assert wait_for(lambda: all(wb.record_complete(m, 0) for m in range(2)), 120)
+        episode = ui.episode()
+        assert set(episode.masks) == {"front", "wrist"} and episode.masks["front"].shape == (LENGTHS[0], 64, 64)
+        assert episode.masks["front"][3].any()  # the patch map of frame 3, painted over its 4x4-pixel cells
+        page.set(ui.panels["replay"].frame, 3)
+        assert wait_for(lambda: ui.view.frame == 3)
+        table = ui.panels["compare"].numbers.content
+        assert wait_for(lambda: re.search(r"\| guided \| 0\.\d{3} \|", ui.panels["compare"].numbers.content)), table
+    finally:
+        page.close()
+        wb.close()
+        wb.server.stop()

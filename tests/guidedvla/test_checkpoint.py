@@ -130,3 +130,42 @@ def test_a_folder_holding_our_guided_checkpoint_opens_as_ours_not_as_an_official
     loaded, extras = load_checkpoint(tmp_path)
     assert loaded.guidance == model.guidance and extras == {"tokenizer": '{"type": "word"}'}
     assert torch.equal(_actions(loaded), _actions(model))
+
+
+@pytest.mark.parametrize("variant", ["pi0", "all"])
+def test_a_checkpoint_loads_without_building_random_weights_first_into_the_model_a_built_one_gives(
+    tmp_path, variant
+):
+    """`load_checkpoint` builds on the meta device and takes the file's tensors (one copy of the weights, not a
+    random init plus the file at pi0 size): every parameter and buffer, its dtype, device and requires_grad, and
+    the lm_head / embed_tokens tie are those of a model built normally and loaded by copy."""
+    model = Pi0Model(MINI).eval() if variant == "pi0" else guided(variant)
+    perturb_weights(model)
+    save_checkpoint(tmp_path / "m.safetensors", model)
+    loaded, _ = load_checkpoint(tmp_path / "m.safetensors")
+    reference = Pi0Model(model.config, model.guidance).eval()
+    reference.load_state_dict(model.state_dict())
+    named = dict(loaded.named_parameters())
+    for name, p in reference.named_parameters():
+        q = named[name]
+        assert not q.is_meta and q.dtype == p.dtype and q.requires_grad == p.requires_grad, name
+        assert torch.equal(q, p), name
+    buffers = dict(loaded.named_buffers())
+    for name, b in reference.named_buffers():
+        assert not buffers[name].is_meta and torch.equal(buffers[name], b), name
+    pali = loaded.paligemma_with_expert.paligemma
+    assert pali.lm_head.weight is pali.model.language_model.embed_tokens.weight  # still tied
+    assert torch.equal(_actions(loaded), _actions(model))
+
+
+def test_a_checkpoint_saved_from_a_bfloat16_model_loads_in_the_models_own_dtypes(tmp_path):
+    from guidedvla.devices import place_model
+
+    model = guided("all")
+    perturb_weights(model)
+    place_model(model, "cpu", "bfloat16")
+    save_checkpoint(tmp_path / "m.safetensors", model)
+    loaded, _ = load_checkpoint(tmp_path / "m.safetensors")
+    assert {p.dtype for p in loaded.parameters()} == {torch.float32}
+    for name, p in model.named_parameters():  # the bf16 values, widened exactly
+        assert torch.equal(dict(loaded.named_parameters())[name], p.float()), name
