@@ -74,7 +74,7 @@ def camera_map(text: str) -> str:
     """`SLOT=KEY,...` (checked for form here, for its keys when the dataset opens: `guidedvla.data.open`)."""
     from guidedvla.data.open import parse_cameras
 
-    parse_cameras(text)
+    parse_cameras(text, what="the mapping")
     return text
 
 

@@ -45,6 +45,9 @@ def resolve_dtype(name: str | torch.dtype | None) -> torch.dtype:
 def place_model(model: nn.Module, device=None, dtype=None) -> nn.Module:
     """Move `model` (a Pi0Model) to `device` in `dtype` (module doc: what bfloat16 casts), in place; returns it."""
     device, dtype = resolve_device(device), resolve_dtype(dtype)
+    if device.type == "cuda" and dtype == torch.float32:  # float32 means float32: no TF32 matmuls or convs
+        torch.backends.cuda.matmul.allow_tf32 = False
+        torch.backends.cudnn.allow_tf32 = False
     model.to(device=device, dtype=torch.float32)
     if dtype != torch.float32:
         streams = model.paligemma_with_expert

@@ -128,7 +128,10 @@ def _on_ray(args, session_dir, checkpoints, data) -> list:
     the driver's models, to be held while the records are read back."""
     if args.ray is None:
         return []
+    from probes.cluster import check_address
     from probes.distributed import fill_session
+
+    check_address(args.ray)  # a bad address is said before the checkpoints load (minutes at pi0 size)
 
     session = Session.open(session_dir, create=True)
     models, computed = fill_session(

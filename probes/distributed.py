@@ -243,6 +243,9 @@ def _get(ray, refs):
         raise
 
 
+POLL_S = 1.0  # how often a running dispatch gives `on_progress` the chance to cancel
+
+
 def _dispatch(ray, actors: list, pending: dict[int, str], on_progress: OnProgress | None) -> list[int]:
     """Keep every actor on one episode at a time until none is left; the episodes done, in order."""
     waiting = collections.deque(pending)
@@ -258,7 +261,12 @@ def _dispatch(ray, actors: list, pending: dict[int, str], on_progress: OnProgres
     for a in actors:
         send(a)
     while running:
-        (ref,), _ = ray.wait(list(running), num_returns=1)
+        ready, _ = ray.wait(list(running), num_returns=1, timeout=POLL_S)
+        if not ready:  # an episode can take hours at pi0 size: a cancel (`on_progress` raising) is heard meanwhile
+            if on_progress is not None:
+                on_progress(len(done), total, f"{len(running)} episodes running on {len(actors)} Ray workers")
+            continue
+        (ref,) = ready
         actor, e = running.pop(ref)
         num_frames = _get(ray, ref)
         done.append(e)

@@ -54,7 +54,7 @@ from guidedvla.capture import (
 )
 from guidedvla.checkpoint import load_checkpoint, save_checkpoint
 from guidedvla.data.batches import PRIMARY_DEPTH, Collate, FrameDataset, TrainingBatch
-from guidedvla.data.open import Dataset, mask_key, open_dataset
+from guidedvla.data.open import SKILL_KEY, Dataset, mask_key, open_dataset
 from guidedvla.demo import resolve
 from guidedvla.devices import place_model, resolve_device, resolve_dtype
 from guidedvla.errors import UserError
@@ -66,7 +66,6 @@ from sessions import Session, check_no_nan
 NAMESPACE = "episode-record"
 SCHEMA = 4  # bump when EpisodeRecord's arrays change (2: num_layers, layer subsets; 3: a place per head;
 #             4: key_mass and entropy over the joint keys)
-SKILL_KEY = "observation.skill_id"
 STATE_KEY = "observation.state"
 
 
@@ -671,10 +670,6 @@ class EpisodeBuffer:
     @property
     def complete(self) -> bool:
         return bool(self.done.all())
-
-    def block_of(self, t: int) -> int:
-        """The index of the block holding frame t (episode-relative)."""
-        return next(i for i, (lo, hi) in enumerate(self.blocks) if lo <= t < hi)
 
     def compute(self, i: int) -> None:
         """Run block i through the model and keep its reductions (its prefix K/V and captures are freed)."""

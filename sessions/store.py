@@ -218,7 +218,8 @@ class Session:
         return cid
 
     def bind_dataset(self, root: str | os.PathLike, name: str | None = None) -> str:
-        """Record a LeRobot v3 dataset (id = hash of its meta/info.json and meta/episodes); return its id."""
+        """Record a LeRobot dataset (id = hash of its meta/info.json and episode metadata, `keys.dataset_id`);
+        return its id."""
         root = Path(root).resolve()
         did = dataset_id(root)
         self._bind("datasets", name or str(root), did, root)

@@ -27,6 +27,9 @@ def export_rrd(ui, e: int, path: Path, progress=None) -> Path:
 
     episode = ui.episode(e)
     handle = ui.models[0]
+    # the frames analysed, read before the record: a frame analysed during the export is left out, never logged
+    # from the placeholder zeros a partial record holds for it
+    analysed = [ui.analysed(0, e, t) for t in range(episode.length)]
     rec = ui.record(0, e)
     view = dataclasses.replace(ui.view, episode=e)
     cams = handle.cameras
@@ -61,7 +64,7 @@ def export_rrd(ui, e: int, path: Path, progress=None) -> Path:
     tmp = temp_path_for(path)  # a name `guidedvla sessions gc` removes if this process dies mid-export
     stream.save(str(tmp), default_blueprint=blueprint)
     try:
-        _log_episode(stream, ui, e, episode, handle, rec, view, camera, progress)
+        _log_episode(stream, ui, e, episode, handle, rec, analysed, view, camera, progress)
     except BaseException:  # cancelled or failed: no half-written recording is left behind
         stream.disconnect()
         tmp.unlink(missing_ok=True)
@@ -71,7 +74,7 @@ def export_rrd(ui, e: int, path: Path, progress=None) -> Path:
     return move_into_place(tmp, path)
 
 
-def _log_episode(stream, ui, e, episode, handle, rec, view, camera, progress) -> None:
+def _log_episode(stream, ui, e, episode, handle, rec, analysed, view, camera, progress) -> None:
     """Every frame of episode e into `stream` (`progress(done, total)` after each; it may raise to stop)."""
     import rerun as rr
 
@@ -96,8 +99,7 @@ def _log_episode(stream, ui, e, episode, handle, rec, view, camera, progress) ->
         stream.set_time("frame", sequence=t)
         stream.set_time("time", duration=t / ui.source.fps)
         frame_view = dataclasses.replace(view, frame=t)
-        analysed = rec is not None and ui.analysed(0, e, t)
-        mass = frame_object_mass(rec, handle, t, view.step) if analysed else None  # [V], every camera
+        mass = frame_object_mass(rec, handle, t, view.step) if analysed[t] else None  # [V], every camera
         for v, cam in enumerate(cams):
             rgb = episode.cameras[cam][t]
             stream.log(f"cameras/{cam}/rgb", rr.Image(rgb).compress(jpeg_quality=90))
@@ -123,7 +125,7 @@ def _log_episode(stream, ui, e, episode, handle, rec, view, camera, progress) ->
             stream.log("world/cloud", rr.Points3D(points, colors=colours, radii=0.003))
         hand = episode.state[:, :3]
         strips, colours = [hand[t : t + A + 1]], [(40, 200, 80)]
-        if analysed and rec.actions is not None:
+        if analysed[t] and rec.actions is not None:
             strips.append(lift.chunk_trajectory(hand[t], rec.actions[t]))
             colours.append((255, 140, 0))
             for d, name in enumerate(dims):

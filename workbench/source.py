@@ -16,10 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from guidedvla.data.batches import PRIMARY_DEPTH
-from guidedvla.data.open import Dataset, camera_name, mask_key, open_dataset
+from guidedvla.data.open import SKILL_KEY, Dataset, camera_name, mask_key, open_dataset
 from guidedvla.errors import UserError
-
-SKILL_KEY = "observation.skill_id"
 
 
 @dataclasses.dataclass(frozen=True)

@@ -39,6 +39,7 @@ log = logging.getLogger("workbench")
 FIRST_FRAME_GAP_S = 0.15  # between a page's first frame and the rest of its page (`flush_first_frame`)
 # an episode's first frames form a block of their own: the overlay of frame 0 comes in ~1/4 of a batch's time
 FIRST_BATCH = 2
+KEPT_BUFFERS = 4  # partial analyses kept for episodes no page shows (`Workbench._trim_buffers`)
 
 
 @dataclasses.dataclass
@@ -91,7 +92,7 @@ class Workbench:
         self._records: dict[tuple[int, int], EpisodeRecord] = {}  # complete ones only
         # analyses under way, block by block in the order of what is on screen (kept across a stop: a return
         # resumes them); the reductions of the frames computed so far, never activations
-        self._buffers: dict[tuple[int, int], extract.EpisodeBuffer] = {}
+        self._buffers: collections.OrderedDict[tuple[int, int], extract.EpisodeBuffer] = collections.OrderedDict()
         self._analysis: dict[tuple[int, int], tuple[str, str]] = {}  # (m, e) -> (state, error)
         self.renderer = Renderer(self)
         self.clients: dict[int, ClientView] = {}
@@ -255,6 +256,17 @@ class Workbench:
                     del self._analysis[(m, e)]
         self.ensure_records(e, first=True)
 
+    def _trim_buffers(self) -> None:
+        """Keep the partial analyses of the episodes on screen and of the `KEPT_BUFFERS` begun last (a return
+        resumes those); older ones are dropped, so memory stays bounded however many episodes are visited.
+        Called under the lock."""
+        watched = {ui.view.episode for ui in self.views()}
+        others = [k for k in self._buffers if k[1] not in watched]
+        for key in others[: max(0, len(others) - KEPT_BUFFERS)]:
+            del self._buffers[key]
+            if self._analysis.get(key, ("",))[0] == "stopped":
+                del self._analysis[key]  # its next visit starts afresh
+
     def _focus(self, e: int) -> list[int]:
         """The frames of episode e on screen, the one moved to last first (frame 0 before any page shows it)."""
         with self.lock:
@@ -296,6 +308,7 @@ class Workbench:
                 buffer = extract.EpisodeBuffer(handle.model, handle.frames, e, handle.spec, FIRST_BATCH)
                 with self.lock:
                     buffer = self._buffers.setdefault((m, e), buffer)
+                    self._trim_buffers()
             record = extract.extract_episode(
                 handle.model,
                 handle.frames,

@@ -247,7 +247,8 @@ def patch_map_coverage(
     """Coverage [..., P] of each model patch from patch maps [..., g_h, g_w] over a camera frame of (height,
     width): each map cell is a constant value over its share of the frame (the official GuidedVLA columns: 1.0 on
     a 16 x 16 grid's object patches), resampled by area exactly as `patch_coverage` resamples pixels; a map on
-    the model's own grid comes back unchanged."""
+    the model's own grid over a square frame comes back unchanged (a padded non-square frame shifts it by the
+    padding, as it shifts the pixels)."""
     if image_size % patch_size:
         raise UserError(
             f"image_size={image_size} is not a multiple of patch_size={patch_size}; fix the config."

@@ -12,12 +12,13 @@ Cameras are mapped explicitly (`cameras="front=observation.images.image,wrist=wr
 camera key; only the named cameras are read, in that order) or inferred from well-known names (`image`,
 `agentview_image`, `base_0_rgb` -> front; `wrist_image`, `eye_in_hand_image`, `left_wrist_0_rgb` -> wrist; a
 suite key `observation.images.X` -> X). `Dataset.describe_cameras()` says which mapping was used; every command
-prints it. Annotations are optional: a dataset without masks, skill ids or depth opens, and what needs them says
+prints it when a camera is renamed. Annotations are optional: a dataset without masks, skill ids or depth opens, and what needs them says
 which column it lacks.
 
 Every reader of a dataset goes through here: training (`FrameDataset`), the probes, the sweeps, `guidedvla
-inspect` and the workbench. A `Dataset` passed where a root is expected is reopened with the same mapping (its
-own caches, so threads never share one).
+inspect` and the workbench (the demo build copies v3.0 episodes with the v3.0 reader and writer themselves). A
+`Dataset` passed where a root is expected is reopened with the same mapping (its own caches, so threads never
+share one).
 """
 
 from __future__ import annotations
@@ -68,9 +69,17 @@ CAMERA_SLOTS = {
         "left_wrist_0_rgb",
         "cam_left_wrist",
         "wrist_image_left",
+        "image2",  # lerobot's LIBERO datasets: observation.images.image2 is the wrist camera
     ),
+    "extra": ("extra", "right_wrist_0_rgb", "cam_right_wrist", "wrist_image_right"),
 }
 _SLOT_OF = {name: slot for slot, names in CAMERA_SLOTS.items() for name in names}
+
+
+def slot_of(name: str) -> str:
+    """The model slot a camera (or mask prefix) name stands for (`CAMERA_SLOTS`, also as NAME_image), else the
+    name itself."""
+    return _SLOT_OF.get(name, _SLOT_OF.get(name + "_image", name))
 
 
 def camera_key(short: str) -> str:
@@ -171,21 +180,31 @@ class Dataset:
                     f"{raw}); map slots to those keys, e.g. front={raw[0] if raw else 'KEY'}"
                 )
             return {CAMERA_PREFIX + slot: key for slot, key in explicit.items()}
-        mapping: dict[str, str] = {}
-        for key in raw:
-            short = camera_name(key)
-            slot = _SLOT_OF.get(short, short)
-            mapping[CAMERA_PREFIX + (slot if CAMERA_PREFIX + slot not in mapping else short)] = key
-        return mapping
+        # a camera named as a slot keeps it; one named by an alias takes the alias's slot when that is free, else
+        # keeps its own name; two cameras left with one name are refused (the user maps them)
+        shorts = {key: camera_name(key) for key in raw}
+        mapping: dict[str, str] = {CAMERA_PREFIX + s: key for key, s in shorts.items() if s in CAMERA_SLOTS}
+        for key, short in shorts.items():
+            if short in CAMERA_SLOTS:
+                continue
+            for name in (slot_of(short), short):
+                if CAMERA_PREFIX + name not in mapping:
+                    mapping[CAMERA_PREFIX + name] = key
+                    break
+            else:
+                raise UserError(
+                    f"{self.raw.root} has cameras {raw} of which {key!r} and "
+                    f"{mapping[CAMERA_PREFIX + short]!r} both read as {short!r}; map them with --cameras "
+                    "SLOT=KEY,... (e.g. front=KEY,wrist=KEY)"
+                )
+        order = {key: i for i, key in enumerate(raw)}  # the dataset's own order, as before
+        return dict(sorted(mapping.items(), key=lambda item: order[item[1]]))
 
     def _map_masks(self) -> None:
         """Canonical mask keys for the dataset's mask columns: `observation.object_mask.<camera>` follows its
         camera; `<name>_attention_object_mask` goes to the camera whose name means the same slot."""
         self.patch_grids: dict[str, tuple[int, int]] = {}
         by_raw = {v: k for k, v in self.camera_map.items()}  # dataset camera key -> canonical key
-
-        def slot_of(name: str) -> str:
-            return _SLOT_OF.get(name, _SLOT_OF.get(name + "_image", name))
 
         for key, feature in self.raw.features.items():
             camera = None
@@ -195,6 +214,9 @@ class Dataset:
             elif key.endswith(PATCH_MAP_SUFFIX):
                 slot = slot_of(key[: -len(PATCH_MAP_SUFFIX)])
                 camera = next((c for r, c in by_raw.items() if slot_of(camera_name(r)) == slot), None)
+                in_slot = self.camera_map.get(CAMERA_PREFIX + slot)
+                if camera is None and in_slot and slot_of(camera_name(in_slot)) == camera_name(in_slot):
+                    camera = CAMERA_PREFIX + slot  # mapped there by --cameras under a name that says no slot
             if camera is None:
                 continue
             canonical = mask_key(camera)

@@ -124,3 +124,39 @@ def test_session_identity_of_a_v21_dataset_follows_its_metadata(tmp_path):
     episodes = copy / "meta" / "episodes.jsonl"
     episodes.write_text(episodes.read_text().replace('"length": 9', '"length": 8'))
     assert dataset_id(copy) != before
+
+
+@pytest.mark.parametrize(
+    ("keys", "expected"),
+    [
+        # a camera named as a slot keeps it, the alias keeps its own name: none is dropped
+        (["observation.images.image", "observation.images.front"], ["image", "front"]),
+        (["wrist_image", "wrist"], ["wrist_image", "wrist"]),
+        # lerobot's LIBERO: image2 is the wrist camera
+        (["observation.images.image", "observation.images.image2"], ["front", "wrist"]),
+        (["cam_high", "cam_left_wrist", "cam_right_wrist"], ["front", "wrist", "extra"]),
+    ],
+)
+def test_inferred_camera_slots_keep_every_camera(tmp_path, keys, expected):
+    from guidedvla.data.open import Dataset
+
+    dataset = Dataset.__new__(Dataset)
+    dataset.raw = type("Raw", (), {"camera_keys": keys, "root": tmp_path})()
+    mapping = dataset._map_cameras(None)
+    assert sorted(mapping.values()) == sorted(keys)
+    assert [c.removeprefix("observation.images.") for c in mapping] == expected
+
+
+def test_a_patch_map_follows_the_camera_mapped_into_its_slot_under_an_unknown_name(tmp_path):
+    import shutil
+
+    root = tmp_path / "renamed"
+    shutil.copytree(V21, root)
+    info = json.loads((root / "meta" / "info.json").read_text())
+    info["features"] = {("cam1" if k == "image" else k): v for k, v in info["features"].items()}
+    (root / "meta" / "info.json").write_text(json.dumps(info))  # the mapping reads metadata only
+    dataset = open_dataset(root, "front=cam1,wrist=wrist_image")
+    assert dataset.source_key("observation.object_mask.front") == "agentview_attention_object_mask"
+    assert dataset.source_key("observation.object_mask.wrist") == "wrist_attention_object_mask"
+    # inferred, cam1 keeps its own name and the agentview map has no camera to go with: left under its name
+    assert "observation.object_mask.front" not in open_dataset(root).features
