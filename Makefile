@@ -13,7 +13,7 @@ demo: setup
 	.venv/bin/guidedvla-workbench --demo
 
 test: setup
-	$(PY) -m pytest -q -x --durations=15
+	$(PY) -m pytest -q -x -n 2 --dist loadfile --durations=15
 
 lint: setup
 	.venv/bin/ruff check .

@@ -12,8 +12,8 @@ Cameras are mapped explicitly (`cameras="front=observation.images.image,wrist=wr
 camera key; only the named cameras are read, in that order) or inferred from well-known names (`image`,
 `agentview_image`, `base_0_rgb` -> front; `wrist_image`, `eye_in_hand_image`, `left_wrist_0_rgb` -> wrist; a
 suite key `observation.images.X` -> X). `Dataset.describe_cameras()` says which mapping was used; every command
-prints it when a camera is renamed. Annotations are optional: a dataset without masks, skill ids or depth opens, and what needs them says
-which column it lacks.
+prints it when a camera is renamed. Annotations are optional: a dataset without masks, skill ids or depth opens,
+and what needs them says which column it lacks.
 
 Every reader of a dataset goes through here: training (`FrameDataset`), the probes, the sweeps, `guidedvla
 inspect` and the workbench (the demo build copies v3.0 episodes with the v3.0 reader and writer themselves). A

@@ -182,3 +182,29 @@ def test_a_pi0_size_model_is_analysed_one_frame_per_batch(inputs):
     small = analysis.load_model(guided, analysis.DatasetSource(data))
     assert analysis.ModelHandle("pi0", small.path, big, small.frames).spec.batch_size == 1
     assert small.spec.batch_size == 8
+
+
+def test_partial_analyses_of_episodes_no_page_shows_are_bounded(inputs, tmp_path, monkeypatch):
+    """However many episodes a page visits, the workbench keeps the partial analyses of the episodes on screen
+    and of the KEPT_BUFFERS begun last; an older one is dropped with its "stopped" state (a visit starts afresh)."""
+    from workbench import state
+
+    data, guided = inputs
+    monkeypatch.setattr(state, "KEPT_BUFFERS", 1)
+    wb = builders.open_workbench(data, [guided], tmp_path / "session")
+    try:
+        ui = wb.attach(wb.server)
+        ui.select_episode(2)
+        assert wait_for(lambda: wb.record_complete(0, 2) and not wb.worker.busy(), 60)  # nothing running now
+        with wb.lock:
+            wb._buffers.clear()
+            for e in (0, 1, 2):  # begun in this order: 0 oldest
+                wb._buffers[(0, e)] = object()
+                wb._analysis[(0, e)] = ("stopped", "")
+            wb._trim_buffers()
+            assert list(wb._buffers) == [(0, 1), (0, 2)]  # 2 is on screen, 1 the latest of the others
+            assert (0, 0) not in wb._analysis and wb._analysis[(0, 1)] == ("stopped", "")
+            wb._buffers.clear()
+    finally:
+        wb.close()
+        wb.server.stop()
