@@ -128,7 +128,9 @@ def extract_on_ray(
     `model` is the driver's, loaded by `extract.load_model` (its file, `tokenizer` and dtype are what the actors
     load); `frames` its `open_frames` (their dataset root and camera mapping are what the actors open). device:
     "auto" runs each actor on a GPU of its own where the cluster has GPUs, else on `threads` CPUs (torch threads);
-    "cpu" or "cuda" forces one. workers: at most this many actors (default: as many as the cluster holds)."""
+    "cpu" or "cuda" forces one. (The command lines resolve `--device auto` on the driver, to cpu where it has no
+    GPU, and refuse `--device cuda` there: a CPU-only driver cannot yet put actors on a cluster's GPUs.)
+    workers: at most this many actors (default: as many as the cluster holds)."""
     spec = spec or ExtractSpec()
     episodes = list(frames.episodes if episodes is None else episodes)
     checkpoint = extract._PATHS.get(model)
