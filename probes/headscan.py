@@ -1,0 +1,569 @@
+"""Causal head scan: knock out each (layer, head) of the action expert, and each head group, and measure what
+changes. Attention maps say where a head looks; a knockout says whether the action needs it.
+
+Open loop, on a dataset's frames: for a cell (one head of one layer, or one head group over the group layers)
+the frame's chunk is sampled with and without the knockout from the same noise (`probes.extract.frame_noise`),
+so every difference is paired. Distances are RMS over the chunk's valid steps and the dataset's action dims, in
+the model's normalised action space (what `sample_actions` returns and the training target `collate(...).actions`
+holds: the checkpoint processor's normalisation): `to_original` (knocked vs original chunk) and `to_expert`
+(knocked vs the dataset's expert chunk), with `to_expert_change` = to_expert - the original's distance to the
+expert (> 0: the knockout moved the chunk away from the demonstration). Each is a mean over frames with a 95%
+percentile-bootstrap interval over frames (`BOOTSTRAP` resamples, seeded).
+
+Modes (what a knocked head outputs, before o_proj, at every denoising step):
+    zero  0 (`ScaleHeads(scale=0)`), where the head's factor lives (path "auto", `GuidanceConfig.head_reads`);
+    mean  its mean output over a reference set of frames (the scanned frames unless given), per denoising step
+          and query (`SetHeads`): removes what the head says about this frame, keeps its typical contribution;
+    pi0   for a model with a factor branch: the branch head off, so the layer outputs pi0's main attention for
+          that head (per head: the branch head zeroed before its gate and o_proj; the fusion's shared bias,
+          zero_conv.bias, stays, so a whole layer of pi0 cells equals `ControlOff` up to that bias). Only the
+          layers with a branch are scanned.
+Head groups (object/skill/depth/free, `probes.grounding.head_groups`) are knocked out over the guided layers
+(a plain pi0: the layers a GuidedVLA model of its size would guide, `probe_layers`; pi0 mode: the branch layers).
+
+Cost: the prefix K/V (SigLIP and the LM: most of a `sample_actions` call) are computed once per frame batch and
+shared by every cell; cells are stacked along the batch (`SetHeads(where=...)` knocks a different head in each
+block of rows), so a scan of L*N heads costs L*N expert-only denoising loops at a large batch
+(benchmarks/bench_headscan.py). The original chunk is sampled in the same stacked layout, so a head with no
+effect gives exactly 0.
+
+Closed loop (`closed_loop`): the top k cells by `to_original`, each rolled out on the built-in suite
+(`guidedvla.rollout.evaluate`) on the same scenes (episode i: seed `DEFAULT_EVAL_SEED + seed + i`) with the
+same noise (chunk j of a scene: `frame_noise(seed, scene seed, j)`) with and without the knockout; the paired
+success difference has a 95% percentile-bootstrap interval over scenes, with the discordant counts.
+
+Sessions cache each cell (namespace `headscan`, one entry per checkpoint, dataset, episodes, stride, seed, steps,
+mode, reference set, layer, head): a second scan reads them back. The scan needs no labels (groups come from
+the checkpoint's config), so it runs on any dataset.
+
+```python
+result = scan(model, frames, session, episodes=[0, 1], mode="mean")
+result["rows"][0]        # the head whose knockout changes the chunk most: layer, head, group, intervals
+result["matrix"]["to_original"]   # [L][N], None where not scanned
+```
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from guidedvla.atomic import atomic_write_json
+from guidedvla.capture import Capture, SetHeads
+from guidedvla.errors import UserError
+from guidedvla.model import Pi0Model
+from guidedvla.model.pi0 import PrefixCache
+from guidedvla.rollout import DEFAULT_EVAL_SEED
+from probes.extract import batch_noise, collate, frame_noise, frames_processor, model_id
+from probes.grounding import head_groups, probe_layers
+from sessions import Session
+
+NAMESPACE = "headscan"
+SCHEMA = 1
+MODES = ("zero", "mean", "pi0")
+GROUPS = ("object", "skill", "depth", "free")
+BOOTSTRAP = 2000
+SPACE = (
+    "RMS over the chunk's valid steps and the dataset's action dims, in the model's normalised action space "
+    "(the checkpoint processor's normalisation)"
+)
+INTERVAL = f"95% percentile bootstrap over frames ({BOOTSTRAP} resamples)"
+Edits = Callable[[int], list]  # denoising step -> interventions
+
+
+@dataclasses.dataclass(frozen=True)
+class Cell:
+    """One knockout: `heads` of every layer in `layers`; `group` names a head-group cell (None: one head)."""
+
+    layers: tuple[int, ...]
+    heads: tuple[int, ...]
+    group: str | None = None
+
+    @property
+    def key(self) -> dict:
+        if self.group is None:
+            return {"layer": self.layers[0], "head": self.heads[0]}
+        return {"layer": list(self.layers), "head": self.group}
+
+
+def cells(model: Pi0Model, mode: str) -> tuple[list[Cell], list[Cell]]:
+    """(per-head cells, group cells) that `mode` scans on `model`."""
+    if mode not in MODES:
+        raise UserError(f"--mode {mode!r} must be one of {', '.join(MODES)}")
+    N, depth = model.config.expert.num_heads, model.config.expert.depth
+    if mode == "pi0":
+        if not model.control_layers:
+            raise UserError(
+                "--mode pi0 switches a factor branch off head by head, and this checkpoint has none (a plain "
+                "pi0); use --mode zero or mean"
+            )
+        layers, group_layers = model.control_layers, model.control_layers
+    else:
+        layers, group_layers = tuple(range(depth)), probe_layers(model.guidance, depth)
+    heads = [Cell((layer,), (h,)) for layer in layers for h in range(N)]
+    names = head_groups(model.guidance, N)
+    groups = [
+        Cell(tuple(group_layers), tuple(h for h in range(N) if names[h] == g), g)
+        for g in GROUPS
+        if g in names
+    ]
+    return heads, groups
+
+
+def _path(mode: str) -> str:
+    return "branch" if mode == "pi0" else "auto"
+
+
+# --- the denoising loop over a shared prefix -------------------------------------------------------------------
+
+
+def denoise(
+    model: Pi0Model,
+    state: torch.Tensor,
+    cache: PrefixCache,
+    noise: torch.Tensor,
+    num_steps: int,
+    edits: Edits = lambda k: [],
+    capture: Capture | None = None,
+):
+    """`Pi0Model.sample_actions`' Euler loop (bit for bit) against a prefix encoded once, with step-dependent
+    interventions `edits(k)`; returns (chunk [B, A, 32] on the model's device, records of the steps)."""
+    B, dt = noise.shape[0], -1.0 / num_steps
+    x = noise.to(model.device, torch.float32)
+    records = []
+    for k in range(num_steps):
+        t = torch.tensor(1.0 + k * dt, dtype=torch.float32, device=model.device).expand(B)
+        v, rec = model.denoise_step(state, cache, x, t, capture, edits(k))
+        if rec is not None:
+            records.append(rec)
+        x = x + dt * v
+    return x, records
+
+
+def _repeat(cache: PrefixCache, g: int) -> PrefixCache:
+    """The prefix cache of a batch stacked g times along the batch (row c*B + b is copy c of frame b)."""
+
+    def rep(t):
+        return t.repeat(g, *[1] * (t.dim() - 1))
+
+    depth = None if cache.depth_kv is None else [(rep(k), rep(v)) for k, v in cache.depth_kv]
+    return PrefixCache(kv=[(rep(k), rep(v)) for k, v in cache.kv], pad=rep(cache.pad), depth_kv=depth)
+
+
+def knockout(
+    model: Pi0Model, block: Sequence[Cell | None], batch: int, mode: str, means: torch.Tensor | None = None
+) -> Edits:
+    """The interventions that knock out cell c of `block` in rows c*batch..(c+1)*batch-1 (None: no knockout);
+    `means` [K, L, N, Q, H]: the per-step mean head outputs of mode "mean"."""
+    N = model.config.expert.num_heads
+    layers = sorted({layer for c in block if c is not None for layer in c.layers})
+    where = {layer: torch.zeros(len(block) * batch, N, dtype=torch.bool) for layer in layers}
+    for i, c in enumerate(block):
+        for layer in c.layers if c is not None else ():
+            where[layer][i * batch : (i + 1) * batch, list(c.heads)] = True
+    zero = torch.zeros(1, 1, 1, 1)
+
+    def edits(k: int) -> list:
+        return [
+            SetHeads(zero if means is None else means[k, layer][None], "all", [layer], _path(mode), w)
+            for layer, w in where.items()
+        ]
+
+    return edits
+
+
+@torch.no_grad()
+def head_means(
+    model: Pi0Model, frames, items: Sequence[tuple[int, int]], seed: int, num_steps: int, batch_size: int
+) -> torch.Tensor:
+    """[K, L, N, Q, H]: every head's output (where its factor lives) at each denoising step, averaged over the
+    reference frames `items` ((episode, frame) pairs), each sampled from its own noise."""
+    capture = Capture(
+        layers=range(model.config.expert.depth), heads="all", patterns=False, head_outputs=True,
+        depth_patterns=False, skill=False, steps="all",
+    )  # fmt: skip
+    total, count = None, 0
+    for episode, ts in _batches(items, batch_size):
+        batch = _collate(frames, episode, ts)
+        obs = batch.observation.to(model.device)
+        cache = model.encode_prefix(obs)
+        noise = batch_noise(model, seed, episode, ts)
+        _, recs = denoise(model, obs.state, cache, noise, num_steps, capture=capture)
+        part = torch.stack(
+            [
+                torch.stack([r.at_layer(layer, "head_out")[0].sum(0) for layer in r.layers("head_out")])
+                for r in recs
+            ]
+        )
+        total = part if total is None else total + part
+        count += len(ts)
+    return total / count
+
+
+# --- the open-loop scan ----------------------------------------------------------------------------------------
+
+
+def _batches(items: Sequence[tuple[int, int]], size: int):
+    """(episode, [frames]) batches of at most `size` frames of one episode each."""
+    by_episode: dict[int, list[int]] = {}
+    for e, t in items:
+        by_episode.setdefault(e, []).append(t)
+    for e, ts in by_episode.items():
+        for i in range(0, len(ts), size):
+            yield e, ts[i : i + size]
+
+
+def _collate(frames, episode: int, ts: Sequence[int]):
+    start = frames.episode_items(episode).start
+    return collate(frames, [start + t for t in ts])
+
+
+def scan_items(
+    frames, episodes: Sequence[int] | None, stride: int, what: str = "--episodes"
+) -> list[tuple[int, int]]:
+    """(episode, frame) of every `stride`-th frame of `episodes` (default: all of the dataset's); `what` names
+    the argument in the error of an episode out of range."""
+    episodes = list(frames.episodes if episodes is None else episodes)
+    bad = [e for e in episodes if e not in frames.episodes]
+    if bad:
+        raise UserError(
+            f"{what} {bad[0]} is out of range: {frames.source.root} has episodes 0..{len(frames.episodes) - 1}"
+        )
+    if stride < 1:
+        raise UserError(f"--stride {stride} must be at least 1")
+    return [(e, t) for e in episodes for t in range(0, len(frames.episode_items(e)), stride)]
+
+
+def _rms(a: torch.Tensor, b: torch.Tensor, valid: torch.Tensor, dims: int) -> torch.Tensor:
+    """[B] RMS of a - b over the valid steps ([B, A] bool) and the first `dims` action dims."""
+    sq = ((a[..., :dims] - b[..., :dims]) ** 2).mean(-1)
+    return (sq * valid).sum(-1).div(valid.sum(-1).clamp_min(1)).sqrt()
+
+
+def interval(values: np.ndarray, seed: int = 0) -> dict:
+    """Mean of `values` and its 95% percentile-bootstrap interval (`BOOTSTRAP` resamples)."""
+    values = np.asarray(values, dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    means = values[rng.integers(0, len(values), (BOOTSTRAP, len(values)))].mean(1)
+    return {
+        "mean": float(values.mean()),
+        "ci95": [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))],
+    }
+
+
+def _entry(session: Session, base: dict, cell: Cell | None):
+    key = {**base, **(cell.key if cell is not None else {"layer": None, "head": "original"})}
+    return session.cache(NAMESPACE, key, schema=SCHEMA)
+
+
+def _base_key(model, frames, session, episodes, stride, seed, num_steps, mode, reference) -> dict:
+    return {
+        "checkpoint": model_id(session, model),
+        "dataset": session.bind_dataset(frames.source.root),
+        "episodes": list(episodes),
+        "cameras": [frames.source.source_key(c) if c else "" for c in frames.cameras],
+        "processor": hashlib.sha256(frames_processor(frames).to_json().encode()).hexdigest()[:16],
+        "stride": stride,
+        "seed": seed,
+        "num_steps": num_steps,
+        "mode": mode,
+        "reference": None if reference is None else list(reference),
+        **({"dtype": str(model.compute_dtype)} if model.compute_dtype != torch.float32 else {}),
+    }
+
+
+@torch.no_grad()
+def knock_batch(
+    model: Pi0Model,
+    obs,
+    noise: torch.Tensor,
+    todo: Sequence[Cell],
+    mode: str,
+    num_steps: int,
+    rows_per_pass: int = 256,
+    means: torch.Tensor | None = None,
+):
+    """The chunks of one batch of B frames: (original [B, A, 32], {cell: knocked [B, A, 32]} for each cell in
+    `todo`), on the model's device. The prefix is encoded once; cells go rows_per_pass // B at a time, stacked
+    along the batch, and each is paired with the original sampled in the same stacked rows."""
+    obs = obs.to(model.device)
+    B = obs.batch_size
+    g = min(max(1, rows_per_pass // B), max(1, len(todo)))
+    stacked, state, noise_g = (
+        _repeat(model.encode_prefix(obs), g),
+        obs.state.repeat(g, 1),
+        noise.repeat(g, 1, 1),
+    )
+    base, _ = denoise(model, state, stacked, noise_g, num_steps)
+    knocked: dict = {}
+    for i in range(0, len(todo), g):
+        block = list(todo[i : i + g])
+        edits = knockout(
+            model, block + [None] * (g - len(block)), B, mode, means
+        )  # a short block keeps the layout
+        out, _ = denoise(model, state, stacked, noise_g, num_steps, edits)
+        for c, cell in enumerate(block):
+            knocked[cell] = (out[c * B : (c + 1) * B], base[c * B : (c + 1) * B])
+    return base[:B], knocked
+
+
+def _compute(model, frames, items, todo: list[Cell], mode, seed, num_steps, batch_size, rows_per_pass, means):
+    """{cell: (to_original [F], to_expert [F])} and the original's to_expert [F] over `items`, in item order."""
+    dims = frames_processor(frames).action_norm.size
+    out: dict = {c: ([], []) for c in todo}
+    original = []
+    for episode, ts in _batches(items, batch_size):
+        batch = _collate(frames, episode, ts)
+        expert = batch.actions.to(model.device)
+        valid = ~batch.action_is_pad.to(model.device)
+        noise = batch_noise(model, seed, episode, ts)
+        base, knocked = knock_batch(
+            model, batch.observation, noise, todo, mode, num_steps, rows_per_pass, means
+        )
+        original.append(_rms(base, expert, valid, dims))
+        for cell, (chunk, paired) in knocked.items():
+            out[cell][0].append(_rms(chunk, paired, torch.ones_like(valid), dims))
+            out[cell][1].append(_rms(chunk, expert, valid, dims))
+    cat = lambda parts: torch.cat(parts).float().cpu().numpy()  # noqa: E731
+    return {c: (cat(a), cat(b)) for c, (a, b) in out.items()}, cat(original)
+
+
+def scan(
+    model: Pi0Model,
+    frames,
+    session: Session,
+    *,
+    episodes: Sequence[int] | None = None,
+    mode: str = "zero",
+    stride: int = 1,
+    seed: int = 0,
+    num_steps: int | None = None,
+    reference_episodes: Sequence[int] | None = None,
+    batch_size: int = 8,
+    rows_per_pass: int = 256,
+) -> dict:
+    """The open-loop scan of every cell `mode` knocks out (`cells`) on every `stride`-th frame of `episodes`
+    (an `open_frames` FrameDataset; default all), cached per cell in `session`. `reference_episodes`: the
+    frames mode "mean" averages over (default: the scanned frames). Returns a JSON-able dict: `matrix`
+    (to_original, to_expert_change: [L][N] means, None where not scanned), `rows` (per-head cells ranked by
+    to_original, with intervals), `groups`, `original` (the unknocked chunk's distance to the expert),
+    `timing` (cells computed / read back, seconds)."""
+    started = time.perf_counter()
+    heads, groups = cells(model, mode)
+    items = scan_items(frames, episodes, stride)
+    episodes = sorted({e for e, _ in items})
+    num_steps = int(num_steps or model.config.num_steps)
+    if reference_episodes is not None and mode != "mean":
+        raise UserError("--reference-episodes is what --mode mean averages over; drop it or pass --mode mean")
+    reference = None if reference_episodes is None else sorted(reference_episodes)
+    base = _base_key(model, frames, session, episodes, stride, seed, num_steps, mode, reference)
+    found = {c: _entry(session, base, c).load() for c in [None, *heads, *groups]}
+    todo = [c for c in [*heads, *groups] if found[c] is None]
+    if todo or found[None] is None:
+        means = None
+        if mode == "mean":
+            ref_items = (
+                items if reference is None else scan_items(frames, reference, stride, "--reference-episodes")
+            )
+            means = head_means(model, frames, ref_items, seed, num_steps, batch_size).to(model.device)
+        computed, original = _compute(
+            model, frames, items, todo, mode, seed, num_steps, batch_size, rows_per_pass, means
+        )
+        found[None] = _entry(session, base, None).save({"to_expert": original})
+        for c, (to_orig, to_exp) in computed.items():
+            found[c] = _entry(session, base, c).save({"to_original": to_orig, "to_expert": to_exp})
+    original = found[None].tensors["to_expert"]
+
+    def summary(c: Cell) -> dict:
+        t = found[c].tensors
+        return {
+            "to_original": interval(t["to_original"], seed),
+            "to_expert": interval(t["to_expert"], seed),
+            "to_expert_change": interval(t["to_expert"] - original, seed),
+        }
+
+    names = head_groups(model.guidance, model.config.expert.num_heads)
+    rows = [
+        {"layer": c.layers[0], "head": c.heads[0], "group": names[c.heads[0]], **summary(c)} for c in heads
+    ]
+    L, N = model.config.expert.depth, model.config.expert.num_heads
+    matrix = {k: [[None] * N for _ in range(L)] for k in ("to_original", "to_expert_change")}
+    for r in rows:
+        for k in matrix:
+            matrix[k][r["layer"]][r["head"]] = r[k]["mean"]
+    return {
+        "mode": mode,
+        "path": _path(mode),
+        "episodes": episodes,
+        "frames": len(items),
+        "stride": stride,
+        "seed": seed,
+        "num_steps": num_steps,
+        "reference_episodes": reference,
+        "space": SPACE,
+        "interval": INTERVAL,
+        "head_groups": names,
+        "original": {"to_expert": interval(original, seed)},
+        "matrix": matrix,
+        "rows": sorted(rows, key=lambda r: -r["to_original"]["mean"]),
+        "groups": [
+            {"group": c.group, "layers": list(c.layers), "heads": list(c.heads), **summary(c)} for c in groups
+        ],
+        "timing": {
+            "cells_computed": len(todo),
+            "cells_cached": len(heads) + len(groups) - len(todo),
+            "seconds": time.perf_counter() - started,
+        },
+    }
+
+
+# --- closed loop -----------------------------------------------------------------------------------------------
+
+
+class ScanPolicy:
+    """The model under knockouts for closed-loop rollouts: the episode with index i runs arm i // per_arm
+    (`arms[a]`: a cell, or None for the unknocked model), and chunk j of the scene with seed s is sampled from
+    `frame_noise(seed, s, j)`, so every arm sees the same noise on the same scene whatever it does."""
+
+    def __init__(
+        self,
+        model: Pi0Model,
+        arms: Sequence[Cell | None],
+        per_arm: int,
+        mode: str,
+        seed: int,
+        num_steps: int,
+        means=None,
+    ):
+        self.model, self.arms, self.per_arm, self.mode, self.seed, self.num_steps, self.means = (
+            model, list(arms), per_arm, mode, seed, num_steps, means,
+        )  # fmt: skip
+        self.calls: dict[int, int] = {}
+        self.specs: list = []
+
+    def on_batch(self, specs) -> None:
+        self.specs = list(specs)
+
+    @torch.no_grad()
+    def sample_actions(self, obs, **_) -> torch.Tensor:
+        cfg = self.model.config
+        noise = []
+        for spec in self.specs:
+            j = self.calls.get(spec.index, 0)
+            self.calls[spec.index] = j + 1
+            noise.append(frame_noise(self.seed, spec.seed, j, cfg.action_horizon, cfg.action_dim))
+        home, obs = obs.images.device, obs.to(self.model.device)
+        block = [self.arms[spec.index // self.per_arm] for spec in self.specs]
+        edits = knockout(self.model, block, 1, self.mode, self.means)
+        cache = self.model.encode_prefix(obs)
+        chunk, _ = denoise(self.model, obs.state, cache, torch.stack(noise), self.num_steps, edits)
+        return chunk.to(home)
+
+
+def closed_loop(
+    model: Pi0Model,
+    frames,
+    result: dict,
+    *,
+    top_k: int,
+    episodes: int,
+    max_steps: int | None = None,
+    tasks: Sequence[str] | None = None,
+    workers: int = 1,
+) -> dict:
+    """Closed-loop success of the top `top_k` per-head cells of an open-loop `result` (from `scan` on `frames`)
+    against the unknocked model, on the built-in suite's `tasks` (default: the dataset's, `task_name`),
+    `episodes` scenes each, paired by scene and noise. All arms run in one `evaluate` (the task list once per
+    arm; one env start-up). Per cell: both success rates, the paired difference (knockout - original) with a
+    95% percentile-bootstrap interval over scenes, and the discordant counts."""
+    from guidedvla import rollout
+    from probes.sweep import dataset_tasks
+
+    if top_k < 1 or episodes < 1:
+        raise UserError("--top-k and --closed-loop-episodes must be at least 1")
+    mode, seed, num_steps = result["mode"], result["seed"], result["num_steps"]
+    processor = frames_processor(frames)
+    rollout.check_suite_fit(processor)
+    tasks = list(tasks or dataset_tasks(frames.source))
+    means = None
+    if mode == "mean":
+        ref = result["reference_episodes"] or result["episodes"]
+        items = scan_items(frames, ref, result["stride"])
+        means = head_means(model, frames, items, seed, num_steps, 8).to(model.device)
+    top = result["rows"][:top_k]
+    arms = [None, *(Cell((r["layer"],), (r["head"],)) for r in top)]
+    per_arm = len(tasks) * episodes
+    res = rollout.evaluate(
+        ScanPolicy(model, arms, per_arm, mode, seed, num_steps, means), processor, tasks * len(arms),
+        episodes=episodes, seed=DEFAULT_EVAL_SEED + seed, workers=workers, max_steps=max_steps, progress=False,
+    )  # fmt: skip
+    success = np.array([e["success"] for e in res.episodes], dtype=np.float64).reshape(len(arms), per_arm)
+    base = success[0]
+    rows = []
+    for r, knocked in zip(top, success[1:], strict=True):
+        rows.append(
+            {
+                "layer": r["layer"],
+                "head": r["head"],
+                "group": r["group"],
+                "scenes": per_arm,
+                "success_original": float(base.mean()),
+                "success_knockout": float(knocked.mean()),
+                "difference": interval(knocked - base, seed),
+                "original_only": int(((base == 1) & (knocked == 0)).sum()),
+                "knockout_only": int(((base == 0) & (knocked == 1)).sum()),
+            }
+        )
+    return {
+        "tasks": tasks,
+        "episodes_per_task": episodes,
+        "max_steps": max_steps,
+        "interval": f"95% percentile bootstrap over scenes ({BOOTSTRAP} resamples) of the paired difference",
+        "rows": rows,
+    }
+
+
+# --- output ----------------------------------------------------------------------------------------------------
+
+
+def heatmap(result: dict, out: Path) -> str:
+    """headscan.png: the layer x head matrices of `result` (blank where not scanned); returns the file name."""
+    from probes.report import _plt, _save
+
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.5))
+    panels = (
+        ("to_original", "distance to the original chunk"),
+        ("to_expert_change", "change of distance to expert"),
+    )
+    for ax, (key, title) in zip(axes, panels, strict=True):
+        m = np.array(
+            [[np.nan if v is None else v for v in row] for row in result["matrix"][key]], dtype=float
+        )
+        im = ax.imshow(m, aspect="auto", cmap="viridis" if key == "to_original" else "coolwarm")
+        if key != "to_original" and np.isfinite(m).any():
+            lim = float(np.nanmax(np.abs(m))) or 1.0
+            im.set_clim(-lim, lim)
+        ax.set_xlabel("head")
+        ax.set_ylabel("expert layer")
+        groups = result["head_groups"]
+        ax.set_xticks(range(len(groups)), [f"{h}\n{g[:3]}" for h, g in enumerate(groups)], fontsize=7)
+        ax.set_title(f"{title} ({result['mode']})", fontsize=9)
+        fig.colorbar(im, ax=ax)
+    return _save(fig, out, "headscan")
+
+
+def write(result: dict, out: str | Path) -> tuple[Path, Path]:
+    """headscan.json and headscan.png in `out`."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    json.dumps(result, allow_nan=False)  # every number finite
+    atomic_write_json(out / "headscan.json", result)
+    return out / "headscan.json", out / heatmap(result, out)

@@ -1,0 +1,193 @@
+"""The causal head scan: a knockout of a head the model uses moves the chunk, one of a head it cannot use moves
+nothing (exactly: the pairing shares noise and batch layout), mean/zero/pi0 modes, the seam's SetHeads, the
+cache, the closed-loop pairing and the CLI.
+
+How a head is made "used": the test checkpoint's weights are set, not learned. In guided layer 4 the branch's
+o_proj columns of object head 0 are scaled by 8 (the layer's output then carries mostly that head), and those of
+free head 2 are zeroed (nothing it computes can reach the action)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from guidedvla.capture import ScaleHeads, SetHeads
+from guidedvla.checkpoint import load_checkpoint, save_checkpoint
+from guidedvla.errors import UserError
+from guidedvla.rollout import EpisodeSpec
+from probes.cli import probe_main
+from probes.extract import load_model, open_frames
+from probes.headscan import NAMESPACE, Cell, ScanPolicy, denoise, scan
+from sessions import Session
+from tests.e2e.builders import checkpoints, synthetic_dataset
+from tests.helpers import MINI, guided, perturb_weights, random_observation
+
+LAYER, USED, UNUSED = 4, 0, 2  # a guided layer of the MINI model; an object head and a free head
+FAST = {"episodes": [0], "stride": 2, "num_steps": 3}  # 3 frames, 3 denoising steps
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    root = tmp_path_factory.mktemp("headscan")
+    guided_path, pi0_path = checkpoints(root / "ckpt")
+    model, extras = load_checkpoint(guided_path)
+    o_proj = model.expert_layers[LAYER].self_attn.object_branch.o_proj.weight
+    H = model.config.expert.head_dim
+    with torch.no_grad():
+        o_proj[:, USED * H : (USED + 1) * H] *= 8
+        o_proj[:, UNUSED * H : (UNUSED + 1) * H] = 0
+    save_checkpoint(root / "used.safetensors", model, extras)
+    data = synthetic_dataset(root / "data", episodes=2, length=6)
+    return root, root / "used.safetensors", pi0_path, data
+
+
+def opened(root, ckpt, data):
+    session = Session.open(root / "session", create=True)
+    model = load_model(session, ckpt)
+    return session, model, open_frames(data, model)
+
+
+def row(result, layer, head):
+    return next(r for r in result["rows"] if (r["layer"], r["head"]) == (layer, head))
+
+
+def test_set_heads_leaves_unselected_rows_bitwise_and_matches_scale_heads():
+    torch.manual_seed(0)
+    model = guided("all")
+    perturb_weights(model, 0.2)
+    obs, noise = random_observation(MINI, batch=2), torch.randn(2, MINI.action_horizon, 32)
+    plain = model.sample_actions(obs, noise=noise)
+    none = torch.zeros(2, 8, dtype=torch.bool)
+    untouched = model.sample_actions(
+        obs, noise=noise, intervene=[SetHeads(torch.zeros(1, 1, 1, 1), "all", [3], where=none)]
+    )
+    assert torch.equal(plain, untouched)
+    scaled = model.sample_actions(obs, noise=noise, intervene=[ScaleHeads([5], 0.0, [LAYER])])
+    zeroed = model.sample_actions(
+        obs, noise=noise, intervene=[SetHeads(torch.zeros(1, 1, 1, 1), [5], [LAYER])]
+    )
+    assert torch.equal(scaled, zeroed) and not torch.equal(plain, scaled)
+    # a knockout in row 0 only: row 0 as the knockout of the whole batch, row 1 as the plain model
+    first = torch.tensor([[True], [False]])
+    mixed = model.sample_actions(
+        obs, noise=noise, intervene=[SetHeads(torch.zeros(1, 1, 1, 1), [5], [LAYER], where=first)]
+    )
+    assert torch.equal(mixed[0], scaled[0]) and torch.equal(mixed[1], plain[1])
+    # the scan's loop over a prefix encoded once is sample_actions' loop, bit for bit
+    obs = obs.to(model.device)
+    looped, _ = denoise(model, obs.state, model.encode_prefix(obs), noise, model.config.num_steps)
+    assert torch.equal(looped, plain)
+
+
+@pytest.mark.parametrize("mode", ["zero", "mean"])
+def test_a_used_head_moves_the_chunk_most_and_an_unusable_one_not_at_all(setup, mode):
+    root, used, _, data = setup
+    session, model, frames = opened(root, used, data)
+    result = scan(model, frames, session, mode=mode, **FAST)
+    # ranked by effect within the layer (a random model's early layers move the chunk a lot whatever the head)
+    top = next(r for r in result["rows"] if r["layer"] == LAYER)
+    assert (top["head"], top["group"]) == (USED, "object")
+    free = [r for r in result["rows"] if r["layer"] == LAYER and r["group"] == "free"]
+    assert {r["head"] for r in free} == {UNUSED, 3}
+    assert all(top["to_original"]["ci95"][0] > r["to_original"]["ci95"][1] for r in free)
+    assert row(result, LAYER, UNUSED)["to_original"] == {"mean": 0.0, "ci95": [0.0, 0.0]}
+    groups = {g["group"]: g for g in result["groups"]}
+    assert set(groups) == {"object", "skill", "depth", "free"} and groups["object"]["layers"] == [4, 5]
+    assert groups["object"]["to_original"]["mean"] > 2 * groups["free"]["to_original"]["mean"]
+    lo, hi = top["to_expert"]["ci95"]
+    assert lo <= top["to_expert"]["mean"] <= hi and result["frames"] == 3
+    assert result["matrix"]["to_original"][LAYER][USED] == top["to_original"]["mean"]
+
+
+def test_mean_over_the_frame_itself_changes_nothing_and_zero_does(setup):
+    root, used, _, data = setup
+    session, model, frames = opened(root, used, data)
+    one = {"episodes": [1], "stride": 6, "num_steps": 2}  # the first frame of episode 1 alone
+    mean = scan(model, frames, session, mode="mean", reference_episodes=[1], **one)
+    zero = scan(model, frames, session, mode="zero", **one)
+    assert max(r["to_original"]["mean"] for r in mean["rows"]) < 1e-4  # float rounding of another batch size
+    assert min(r["to_original"]["mean"] for r in zero["rows"] if r["head"] != UNUSED) > 1e-3
+
+
+def test_pi0_mode_is_the_branch_off_on_the_branch_layers_and_needs_a_branch(setup):
+    root, used, pi0, data = setup
+    session, model, frames = opened(root, used, data)
+    branch = scan(model, frames, session, mode="pi0", **FAST)
+    zero = scan(model, frames, session, mode="zero", **FAST)
+    assert {r["layer"] for r in branch["rows"]} == set(model.control_layers) == {4, 5}
+    assert branch["matrix"]["to_original"][0] == [None] * 8
+    # this project's variants put every factor in the branch: there, zeroing a head is switching it off
+    for r in branch["rows"]:
+        assert r["to_original"]["mean"] == pytest.approx(
+            row(zero, r["layer"], r["head"])["to_original"]["mean"]
+        )
+    session, plain, frames = opened(root, pi0, data)
+    with pytest.raises(UserError, match="--mode pi0 .* has none"):
+        scan(plain, frames, session, mode="pi0", **FAST)
+
+
+def test_cells_are_cached_one_entry_each_and_read_back(setup, tmp_path):
+    root, used, _, data = setup
+    session = Session.open(tmp_path / "session", create=True)
+    model = load_model(session, used)
+    frames = open_frames(data, model)
+    first = scan(model, frames, session, mode="pi0", **FAST)
+    cells = len(first["rows"]) + len(first["groups"])
+    assert first["timing"] == {**first["timing"], "cells_computed": cells, "cells_cached": 0}
+    assert len(session.list_entries(NAMESPACE)) == cells + 1  # and the original chunk's distances
+    again = scan(model, frames, session, mode="pi0", **FAST)
+    assert again["timing"]["cells_computed"] == 0 and again["timing"]["cells_cached"] == cells
+    assert {k: v for k, v in again.items() if k != "timing"} == {
+        k: v for k, v in first.items() if k != "timing"
+    }
+    other = scan(model, frames, session, mode="pi0", **{**FAST, "seed": 1})  # another key: computed again
+    assert other["timing"]["cells_computed"] == cells
+
+
+def test_closed_loop_arms_share_each_scenes_noise(setup):
+    root, used, _, data = setup
+    _, model, _ = opened(root, used, data)
+    obs = random_observation(model.config, batch=1)
+    arms = [None, Cell((LAYER,), (UNUSED,)), Cell((LAYER,), (USED,))]
+    policy = ScanPolicy(model, arms, per_arm=1, mode="zero", seed=0, num_steps=2)
+    chunks = []
+    for index in range(3):  # episode i runs arm i; all three on the scene with seed 7
+        policy.on_batch([EpisodeSpec(index, "push", "none", 7)])
+        chunks.append(policy.sample_actions(obs))
+    assert torch.equal(chunks[0], chunks[1]) and not torch.allclose(chunks[0], chunks[2], atol=1e-3)
+    policy.on_batch([EpisodeSpec(0, "push", "none", 7)])  # the scene's next chunk: fresh noise
+    assert not torch.equal(policy.sample_actions(obs), chunks[0])
+
+
+def test_cli_writes_the_ranked_scan_heat_map_and_closed_loop(setup, tmp_path, capsys):
+    root, used, _, data = setup
+    out = tmp_path / "out"
+    args = ["headscan", "--ckpt", str(used), "--data", str(data), "--episodes", "0", "--stride", "3"]
+    args += ["--num-steps", "2", "--top-k", "1", "--closed-loop-episodes", "1", "--max-steps", "3"]
+    assert probe_main(args + ["--out", str(out)]) == 0
+    said = capsys.readouterr().out
+    result = json.loads((out / "headscan.json").read_text())
+    assert (out / "headscan.png").stat().st_size > 1000
+    assert len(result["matrix"]["to_original"]) == 8 and len(result["rows"]) == 64
+    means = [r["to_original"]["mean"] for r in result["rows"]]
+    assert means == sorted(means, reverse=True)
+    top = result["rows"][0]
+    assert f"largest change: layer {top['layer']} head {top['head']} ({top['group']})" in said
+    (cl,) = result["closed_loop"]["rows"]
+    assert (cl["layer"], cl["head"], cl["scenes"]) == (top["layer"], top["head"], 1)
+    assert cl["difference"]["mean"] == cl["success_knockout"] - cl["success_original"]
+
+
+def test_bad_input_is_one_sentence(setup, tmp_path, capsys):
+    root, used, pi0, data = setup
+    base = ["headscan", "--data", str(data), "--out", str(tmp_path / "o"), "--num-steps", "1"]
+    for args, says in [
+        (["--ckpt", str(pi0), "--mode", "pi0"], "--mode pi0 switches a factor branch off"),
+        (["--ckpt", str(used), "--top-k", "2"], "--top-k and --closed-loop-episodes go together"),
+        (["--ckpt", str(used), "--episodes", "7"], "--episodes 7 is out of range"),
+    ]:
+        assert probe_main(base + args) == 2
+        err = capsys.readouterr().err.strip()
+        assert says in err and len(err.splitlines()) == 1
