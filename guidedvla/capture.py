@@ -7,6 +7,7 @@ read back by `parse_place` (nowhere else):
                         layer, the origin in a layer with a factor branch (its output = origin +
                         zero_conv(branch))
     expert.{l}.branch   the factor branch of layer l (guided layers; every layer with control_layers="all")
+    expert.{l}.residual the expert's residual stream after layer l (attention and MLP added), suffix queries
     skill               the skill head's logits
 
 Where a head group's factor lives is the model's `GuidanceConfig.reads(group)`: this project's variants put
@@ -29,7 +30,7 @@ are computed beside it, so a capture never changes the model's output.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Literal
 
 import torch
@@ -40,6 +41,7 @@ LayerKind = Literal["attn", "branch"]
 Path = Literal["auto", "attn", "branch"]
 LAYER_KINDS: tuple[LayerKind, ...] = ("attn", "branch")
 SKILL = "skill"  # the skill head's place: one per model, not per layer
+RESIDUAL = "residual"  # the residual stream after an expert layer: a place of its own, not a head's
 
 
 # --- place names -----------------------------------------------------------------------------------------------
@@ -57,9 +59,18 @@ def parse_place(name: str) -> tuple[int | None, str]:
     if name == SKILL:
         return None, SKILL
     parts = name.split(".")
-    if len(parts) == 3 and parts[0] == "expert" and parts[1].isdigit() and parts[2] in LAYER_KINDS:
+    kinds = (*LAYER_KINDS, RESIDUAL)
+    if len(parts) == 3 and parts[0] == "expert" and parts[1].isdigit() and parts[2] in kinds:
         return int(parts[1]), parts[2]
-    raise ValueError(f"{name!r} is not a place name (expert.<layer>.attn, expert.<layer>.branch or {SKILL})")
+    raise ValueError(
+        f"{name!r} is not a place name (expert.<layer>.attn, expert.<layer>.branch, expert.<layer>.residual "
+        f"or {SKILL})"
+    )
+
+
+def residual_place(layer: int) -> str:
+    """The name of the residual stream after expert layer `layer`: "expert.3.residual"."""
+    return f"expert.{int(layer)}.{RESIDUAL}"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,6 +82,8 @@ class Capture:
     path: "auto" = in guided layers each head where its factor lives (`GuidanceConfig.head_reads`), the main
       attention elsewhere; or "attn" / "branch" for every selected head.
     patterns / head_outputs / depth_patterns / skill: which records to keep.
+    residual: also record the residual stream after each selected layer, `expert.{l}.residual` field
+      "residual" [B, Q, D] (suffix queries; the heads selection does not apply).
     steps: for sample_actions, which denoising steps to record ("first" = t=1, "all", or indices).
     """
 
@@ -81,6 +94,7 @@ class Capture:
     head_outputs: bool = False
     depth_patterns: bool = True
     skill: bool = True
+    residual: bool = False
     steps: str | Sequence[int] = "first"
 
     def wants_step(self, k: int) -> bool:
@@ -104,6 +118,24 @@ class ScaleHeads:
     scale: float = 0.0
     layers: Sequence[int] | None = None
     path: Path = "auto"
+
+
+@dataclasses.dataclass(frozen=True)
+class SetHeads:
+    """Replace the per-head outputs (before o_proj) of a head group by `values` (mean ablation: a head's mean
+    output over reference frames; zeros equal ScaleHeads(scale=0)). values: [B or 1, len(heads) or 1, Q or 1,
+    H or 1], columns in the order of the resolved `heads`; where: optional bool [B, len(heads)], which samples'
+    heads are replaced (None: all), so one batch can carry a different knockout per row. Path as ScaleHeads."""
+
+    values: torch.Tensor
+    heads: HeadSel
+    layers: Sequence[int] | None = None
+    path: Path = "auto"
+    where: torch.Tensor | None = None
+
+    def __post_init__(self):
+        if self.values.dim() != 4 or (self.where is not None and self.where.dim() != 2):
+            raise ValueError("SetHeads values must be [B, n, Q, H] (broadcastable) and where [B, n]")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -141,7 +173,30 @@ class ControlOff:
     layers: Sequence[int] | None = None
 
 
-Intervention = ScaleHeads | ClampObjectMass | MixDepth | ControlOff
+@dataclasses.dataclass(frozen=True, eq=False)
+class ShiftHeads:
+    """Add `shift(pooled)` [B, n, H] to every action query's per-head output (before o_proj) of a head group,
+    where pooled [B, n, H] is those heads' output averaged over the action queries (as the skill classifier
+    pools it; heads in ascending order): the pooled output moves by exactly the shift, each query keeps its
+    deviation from it. An SAE's reconstruction (shift = recon - pooled), steering (a * W_dec[:, f]) or
+    feature clamp, live at every denoising step."""
+
+    shift: Callable[[torch.Tensor], torch.Tensor]
+    heads: HeadSel
+    layers: Sequence[int] | None = None
+    path: Path = "auto"
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ShiftResidual:
+    """Add `shift(x)` [B, A, D] to the action queries' residual stream x [B, A, D] after expert layer `layer`
+    (the next layer reads the shifted stream): an SAE's reconstruction, steering or feature clamp there."""
+
+    shift: Callable[[torch.Tensor], torch.Tensor]
+    layer: int
+
+
+Intervention = ScaleHeads | SetHeads | ClampObjectMass | MixDepth | ControlOff | ShiftHeads | ShiftResidual
 
 
 # --- records ---------------------------------------------------------------------------------------------------

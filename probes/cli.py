@@ -165,6 +165,134 @@ def cmd_extract(args) -> int:
     return 0
 
 
+@_sets_threads
+def cmd_sae(args) -> int:
+    from probes import sae
+
+    out = Path(args.out)
+    # bad --place, --k or --width are said before any checkpoint loads
+    sae.place_syntax(args.place)
+    config = sae.SAEConfig(width=args.width, k=args.k, steps=args.steps, seed=args.seed)
+    session = Session.open(args.session or out / "session", create=True)
+    data = open_data(args.data, args.cameras, args.quiet)
+    model = load_model(session, args.ckpt, args.tokenizer, args.device, args.dtype)
+    frames = open_frames(data, model)
+    _on_ray(args, session.root, [args.ckpt], data)  # the cluster fills the session's records
+    acts = sae.collect(
+        model, frames, session, args.place, _episodes(args.episodes), _spec(args), progress=not args.quiet
+    )
+    trained, report = sae.analyse(model, frames, acts, config)
+    sae.save(out, trained, acts.place, report)
+    fm = report["fm_loss"]
+    print(
+        f"{report['place']}: {report['tokens']['train']} training tokens of dim {report['dim']}, variance explained "
+        f"{report['variance_explained']['test']:.3f} on held-out episodes, flow-matching loss {fm['clean']:.4f} "
+        f"-> {fm['sae']:.4f} with the SAE ({fm['mean_ablation']:.4f} mean-ablated), "
+        f"{report['dead']['training']} dead features of {config.width}"
+    )
+    for label, sentence in report["missing"].items():
+        print(f"{label} correlations left out: {sentence}")
+    print(f"wrote {out / sae.REPORT_FILE} and {out / sae.SAE_FILE}")
+    return 0
+
+
+@_sets_threads
+def cmd_headscan(args) -> int:
+    from probes import headscan
+
+    if (args.top_k is None) != (args.closed_loop_episodes is None):
+        raise UserError("--top-k and --closed-loop-episodes go together: pass both, or neither")
+    session = Session.open(args.session or Path(args.out) / "session", create=True)
+    data = open_data(args.data, args.cameras, args.quiet)
+    model = load_model(session, args.ckpt, args.tokenizer, args.device, args.dtype)
+    frames = open_frames(data, model)
+    result = headscan.scan(
+        model, frames, session, episodes=_episodes(args.episodes), mode=args.mode, stride=args.stride,
+        seed=args.seed, num_steps=args.num_steps, reference_episodes=_episodes(args.reference_episodes),
+        batch_size=args.batch_size,
+    )  # fmt: skip
+    if args.top_k is not None:
+        episodes, steps = args.closed_loop_episodes, args.max_steps
+        result["closed_loop"] = headscan.closed_loop(
+            model, frames, result, top_k=args.top_k, episodes=episodes, max_steps=steps
+        )
+    paths = headscan.write(result, args.out)
+    top, t = result["rows"][0], result["timing"]
+    (lo, hi), mean = top["to_original"]["ci95"], top["to_original"]["mean"]
+    print(
+        f"{len(result['rows'])} heads ({args.mode}) on {result['frames']} frames, {t['cells_computed']} cells "
+        f"computed, {t['cells_cached']} read back; largest change: layer {top['layer']} head {top['head']} "
+        f"({top['group']}) {mean:.4f} [{lo:.4f}, {hi:.4f}] to the original chunk"
+    )
+    print(f"wrote {paths[0]} and {paths[1]}")
+    return 0
+
+
+@_sets_threads
+def cmd_attribute(args) -> int:
+    from probes import attribution as attr
+
+    target = attr.Target(attr.parse_steps(args.steps), attr.parse_dims(args.dims), args.reduce)
+    data = open_data(args.data, args.cameras, True)
+    model = load_model(None, args.ckpt, args.tokenizer, args.device, args.dtype)
+    frames = open_frames(data, model)
+    if args.episode not in frames.episodes:
+        raise UserError(
+            f"--episode {args.episode} is out of range: the dataset has episodes {frames.episodes}"
+        )
+    result = attr.attribute_frames(
+        model, frames, args.episode, [args.frame], target, args.method, ig_steps=args.ig_steps,
+        mode=args.mode, step=args.t_step, seed=args.seed, sanity=args.sanity,
+    )  # fmt: skip
+    attr.write_outputs(
+        result, attr.frame_observation(frames, args.episode, [args.frame]).images, Path(args.out)
+    )
+    row = result["frames"][0]
+    print(", ".join(f"{k} {v:+.4g}" for k, v in row["totals"].items()))
+    if "completeness_error" in row:
+        gap = row["target"] - row["baseline_target"]
+        print(
+            f"completeness: sum {row['attribution_sum']:+.4g}, target gap {gap:+.4g}, "
+            f"error {row['completeness_error']:.2%}"
+        )
+    if "randomisation" in result:
+        r = result["randomisation"]
+        print(f"model randomisation: Spearman {r['random']:.3f} vs {r['control']:.3f} under other noise")
+    print(f"wrote {args.out}/attribution.json and the overlays")
+    return 0
+
+
+def _attribute_parser(sub) -> None:
+    from probes.attribution import DEFAULT_IG_STEPS, METHODS, MODES, REDUCES
+
+    p = sub.add_parser(
+        "attribute", help="attribute part of a frame's action chunk to image patches, tokens, state"
+    )
+    p.add_argument("--ckpt", required=True, type=existing_path, help="checkpoint (.safetensors, demo:NAME)")
+    add_tokenizer_argument(p)
+    p.add_argument("--data", required=True, type=dataset_path, help="LeRobot dataset (v3.0 or v2.1)")
+    add_cameras_argument(p)
+    p.add_argument("--episode", required=True, type=non_negative_int)
+    p.add_argument("--frame", required=True, type=non_negative_int)
+    p.add_argument("--steps", help="horizon range A:B of the chunk (default: all of it)")
+    p.add_argument("--dims", help="action dims, e.g. 0,1,2 (default: every dim of the dataset's actions)")
+    p.add_argument("--reduce", choices=REDUCES, default="sum", help="scalar of the slice: its sum or L2 norm")
+    p.add_argument("--method", choices=METHODS, default="ig")
+    p.add_argument(
+        "--ig-steps", type=positive_int, default=DEFAULT_IG_STEPS, help="integrated-gradients nodes"
+    )
+    p.add_argument(
+        "--mode", choices=MODES, default="sample", help="the whole Euler loop, or one denoise step"
+    )
+    p.add_argument("--t-step", type=non_negative_int, default=0, help="the step of --mode step (0: t=1)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="noise seed (per episode and frame)")
+    p.add_argument("--sanity", action="store_true", help="add the model-randomisation check")
+    p.add_argument("--out", required=True, type=output_folder, help="output folder")
+    _threads(p)
+    add_device_arguments(p)
+    p.set_defaults(func=cmd_attribute)
+
+
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ckpt", required=True, type=existing_path, help="checkpoint (.safetensors, demo:NAME)")
     add_tokenizer_argument(p)
@@ -227,6 +355,51 @@ def probe_parser() -> argparse.ArgumentParser:
     _common(ext)
     ext.add_argument("--session", required=True, type=output_folder)
     ext.set_defaults(func=cmd_extract)
+    sae = sub.add_parser("sae", help="train a TopK sparse autoencoder on a place and report its features")
+    _common(sae)
+    sae.add_argument(
+        "--place",
+        default="skill",
+        help="skill (the skill heads' outputs pooled over the action queries, last guided layer), skill.L, "
+        "or expert.L.residual (the residual stream after expert layer L, per action query)",
+    )
+    sae.add_argument("--k", type=positive_int, default=8, help="active features per token (TopK)")
+    sae.add_argument("--width", type=positive_int, default=128, help="dictionary size")
+    sae.add_argument("--steps", type=positive_int, default=2000, help="Adam steps (batches of 256 tokens)")
+    sae.add_argument(
+        "--out", required=True, type=output_folder, help="folder for sae.json and sae.safetensors"
+    )
+    sae.add_argument(
+        "--session", type=output_folder, help="session folder for the cache (default OUT/session)"
+    )
+    sae.set_defaults(func=cmd_sae)
+    hs = sub.add_parser("headscan", help="knock out every expert head and head group; rank them by effect")
+    hs.add_argument("--ckpt", required=True, type=existing_path, help="checkpoint (.safetensors, demo:NAME)")
+    add_tokenizer_argument(hs)
+    hs.add_argument("--data", required=True, type=dataset_path, help="LeRobot dataset (v3.0 or v2.1)")
+    add_cameras_argument(hs)
+    hs.add_argument("--episodes", help="episodes to scan: 0,1,2 or 0..9 (default: all)")
+    hs.add_argument(
+        "--mode",
+        choices=("zero", "mean", "pi0"),
+        default="zero",
+        help="a knocked head outputs 0, its mean over --reference-episodes, or (pi0) its factor branch is off",
+    )
+    hs.add_argument("--reference-episodes", help="mode mean: the episodes it averages (default: --episodes)")
+    hs.add_argument("--stride", type=positive_int, default=1, help="scan every STRIDE-th frame")
+    hs.add_argument("--seed", type=non_negative_int, default=0, help="noise seed (per episode and frame)")
+    hs.add_argument("--batch-size", type=positive_int, default=8)
+    hs.add_argument("--num-steps", type=positive_int, help="denoising steps (default: the checkpoint's)")
+    hs.add_argument("--top-k", type=positive_int, help="roll out the K heads of largest open-loop effect")
+    hs.add_argument("--closed-loop-episodes", type=positive_int, help="scenes per task of the closed loop")
+    hs.add_argument("--max-steps", type=positive_int, help="closed loop: env steps per episode")
+    hs.add_argument("--out", required=True, type=output_folder, help="for headscan.json and headscan.png")
+    hs.add_argument("--session", type=output_folder, help="session folder (default OUT/session)")
+    hs.add_argument("--quiet", action="store_true", help="no dataset mapping printout")
+    _threads(hs)
+    add_device_arguments(hs)
+    hs.set_defaults(func=cmd_headscan)
+    _attribute_parser(sub)
     return parser
 
 

@@ -382,6 +382,7 @@ class Pi0Model(nn.Module):
             x = gated_residual(x, self._expert_attention(layer_idx, layer, h, cache, mask, rope, tap), gate)
             h, gate = norm(layer.post_attention_layernorm, x, cond)
             x = gated_residual(x, layer.mlp(h), gate)
+            x = tap.finish_residual(layer_idx, x)
         return norm(self.paligemma_with_expert.gemma_expert.model.norm, x, cond)[0]
 
     def _expert_attention(

@@ -21,7 +21,11 @@ from guidedvla.capture import (
     Path,
     Record,
     ScaleHeads,
+    SetHeads,
+    ShiftHeads,
+    ShiftResidual,
     place,
+    residual_place,
 )
 from guidedvla.config import GuidanceConfig
 from guidedvla.model.gemma import MASK_VALUE
@@ -70,6 +74,8 @@ class Site:
     head_out_heads: tuple[int, ...] = ()
     clamps: list[tuple[tuple[int, ...], ClampObjectMass]] = dataclasses.field(default_factory=list)
     scales: list[tuple[tuple[int, ...], float]] = dataclasses.field(default_factory=list)
+    shifts: list[tuple[tuple[int, ...], ShiftHeads]] = dataclasses.field(default_factory=list)
+    sets: list[tuple] = dataclasses.field(default_factory=list)  # SetHeads: (heads, values, where)
     loss_heads: tuple[int, ...] = ()  # heads whose probabilities a loss needs, with gradient
     skill_heads: tuple[int, ...] = ()  # heads whose outputs feed the skill classifier
     loss_probs: torch.Tensor | None = None
@@ -119,6 +125,18 @@ class Site:
             factor = heads_out.new_ones(heads_out.shape[1])
             factor[list(heads)] = scale
             heads_out = heads_out * factor[None, :, None, None]
+        for heads, values, where in self.sets:
+            old = heads_out[:, list(heads)]
+            new = values.to(old).expand_as(old)
+            if where is not None:
+                new = torch.where(where.to(old.device)[:, :, None, None], new, old)
+            heads_out = heads_out.index_copy(1, torch.tensor(heads, device=old.device), new)
+        for heads, shift in self.shifts:
+            rows, cols = self.layout.action_rows, list(heads)
+            delta = shift.shift(heads_out[:, cols, rows].mean(2)).to(heads_out.dtype)  # [B, n, H]
+            full = torch.zeros_like(heads_out)
+            full[:, cols, rows] = delta[:, :, None]
+            heads_out = heads_out + full
         if self.skill_heads:
             rows = self.layout.action_rows
             self.skill_feature = heads_out[:, list(self.skill_heads), rows].mean(dim=(1, 2))  # [B, H]
@@ -127,6 +145,13 @@ class Site:
                 self.name, "head_out", heads_out[:, list(self.head_out_heads)].detach(), self.head_out_heads
             )
         return heads_out
+
+
+def set_columns(edit: SetHeads, here: tuple[int, ...], heads: tuple[int, ...]):
+    """(here, values, where) of a SetHeads at a place that holds the heads `here` among its resolved `heads`."""
+    cols = [heads.index(h) for h in here]
+    values = edit.values if edit.values.shape[1] == 1 else edit.values[:, cols]
+    return here, values, None if edit.where is None else edit.where[:, cols]
 
 
 def clamp_mass(probs: torch.Tensor, clamp: ClampObjectMass, layout: KeyLayout, mask: torch.Tensor | None):
@@ -198,8 +223,24 @@ class Tap:
             capture is None and not self.interventions and not (loss_object_heads or loss_skill_heads)
         )
         for i in self.interventions:
-            if not isinstance(i, ScaleHeads | ClampObjectMass | MixDepth | ControlOff):
+            if not isinstance(
+                i,
+                ScaleHeads | SetHeads | ClampObjectMass | MixDepth | ControlOff | ShiftHeads | ShiftResidual,
+            ):
                 raise TypeError(f"unknown intervention {i!r}")
+
+    def finish_residual(self, layer: int, x: torch.Tensor) -> torch.Tensor:
+        """The residual stream x [B, Q, D] after expert layer `layer`, shifted (ShiftResidual) and recorded."""
+        for i in self.interventions:
+            if isinstance(i, ShiftResidual) and i.layer == layer:
+                rows = self.layout.action_rows
+                full = torch.zeros_like(x)
+                full[:, rows] = i.shift(x[:, rows]).to(x.dtype)
+                x = x + full
+        c = self.capture
+        if self.record is not None and c.residual and _layers_match(c.layers, layer, self._default_layers):
+            self.record.put(residual_place(layer), "residual", x.detach())
+        return x
 
     def _heads_at(self, path: Path, kind: LayerKind, guided: bool, sel: HeadSel) -> tuple[int, ...]:
         return heads_at(path, kind, guided, resolve_heads(sel, self.guidance, self.num_heads), self.reads)
@@ -218,7 +259,7 @@ class Tap:
                 s.record_patterns, s.record_depth = c.patterns, c.depth_patterns
                 s.head_out_heads = heads if c.head_outputs else ()
         for i in self.interventions:
-            if not isinstance(i, ScaleHeads | ClampObjectMass) or not _layers_match(
+            if not isinstance(i, ScaleHeads | SetHeads | ClampObjectMass | ShiftHeads) or not _layers_match(
                 i.layers, layer, self._default_layers
             ):
                 continue
@@ -227,6 +268,10 @@ class Tap:
                 continue
             if isinstance(i, ScaleHeads):
                 s.scales.append((heads, float(i.scale)))
+            elif isinstance(i, ShiftHeads):
+                s.shifts.append((heads, i))
+            elif isinstance(i, SetHeads):
+                s.sets.append(set_columns(i, heads, resolve_heads(i.heads, self.guidance, self.num_heads)))
             else:
                 s.clamps.append((heads, i))
         if guided:
@@ -234,7 +279,8 @@ class Tap:
             s.loss_heads = heads_at("auto", kind, True, self._loss_object_heads, self.reads)
             s.skill_heads = heads_at("auto", kind, True, self._loss_skill_heads, self.reads)
         active = (s.record_patterns or s.record_depth) and s.capture_heads
-        if not (active or s.head_out_heads or s.clamps or s.scales or s.loss_heads or s.skill_heads):
+        edits = s.clamps or s.scales or s.sets or s.shifts
+        if not (active or s.head_out_heads or edits or s.loss_heads or s.skill_heads):
             return None
         self.sites[s.name] = s
         return s
