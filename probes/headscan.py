@@ -24,8 +24,8 @@ Head groups (object/skill/depth/free, `probes.grounding.head_groups`) are knocke
 Cost: the prefix K/V (SigLIP and the LM: most of a `sample_actions` call) are computed once per frame batch and
 shared by every cell; cells are stacked along the batch (`SetHeads(where=...)` knocks a different head in each
 block of rows), so a scan of L*N heads costs L*N expert-only denoising loops at a large batch
-(benchmarks/bench_headscan.py). The original chunk is sampled in the same stacked layout, so a head with no
-effect gives exactly 0.
+(benchmarks/bench_headscan.py). Each pass also samples the original in its first block of rows (identical
+rows of one batch compute alike), so a head with no effect gives exactly 0 at a cost of one block per pass.
 
 Closed loop (`closed_loop`): the top k cells by `to_original`, each rolled out on the built-in suite
 (`guidedvla.rollout.evaluate`) on the same scenes (episode i: seed `DEFAULT_EVAL_SEED + seed + i`) with the
@@ -290,28 +290,24 @@ def knock_batch(
     rows_per_pass: int = 256,
     means: torch.Tensor | None = None,
 ):
-    """The chunks of one batch of B frames: (original [B, A, 32], {cell: knocked [B, A, 32]} for each cell in
-    `todo`), on the model's device. The prefix is encoded once; cells go rows_per_pass // B at a time, stacked
-    along the batch, and each is paired with the original sampled in the same stacked rows."""
+    """The chunks of one batch of B frames: (original [B, A, 32], {cell: (knocked, its original) [B, A, 32]}
+    for each cell in `todo`), on the model's device. The prefix is encoded once; a pass stacks
+    rows_per_pass // B copies of the batch: copy 0 unknocked (the original of that pass's cells, computed in the
+    batch, so a head without effect differs from it by exactly 0), the others one cell each."""
     obs = obs.to(model.device)
     B = obs.batch_size
-    g = min(max(1, rows_per_pass // B), max(1, len(todo)))
-    stacked, state, noise_g = (
-        _repeat(model.encode_prefix(obs), g),
-        obs.state.repeat(g, 1),
-        noise.repeat(g, 1, 1),
-    )
-    base, _ = denoise(model, state, stacked, noise_g, num_steps)
-    knocked: dict = {}
-    for i in range(0, len(todo), g):
-        block = list(todo[i : i + g])
-        edits = knockout(
-            model, block + [None] * (g - len(block)), B, mode, means
-        )  # a short block keeps the layout
-        out, _ = denoise(model, state, stacked, noise_g, num_steps, edits)
-        for c, cell in enumerate(block):
-            knocked[cell] = (out[c * B : (c + 1) * B], base[c * B : (c + 1) * B])
-    return base[:B], knocked
+    g = min(max(2, rows_per_pass // B), len(todo) + 1)
+    cache = _repeat(model.encode_prefix(obs), g)
+    state, noise_g = obs.state.repeat(g, 1), noise.repeat(g, 1, 1)
+    blocks = [todo[i : i + g - 1] for i in range(0, len(todo), g - 1)] if todo else [[]]
+    base, knocked = None, {}
+    for block in blocks:
+        slots = [None, *block] + [None] * (g - 1 - len(block))  # a short block keeps the layout
+        out, _ = denoise(model, state, cache, noise_g, num_steps, knockout(model, slots, B, mode, means))
+        base = out[:B] if base is None else base
+        for c, cell in enumerate(block, 1):
+            knocked[cell] = (out[c * B : (c + 1) * B], out[:B])
+    return base, knocked
 
 
 def _compute(model, frames, items, todo: list[Cell], mode, seed, num_steps, batch_size, rows_per_pass, means):
