@@ -85,7 +85,9 @@ def test_scrubbing_rewrites_the_properties_of_the_same_nodes_and_sends_one_frame
         sent = sum(
             v.nbytes for m in moved for v in m.get("updates", {}).values() if isinstance(v, np.ndarray)
         )
-        assert sent < 1.5 * frame_bytes, (e, t, sent, frame_bytes)  # one frame, not an episode
+        # one frame, not an episode (8 frames): at most one more copy of the same frame, which a redraw of the
+        # frame on screen sends when it lands during the wait (seen once on a loaded CI machine)
+        assert sent < 2.5 * frame_bytes, (e, t, sent, frame_bytes)
         # every frame has as many points as the first (the browser refills its buffers in place)
         assert page.last("/cloud", "points").size == first.size
         path = page.last("/paths/predicted", "points").reshape(-1, 2, 3)
