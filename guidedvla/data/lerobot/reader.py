@@ -311,12 +311,17 @@ def read_info(root: Path) -> dict:
             f"{path} has codebase_version {version!r}, this reader needs "
             f"{CODEBASE_VERSION!r}; convert the dataset with lerobot's convert_dataset_v21_to_v30 script."
         )
+    return check_info(info, path, ["fps", "data_path"])
+
+
+def check_info(info: dict, path: Path, needed: list[str]) -> dict:
+    """`info` (of `path`, any version) checked to hold a features table of dtype/shape entries and the `needed`
+    keys, plus `video_path` when a feature is a video; returns it."""
     features = info.get("features")
     if not isinstance(features, dict):
         raise UserError(f"{path} has no features table; restore it from the dataset's source.")
-    needed = ["fps", "data_path"]
     if any(isinstance(f, dict) and f.get("dtype") == "video" for f in features.values()):
-        needed.append("video_path")
+        needed = [*needed, "video_path"]
     absent = [k for k in needed if k not in info]
     if absent:
         raise UserError(f"{path} has no {absent[0]!r}; restore it from the dataset's source.")

@@ -25,7 +25,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from guidedvla.data.lerobot.layout import is_depth_feature
-from guidedvla.data.lerobot.reader import LeRobotV3Dataset, _read_json, _reading
+from guidedvla.data.lerobot.reader import LeRobotV3Dataset, _read_json, _reading, check_info
 from guidedvla.data.lerobot.stats import aggregate_stats, stats_from_json
 from guidedvla.demo import resolve
 from guidedvla.errors import UserError
@@ -117,28 +117,11 @@ def read_info_v21(root: Path) -> dict:
             f"{path} has codebase_version {version!r}, this reader needs one of {list(VERSIONS)}; open "
             "v3.0 datasets with LeRobotV3Dataset."
         )
-    features = info.get("features")
-    if not isinstance(features, dict):
-        raise UserError(f"{path} has no features table; restore it from the dataset's source.")
-    needed = ["fps", "chunks_size", "data_path"]
-    if any(isinstance(f, dict) and f.get("dtype") == "video" for f in features.values()):
-        needed.append("video_path")
-    absent = [k for k in needed if k not in info]
-    if absent:
-        raise UserError(f"{path} has no {absent[0]!r}; restore it from the dataset's source.")
+    check_info(info, path, ["fps", "chunks_size", "data_path"])
     if not isinstance(info["chunks_size"], int) or info["chunks_size"] < 1:
         raise UserError(
             f"{path} has chunks_size {info['chunks_size']!r}, not a positive integer; restore it."
         )
-    for key, feature in features.items():
-        if (
-            not isinstance(feature, dict)
-            or "dtype" not in feature
-            or not isinstance(feature.get("shape"), list)
-        ):
-            raise UserError(
-                f"{path} gives feature {key!r} no dtype or shape list; restore it from the dataset's source."
-            )
     return info
 
 
