@@ -12,6 +12,7 @@ Screenshots of each tab go to test-artifacts/e2e-demo/.
 from __future__ import annotations
 
 import re
+import time
 from pathlib import Path
 
 import pytest
@@ -60,17 +61,32 @@ def fill(page, label: str, text: str) -> None:
     )
 
 
-def assert_status_matches_screen(page) -> None:
-    """The frame line and the analysis lines agree: an analysed episode shows its overlay, and a frame shown
-    without an overlay belongs to an episode the status says is not (or not yet fully) analysed."""
+def status_contradicts_screen(page) -> str | None:
+    """Why the frame line and the analysis lines disagree, or None: an analysed episode shows its overlay, and a
+    frame shown without an overlay is not among the frames the status says have one (the analysis goes on
+    screen first, so those are runs of frames, not a prefix)."""
     _, frame, drawn = shown(page)
     primary = status_lines(page)["guidedvla"]
-    if "analysed (" in primary:
-        assert drawn.startswith("overlay: "), (primary, drawn)
+    if "analysed (" in primary and not drawn.startswith("overlay: "):
+        return f"{primary!r} but frame {frame} shows {drawn!r}"
     if drawn.startswith("no overlay yet"):
-        assert "analysed (" not in primary, (primary, drawn)
-        done = re.search(r"analysing (\d+)/", primary)
-        assert done is None or int(done.group(1)) <= frame, (primary, frame)
+        if "analysed (" in primary:
+            return f"{primary!r} but frame {frame} shows {drawn!r}"
+        runs = re.search(r"overlays on frames? ([^)]*)\)", primary)
+        for run in (runs.group(1).split(" and ")[0].split(", ") if runs else []):
+            lo, _, hi = run.partition("-")
+            if int(lo) <= frame <= int(hi or lo):
+                return f"{primary!r} but frame {frame} shows {drawn!r}"
+    return None
+
+
+def assert_status_matches_screen(page, timeout: float = 5.0) -> None:
+    """The two lines agree once the page has taken in the messages in flight (the status and the frame arrive
+    as separate updates, so a read between them can see one of them only)."""
+    deadline = time.monotonic() + timeout
+    while (why := status_contradicts_screen(page)) is not None and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert why is None, why
 
 
 def test_demo_two_clients_every_tab(tmp_path):
