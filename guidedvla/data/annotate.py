@@ -73,18 +73,28 @@ def patch_coverage(mask: np.ndarray, image_size: int, patch_size: int, pad: bool
     `pad`); each patch's coverage is the area-weighted mean of the source pixels under it, exact for
     non-integer scales.
     """
+    height, width = mask.shape[-2:]
+    on = (np.asarray(mask) > 0).astype(np.float32)
+    return _area_resample(on, height, width, image_size, patch_size, pad)
+
+
+def _area_resample(
+    cells: np.ndarray, height: int, width: int, image_size: int, patch_size: int, pad: bool
+) -> np.ndarray:
+    """Mean of `cells` [..., c_h, c_w] (a constant value over each cell's share of a (height, width) frame) under
+    each model patch, [..., P], the frame resized to image_size (stretched, or padded when `pad`)."""
     if image_size % patch_size:
         raise UserError(
             f"image_size={image_size} is not a multiple of patch_size={patch_size}; fix the config."
         )
-    height, width = mask.shape[-2:]
+    ch, cw = cells.shape[-2:]
     geometry = resize_geometry(height, width, image_size, pad)
     grid = image_size // patch_size
-    rows = _patch_weights(height, geometry.scale_y, geometry.offset_y, grid, patch_size)  # [G, H]
-    cols = _patch_weights(width, geometry.scale_x, geometry.offset_x, grid, patch_size)  # [G, W]
-    on = (np.asarray(mask) > 0).astype(np.float32)
-    coverage = rows.astype(np.float32) @ on @ cols.T.astype(np.float32)  # [..., G, G]
-    return coverage.reshape(*mask.shape[:-2], grid * grid)
+    # model pixels per cell: the frame's scale times the frame pixels per cell
+    rows = _patch_weights(ch, geometry.scale_y * (height / ch), geometry.offset_y, grid, patch_size)  # [G, c_h]
+    cols = _patch_weights(cw, geometry.scale_x * (width / cw), geometry.offset_x, grid, patch_size)  # [G, c_w]
+    coverage = rows.astype(np.float32) @ cells @ cols.T.astype(np.float32)  # [..., G, G]
+    return coverage.reshape(*cells.shape[:-2], grid * grid)
 
 
 def object_targets(
@@ -249,19 +259,8 @@ def patch_map_coverage(
     a 16 x 16 grid's object patches), resampled by area exactly as `patch_coverage` resamples pixels; a map on
     the model's own grid over a square frame comes back unchanged (a padded non-square frame shifts it by the
     padding, as it shifts the pixels)."""
-    if image_size % patch_size:
-        raise UserError(
-            f"image_size={image_size} is not a multiple of patch_size={patch_size}; fix the config."
-        )
-    gh, gw = maps.shape[-2:]
-    geometry = resize_geometry(height, width, image_size, pad)
-    grid = image_size // patch_size
-    # model pixels per map cell: the frame's scale times the pixels per cell
-    rows = _patch_weights(gh, geometry.scale_y * height / gh, geometry.offset_y, grid, patch_size)
-    cols = _patch_weights(gw, geometry.scale_x * width / gw, geometry.offset_x, grid, patch_size)
     values = np.clip(np.nan_to_num(np.asarray(maps, np.float32)), 0.0, 1.0)
-    coverage = rows.astype(np.float32) @ values @ cols.T.astype(np.float32)
-    return coverage.reshape(*maps.shape[:-2], grid * grid)
+    return _area_resample(values, height, width, image_size, patch_size, pad)
 
 
 def views_coverage(

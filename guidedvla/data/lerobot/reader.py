@@ -130,14 +130,7 @@ class LeRobotV3Dataset:
         self.info = read_info(self.root)
         self.fps = float(self.info["fps"])
         self.features: dict[str, dict] = self.info["features"]
-        self.camera_keys = [
-            k
-            for k, f in self.features.items()
-            if f["dtype"] == "video" or (f["dtype"] == "image" and not is_depth_feature(f))
-        ]
-        self.depth_keys = [
-            k for k, f in self.features.items() if f["dtype"] == "image" and is_depth_feature(f)
-        ]
+        self.camera_keys, self.depth_keys = split_cameras(self.features)
         self.episodes = read_episode_rows(self.root, with_stats=False)
         check_episode_count(self.root, self.info, self.episodes)
         self.tasks = read_tasks(self.root)
@@ -312,6 +305,17 @@ def read_info(root: Path) -> dict:
             f"{CODEBASE_VERSION!r}; convert the dataset with lerobot's convert_dataset_v21_to_v30 script."
         )
     return check_info(info, path, ["fps", "data_path"])
+
+
+def split_cameras(features: dict[str, dict]) -> tuple[list[str], list[str]]:
+    """(camera keys, depth keys) of a features table, in its order: videos and RGB images are cameras, images
+    marked as depth (`layout.is_depth_feature`) are depth maps."""
+    cameras = [
+        k
+        for k, f in features.items()
+        if f["dtype"] == "video" or (f["dtype"] == "image" and not is_depth_feature(f))
+    ]
+    return cameras, [k for k, f in features.items() if f["dtype"] == "image" and is_depth_feature(f)]
 
 
 def check_info(info: dict, path: Path, needed: list[str]) -> dict:

@@ -24,8 +24,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from guidedvla.data.lerobot.layout import is_depth_feature
-from guidedvla.data.lerobot.reader import LeRobotV3Dataset, _read_json, _reading, check_info
+from guidedvla.data.lerobot.reader import LeRobotV3Dataset, _read_json, _reading, check_info, split_cameras
 from guidedvla.data.lerobot.stats import aggregate_stats, stats_from_json
 from guidedvla.demo import resolve
 from guidedvla.errors import UserError
@@ -50,14 +49,7 @@ class LeRobotV21Dataset(LeRobotV3Dataset):
         self.version = self.info["codebase_version"]
         self.fps = float(self.info["fps"])
         self.features: dict[str, dict] = self.info["features"]
-        self.camera_keys = [
-            k
-            for k, f in self.features.items()
-            if f["dtype"] == "video" or (f["dtype"] == "image" and not is_depth_feature(f))
-        ]
-        self.depth_keys = [
-            k for k, f in self.features.items() if f["dtype"] == "image" and is_depth_feature(f)
-        ]
+        self.camera_keys, self.depth_keys = split_cameras(self.features)
         self.tasks = read_tasks_jsonl(self.root)
         self.episodes = read_episodes_jsonl(self.root, self.info, self.tasks)
         self.stats = read_stats_v21(self.root, self.version)
