@@ -1,0 +1,375 @@
+"""Head scan: knock out each (layer, head) of the action expert, and each head group (`probes.headscan`: zero, the
+head's mean over the scanned frames, or the pi0 value of a guided branch) and see how far the action chunk moves:
+a layer x head heat map, the head groups and the ranked heads with 95% intervals over frames; then the top k heads
+in closed loop on the built-in suite, each paired with the unknocked model on the same scenes and noise.
+
+The scan's cells are cached in the shared session: a second scan of the same frames reads them back. Clicking a
+cell of the heat map types "layer:head" into the "Head (layer:head)" field (a small script, sent once as the
+t-SNE panel's); the server parses that text as two integers and nothing else."""
+
+from __future__ import annotations
+
+import re
+
+import plotly.graph_objects as go
+from viser import _messages
+
+from guidedvla.errors import UserError
+from workbench import inputs
+
+TITLE = "Head scan"
+RUN_LABEL = "Run head scan"
+CLOSED_LOOP_LABEL = "Closed loop top k"
+PICK_LABEL = "Head (layer:head)"
+SCOPES = ("this episode", "all episodes")
+TOP_ROWS = 10  # heads in the ranked table
+FIGURE_TITLE = "head scan"  # the click script hooks the figures whose title holds this
+
+_CLICK_SCRIPT = """
+(function () {
+  function pickInput() {
+    const label = [...document.querySelectorAll('label')].find(l => l.textContent.trim() === %(label)s);
+    let row = label;
+    for (let i = 0; row && i < 6; i++, row = row.parentElement) {
+      const input = row.querySelector('input[type=text], input:not([type])');
+      if (input) return input;
+    }
+    return null;
+  }
+  function hook() {
+    document.querySelectorAll('.js-plotly-plot').forEach(function (div) {
+      const title = div.layout && div.layout.title && (div.layout.title.text || div.layout.title);
+      if (!div.on || String(title || '').indexOf(%(title)s) < 0 || div.__wbHooked === div.data) return;
+      div.__wbHooked = div.data;
+      if (div.removeAllListeners) div.removeAllListeners('plotly_click');
+      div.on('plotly_click', function (ev) {
+        const p = ev.points && ev.points[0];
+        const input = pickInput();
+        if (!p || !input) return;
+        const cell = p.customdata || [p.y, p.x];  // layer, head
+        const setter = Object.getOwnPropertyDescriptor(HTMLInputElement.prototype, 'value').set;
+        setter.call(input, cell[0] + ':' + cell[1]);
+        input.dispatchEvent(new Event('input', {bubbles: true}));
+      });
+    });
+  }
+  setInterval(hook, 300);
+})();
+"""
+
+
+def ci(summary: dict, signed: bool = False) -> str:
+    """ "0.0123 [0.0101, 0.0150]": a mean with its 95% interval (`probes.headscan.interval`)."""
+    f = "{:+.4f}" if signed else "{:.4f}"
+    lo, hi = summary["ci95"]
+    return f"{f.format(summary['mean'])} [{f.format(lo)}, {f.format(hi)}]"
+
+
+def p_value(row: dict) -> str:
+    """A closed-loop row's McNemar p (exact, on the discordant pairs), or a dash where it has none."""
+    p = row.get("mcnemar_p")
+    return "–" if p is None else f"{p:.3g}"
+
+
+def suite_problem(ui) -> str | None:
+    """Why the primary checkpoint cannot be rolled out on the dataset's tasks (one sentence), or None: the
+    dataset must name built-in suite tasks and the processor fit the suite robot."""
+    from guidedvla import rollout
+    from guidedvla.sim.tasks import resolve_tasks
+    from probes.sweep import dataset_tasks
+
+    try:
+        resolve_tasks(tasks=list(dataset_tasks(ui.source.root)))
+        rollout.check_suite_fit(ui.models[0].processor)
+    except UserError as err:
+        return str(err)
+    return None
+
+
+class HeadScanPanel:
+    def __init__(self, ui):
+        from probes.headscan import MODES
+
+        gui = ui.gui
+        self.ui = ui
+        handle = ui.models[0]
+        branch = bool(handle.model.control_layers)
+        self.no_branch = (
+            None
+            if branch
+            else "mode pi0 switches a factor branch off head by head; this checkpoint has none (a plain pi0)"
+        )
+        self.mode = gui.add_dropdown(
+            "Knockout mode",
+            MODES if branch else tuple(m for m in MODES if m != "pi0"),
+            initial_value="zero",
+            hint=self.no_branch
+            or "zero: the head outputs 0; mean: its mean over the scanned frames; pi0: the branch head off",
+        )
+        self.stride = gui.add_slider(
+            "Frame stride", min=1, max=50, step=1, initial_value=8, hint="scan every n-th frame"
+        )
+        self.scope = gui.add_dropdown("Frames", SCOPES, initial_value=SCOPES[0])
+        self.run = gui.add_button(
+            RUN_LABEL, hint="cells already in the session are read back, not recomputed"
+        )
+        self.result = gui.add_markdown(self.no_branch or "")
+        self.plot = gui.add_plotly(
+            go.Figure(layout={"title": f"{FIGURE_TITLE}: press the button"}), aspect=1.4
+        )
+        self.pick = gui.add_text(PICK_LABEL, "", hint="click a heat-map cell, or type e.g. 2:5")
+        self.details = gui.add_markdown("")
+        self.tables = gui.add_markdown("")
+        self.suite_error = suite_problem(ui)
+        self.top_k = gui.add_slider("Top k heads", min=1, max=10, step=1, initial_value=3)
+        self.scenes = gui.add_slider(
+            "Scenes per task",
+            min=1,
+            max=20,
+            step=1,
+            initial_value=2,
+            hint="closed-loop scenes of each task, the same for the knocked and the unknocked model",
+        )
+        self.closed = gui.add_button(
+            CLOSED_LOOP_LABEL,
+            disabled=self.suite_error is not None,
+            hint=self.suite_error or "the top k heads of the last scan knocked out in closed loop",
+        )
+        self.closed_result = gui.add_markdown(self.suite_error or "")
+        self.controls = inputs.Controls(mode=self.mode, stride=self.stride, scope=self.scope)
+        self.loop_controls = inputs.Controls(top_k=self.top_k, scenes=self.scenes)
+        self.scanned: dict | None = None  # the last scan's result (`probes.headscan.scan`)
+        self.loop: dict | None = None  # its closed loop (`probes.headscan.closed_loop`)
+        self.max_steps: int | None = None  # steps per closed-loop rollout (None: the suite's)
+        ui.scene._websock_interface.queue_message(  # as viser sends plotly.min.js
+            _messages.RunJavascriptMessage(
+                source=_CLICK_SCRIPT % {"label": repr(PICK_LABEL), "title": repr(FIGURE_TITLE)}
+            )
+        )
+        self.run.on_click(
+            lambda _: inputs.submit_checked(
+                ui,
+                lambda v: f"head scan ({v[1]['mode']}, every {v[1]['stride']} frames)",
+                told(self._read, self.result),
+                self._scan,
+                key="headscan",
+                result=self.result,
+            )
+        )
+        self.closed.on_click(
+            lambda _: inputs.submit_checked(
+                ui,
+                lambda v: f"closed loop top {v[1]}",
+                told(self._read_loop, self.closed_result),
+                self._closed_loop,
+                key="headscan-closed-loop",
+                result=self.closed_result,
+            )
+        )
+        self.pick.on_update(lambda _: self.show_head(self.pick.value))
+
+    def _read(self) -> tuple[list[int] | None, dict]:
+        """(episodes, checked values) at the click: "this episode" is the one on screen then."""
+        values = self.controls.values()
+        with self.ui.lock:
+            e = self.ui.view.episode
+        return ([e] if values["scope"] == SCOPES[0] else None), values
+
+    def _scan(self, job, target) -> None:
+        from probes.headscan import scan
+
+        ui, handle = self.ui, self.ui.models[0]
+        episodes, values = target
+        where = f"episode {episodes[0]}" if episodes else "every episode"
+        self.result.content = f"head scan of {where} (mode {values['mode']}) running…"
+        job.progress(0, 1, "knocking out every head")  # scan reports no progress: one step
+        result = scan(
+            handle.model,
+            handle.frames,
+            ui.session,
+            episodes=episodes,
+            mode=values["mode"],
+            stride=values["stride"],
+            seed=handle.spec.seed,
+        )
+        job.check()
+        self.scanned, self.loop = result, None
+        self.show(result)
+        job.progress(1, 1)
+
+    def show(self, result: dict) -> None:
+        """The heat map, the result line and the group / ranked-head tables of a scan's `result`."""
+        timing = result["timing"]
+        episodes = ", ".join(map(str, result["episodes"]))
+        self.result.content = (
+            f"head scan done: mode {result['mode']}, {result['frames']} frames (stride {result['stride']}) of "
+            f"episode{'s' * (len(result['episodes']) != 1)} {episodes}: {timing['cells_computed']} cells "
+            f"computed, {timing['cells_cached']} read from the session cache, {timing['seconds']:.1f} s  \n"
+            f"distances: {result['space']}; intervals: {result['interval']}  \n"
+            f"the original chunk's distance to the expert: {ci(result['original']['to_expert'])}"
+        )
+        self.plot.figure = heatmap(result)
+        groups = [
+            "| group | layers | heads | to original | to expert change |",
+            "|---|---|---|---|---|",
+            *(
+                f"| {g['group']} | {','.join(map(str, g['layers']))} | {','.join(map(str, g['heads']))} "
+                f"| {ci(g['to_original'])} | {ci(g['to_expert_change'], True)} |"
+                for g in result["groups"]
+            ),
+        ]
+        heads = [
+            "| rank | layer | head | group | to original | to expert change |",
+            "|---|---|---|---|---|---|",
+            *(
+                f"| {i + 1} | {r['layer']} | {r['head']} | {r['group']} | {ci(r['to_original'])} "
+                f"| {ci(r['to_expert_change'], True)} |"
+                for i, r in enumerate(result["rows"][:TOP_ROWS])
+            ),
+        ]
+        self.tables.content = (
+            "**head groups** (knocked out together over the group layers)\n\n" + "\n".join(groups)
+            + f"\n\n**top {min(TOP_ROWS, len(result['rows']))} heads** by distance to the original chunk\n\n"
+            + "\n".join(heads)
+        )  # fmt: skip
+
+    def show_head(self, text: str) -> None:
+        """The numbers of the head `text` ("layer:head") names in the last scan, with its closed loop if run."""
+        match = re.fullmatch(r"\s*(\d{1,4})\s*:\s*(\d{1,4})\s*", text or "")
+        if match is None:
+            if (text or "").strip():
+                self.details.content = f"{PICK_LABEL} takes two whole numbers, e.g. 2:5"
+            return
+        result = self.scanned
+        if result is None:
+            self.details.content = "run the head scan first: its numbers are what a cell shows"
+            return
+        layer, head = int(match.group(1)), int(match.group(2))
+        rank = next(
+            (i for i, r in enumerate(result["rows"]) if (r["layer"], r["head"]) == (layer, head)), None
+        )
+        if rank is None:
+            scanned = sorted({r["layer"] for r in result["rows"]})
+            self.details.content = (
+                f"layer {layer} head {head} is not in this scan (mode {result['mode']} scans layers "
+                f"{','.join(map(str, scanned))}, heads 0..{len(result['head_groups']) - 1})"
+            )
+            return
+        r = result["rows"][rank]
+        lines = [
+            f"**layer {layer} head {head}** ({r['group']} head), rank {rank + 1} of {len(result['rows'])}  ",
+            f"to original {ci(r['to_original'])} · to expert {ci(r['to_expert'])} · "
+            f"to expert change {ci(r['to_expert_change'], True)}",
+        ]
+        loop = next(
+            (c for c in (self.loop or {}).get("rows", []) if (c["layer"], c["head"]) == (layer, head)), None
+        )
+        if loop is not None:
+            lines[-1] += "  "
+            lines.append(
+                f"closed loop: success {loop['success_knockout']:.2f} knocked out vs {loop['success_original']:.2f}"
+                f", difference {ci(loop['difference'], True)}"
+            )
+        self.details.content = "\n".join(lines)
+
+    def _read_loop(self) -> tuple[dict, int, int]:
+        """(the scan, k, scenes per task) at the click; UserError off the suite or before a scan."""
+        if self.suite_error:
+            raise UserError(self.suite_error)
+        values = self.loop_controls.values()
+        if self.scanned is None:
+            raise UserError(f"run the head scan first: {CLOSED_LOOP_LABEL} rolls out its top k heads")
+        return self.scanned, values["top_k"], values["scenes"]
+
+    def _closed_loop(self, job, target) -> None:
+        from probes.headscan import closed_loop
+
+        handle = self.ui.models[0]
+        result, k, scenes = target
+        self.closed_result.content = f"closed loop of the top {k} heads running…"
+        job.progress(0, 1, f"rolling out the top {k} heads and the original")  # no progress: one step
+        loop = closed_loop(
+            handle.model, handle.frames, result, top_k=k, episodes=scenes, max_steps=self.max_steps
+        )
+        job.check()
+        if result is self.scanned:
+            self.loop = loop
+        tasks = loop["tasks"]
+        mcnemar = any("mcnemar_p" in r for r in loop["rows"])
+        head = "| layer | head | group | scenes | success original | success knockout | difference |"
+        head += " original only | knockout only |" + (" McNemar p |" if mcnemar else "")
+        rows = [head, "|---" * (9 + mcnemar) + "|"]
+        for r in loop["rows"]:
+            rows.append(
+                f"| {r['layer']} | {r['head']} | {r['group']} | {r['scenes']} | {r['success_original']:.2f} "
+                f"| {r['success_knockout']:.2f} | {ci(r['difference'], True)} | {r['original_only']} "
+                f"| {r['knockout_only']} |" + (f" {p_value(r)} |" if mcnemar else "")
+            )
+        self.closed_result.content = (
+            f"closed loop done: top {len(loop['rows'])} heads of the {result['mode']} scan, {scenes} scene"
+            f"{'s' * (scenes != 1)} per task × {len(tasks)} task{'s' * (len(tasks) != 1)} ({', '.join(tasks)}),"
+            f" knocked out vs original on the same scenes and noise; {loop['interval']}\n\n" + "\n".join(rows)
+        )
+        job.progress(1, 1)
+
+
+def heatmap(result: dict) -> go.Figure:
+    """The layer x head heat map of `to_original` (blank where not scanned), hover: layer, head, group, mean
+    with its 95% interval, to_expert_change."""
+    names = result["head_groups"]
+    rows = {(r["layer"], r["head"]): r for r in result["rows"]}
+    z = result["matrix"]["to_original"]
+    custom = []
+    for layer in range(len(z)):
+        line = []
+        for h in range(len(names)):
+            r = rows.get((layer, h))
+            lo, hi = r["to_original"]["ci95"] if r else (None, None)
+            change = r["to_expert_change"]["mean"] if r else None
+            line.append([layer, h, names[h], lo, hi, change])
+        custom.append(line)
+    fig = go.Figure(
+        go.Heatmap(
+            z=z,
+            x=list(range(len(names))),
+            y=list(range(len(z))),
+            customdata=custom,
+            colorscale="Viridis",
+            colorbar={"title": "to original"},
+            hoverongaps=False,
+            hovertemplate=(
+                "layer %{customdata[0]} head %{customdata[1]} (%{customdata[2]})<br>"
+                "to original %{z:.4f} [%{customdata[3]:.4f}, %{customdata[4]:.4f}]<br>"
+                "to expert change %{customdata[5]:+.4f}<extra></extra>"
+            ),
+        )
+    )
+    fig.update_layout(
+        title=f"{FIGURE_TITLE} ({result['mode']}): distance to the original chunk (click a cell)",
+        xaxis={
+            "title": "head",
+            "tickvals": list(range(len(names))),
+            "ticktext": [f"{h} {g[:3]}" for h, g in enumerate(names)],
+        },
+        yaxis={"title": "expert layer", "dtick": 1},
+        margin={"l": 50, "r": 10, "t": 40, "b": 50},
+    )
+    return fig
+
+
+def told(read, markdown):
+    """`read`, whose refusal (UserError) is also written in the panel's `markdown` (submit_checked tells it in
+    the status line)."""
+
+    def checked():
+        try:
+            return read()
+        except UserError as err:
+            markdown.content = inputs.plain(err)
+            raise
+
+    return checked
+
+
+def build(ui) -> HeadScanPanel:
+    return HeadScanPanel(ui)
