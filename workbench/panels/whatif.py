@@ -1,15 +1,33 @@
 """What if: edit the forward at a named place (zero a head group, clamp the object heads' mass, mix the depth
-features with noise, switch the control branch off) and see the recomputed action chunk against the original."""
+features with noise, switch the control branch off, add or clamp a feature of the SAE the Features tab shows) and
+see the recomputed action chunk against the original."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import plotly.graph_objects as go
 
-from guidedvla.capture import ClampObjectMass, ControlOff, MixDepth, ScaleHeads
+from guidedvla.capture import ClampObjectMass, ControlOff, MixDepth, ScaleHeads, ShiftHeads, ShiftResidual
+from probes import sae
 from workbench import analysis, inputs, lift
 
 TITLE = "What if"
+NO_SAE = "train or load an SAE in Features"
+STEER_LIMIT = 1000.0  # |value| the steering input takes (in units of the place's typical activation norm)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Steer:
+    """SAE feature `feature` at `place` added (`mode` "add": value * W_dec[:, f]) or clamped to `value`, and the
+    intervention that does it (`probes.sae.shift`)."""
+
+    place: str
+    feature: int
+    mode: str
+    value: float
+    edit: ShiftHeads | ShiftResidual
 
 
 class WhatIfPanel:
@@ -37,6 +55,17 @@ class WhatIfPanel:
             hint="f~ = δ f + (1-δ) ε, ε with the episode's feature statistics; 1 leaves the features untouched",
         )
         self.control_off = gui.add_checkbox("Control branch off", False, disabled=not g.enabled)
+        self.sae_feature = gui.add_dropdown(
+            "SAE feature", ["none"], initial_value="none", disabled=True, hint=NO_SAE
+        )
+        self.steer = gui.add_dropdown(
+            "Steer", ["add", "clamp"], initial_value="add", disabled=True, hint=NO_SAE
+        )
+        self.steer_value = gui.add_number(
+            "Steer value", 1.0, min=-STEER_LIMIT, max=STEER_LIMIT, step=0.1, disabled=True, hint=NO_SAE
+        )
+        self._sae = None  # the Features tab's SAE (`features.Loaded`) the controls offer, or None
+        self.steering = self._steering_controls()
         self.controls = inputs.Controls(
             zero=self.zero, clamp=self.clamp, alpha=self.alpha, delta=self.delta, control_off=self.control_off
         )
@@ -54,11 +83,37 @@ class WhatIfPanel:
             )
         )
 
+    def _steering_controls(self) -> inputs.Controls:
+        return inputs.Controls(feature=self.sae_feature, mode=self.steer, value=self.steer_value)
+
+    def offer_sae(self, loaded) -> None:
+        """Offer the features of `loaded` (the Features tab's SAE, `features.Loaded`) for steering: the controls
+        are set here, then snapshotted, so a value sent while they were disabled is not taken for an offer."""
+        with self.ui.lock:
+            self.sae_feature.options = ["none", *loaded.options]
+            self.sae_feature.value, self.steer.value, self.steer_value.value = "none", "add", 1.0
+            self.steer_value.min, self.steer_value.max = -STEER_LIMIT, STEER_LIMIT
+            self.steer.options = ["add", "clamp"]
+            hint = f"features of the SAE on {loaded.place.name} (Features tab)"
+            for control in (self.sae_feature, self.steer, self.steer_value):
+                control.disabled, control.hint = False, hint
+            self._sae, self.steering = loaded, self._steering_controls()
+
     def _read(self) -> tuple[int, int, dict]:
-        """(episode, frame, checked values) at the click: the job computes what was on screen then."""
+        """(episode, frame, checked values) at the click: the job computes what was on screen then; "sae" is the
+        steering (a `Steer`) or None."""
         with self.ui.lock:
             e, t = self.ui.view.episode, self.ui.view.frame
-        return e, t, self.controls.values()
+            loaded, steering = self._sae, self.steering
+        values = self.controls.values()
+        chosen = steering.values()
+        values["sae"] = None
+        if chosen["feature"] != "none":
+            f = loaded.options[chosen["feature"]]  # one of the offered options: `steering` checked it
+            mode, value = chosen["mode"], float(chosen["value"])
+            edit = sae.shift(loaded.sae, loaded.place, feature=f, **{mode: value})
+            values["sae"] = Steer(loaded.place.name, f, mode, value, edit)
+        return e, t, values
 
     def interventions(self, episode, t: int, values: dict) -> list:
         """The edits that `values` (the checked `self.controls.values()`) ask for at frame t."""
@@ -79,6 +134,8 @@ class WhatIfPanel:
             edits.append(MixDepth(delta=values["delta"], mean=mean, std=std))
         if values["control_off"]:
             edits.append(ControlOff())
+        if values.get("sae") is not None:
+            edits.append(values["sae"].edit)
         return edits
 
     def _compute(self, job, target: tuple[int, int, dict]) -> None:
@@ -94,7 +151,9 @@ class WhatIfPanel:
         change = np.linalg.norm(edited - original, axis=-1)
         start = episode.state[t, :3]
         end_shift = lift.chunk_trajectory(start, edited)[-1] - lift.chunk_trajectory(start, original)[-1]
-        names = [describe(edit) for edit in edits] or ["no edit"]
+        steer = values.get("sae")
+        names = [describe(steer if steer is not None and edit is steer.edit else edit) for edit in edits]
+        names = names or ["no edit"]
         self.result.content = (
             f"frame {t}, edits: {'; '.join(names)}  \n"
             f"mean |Δa| per step **{change.mean():.4f}**, max {change.max():.4f} (dataset action units)  \n"
@@ -116,7 +175,8 @@ class WhatIfPanel:
 
 def describe(edit) -> str:
     """An intervention as the result names it: its kind and the parameters it ran with, e.g.
-    "ScaleHeads ×0 (object heads, layers 2,3)", "ClampObjectMass α=0.50 (object heads)", "MixDepth δ=0.25"."""
+    "ScaleHeads ×0 (object heads, layers 2,3)", "ClampObjectMass α=0.50 (object heads)", "MixDepth δ=0.25",
+    "SAE feature 3 add 2 (skill.5)"."""
 
     def where(heads=None, layers=None, path="auto") -> str:
         parts = (
@@ -139,6 +199,8 @@ def describe(edit) -> str:
         return f"MixDepth δ={edit.delta:.2f}"
     if isinstance(edit, ControlOff):
         return "ControlOff" + where(layers=edit.layers)
+    if isinstance(edit, Steer):
+        return f"SAE feature {edit.feature} {edit.mode} {edit.value:g} ({edit.place})"
     raise TypeError(f"no description of a {type(edit).__name__}")
 
 
