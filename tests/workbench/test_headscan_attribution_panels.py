@@ -56,6 +56,8 @@ def test_a_scan_fills_the_heat_map_with_the_scans_numbers_and_a_second_reads_the
     first = panel.scanned
     assert first["episodes"] == [1] and first["frames"] == 2 and first["timing"]["cells_cached"] == 0
     cells = first["timing"]["cells_computed"]
+    job = ui.jobs.jobs()[-1]  # its progress counted every knockout (cell x frame) of the scan
+    assert job.title == "head scan (zero, every 3 frames)" and job.done == job.total == cells * 2
     assert f"head scan done: mode zero, 2 frames (stride 3) of episode 1: {cells} cells computed" in (
         panel.result.content
     )

@@ -58,17 +58,15 @@ _CLICK_SCRIPT = """
 """
 
 
-def ci(summary: dict, signed: bool = False) -> str:
+def ci(summary: dict, signed: bool = False, digits: int = 4) -> str:
     """ "0.0123 [0.0101, 0.0150]": a mean with its 95% interval (`probes.headscan.interval`)."""
-    f = "{:+.4f}" if signed else "{:.4f}"
+    f = f"{{:{'+' if signed else ''}.{digits}f}}"
     lo, hi = summary["ci95"]
     return f"{f.format(summary['mean'])} [{f.format(lo)}, {f.format(hi)}]"
 
 
-def p_value(row: dict) -> str:
-    """A closed-loop row's McNemar p (exact, on the discordant pairs), or a dash where it has none."""
-    p = row.get("mcnemar_p")
-    return "–" if p is None else f"{p:.3g}"
+def plural(n: int, noun: str) -> str:
+    return f"{n} {noun}{'s' * (n != 1)}"
 
 
 def suite_problem(ui) -> str | None:
@@ -88,7 +86,7 @@ def suite_problem(ui) -> str | None:
 
 class HeadScanPanel:
     def __init__(self, ui):
-        from probes.headscan import MODES
+        from probes.headscan import CLOSED_LOOP_CELLS, MODES
 
         gui = ui.gui
         self.ui = ui
@@ -130,6 +128,12 @@ class HeadScanPanel:
             initial_value=2,
             hint="closed-loop scenes of each task, the same for the knocked and the unknocked model",
         )
+        self.cells = gui.add_dropdown(
+            "Closed-loop knockouts",
+            CLOSED_LOOP_CELLS,
+            initial_value="top",
+            hint="top: the top k heads; groups: each head group over the group layers; both",
+        )
         self.closed = gui.add_button(
             CLOSED_LOOP_LABEL,
             disabled=self.suite_error is not None,
@@ -137,7 +141,7 @@ class HeadScanPanel:
         )
         self.closed_result = gui.add_markdown(self.suite_error or "")
         self.controls = inputs.Controls(mode=self.mode, stride=self.stride, scope=self.scope)
-        self.loop_controls = inputs.Controls(top_k=self.top_k, scenes=self.scenes)
+        self.loop_controls = inputs.Controls(top_k=self.top_k, scenes=self.scenes, cells=self.cells)
         self.scanned: dict | None = None  # the last scan's result (`probes.headscan.scan`)
         self.loop: dict | None = None  # its closed loop (`probes.headscan.closed_loop`)
         self.max_steps: int | None = None  # steps per closed-loop rollout (None: the suite's)
@@ -159,7 +163,7 @@ class HeadScanPanel:
         self.closed.on_click(
             lambda _: inputs.submit_checked(
                 ui,
-                lambda v: f"closed loop top {v[1]}",
+                lambda v: f"closed loop ({v[1]['cells']}, top {v[1]['top_k']})",
                 told(self._read_loop, self.closed_result),
                 self._closed_loop,
                 key="headscan-closed-loop",
@@ -182,7 +186,11 @@ class HeadScanPanel:
         episodes, values = target
         where = f"episode {episodes[0]}" if episodes else "every episode"
         self.result.content = f"head scan of {where} (mode {values['mode']}) running…"
-        job.progress(0, 1, "knocking out every head")  # scan reports no progress: one step
+
+        def progress(done: int, total: int) -> None:  # raises once the job is cancelled: the scan stops
+            self.result.content = f"head scan of {where} (mode {values['mode']}): {done}/{total} knockouts…"
+            job.progress(done, total, "knockouts (cell x frame)")
+
         result = scan(
             handle.model,
             handle.frames,
@@ -191,11 +199,11 @@ class HeadScanPanel:
             mode=values["mode"],
             stride=values["stride"],
             seed=handle.spec.seed,
+            progress=progress,
         )
         job.check()
         self.scanned, self.loop = result, None
         self.show(result)
-        job.progress(1, 1)
 
     def show(self, result: dict) -> None:
         """The heat map, the result line and the group / ranked-head tables of a scan's `result`."""
@@ -268,49 +276,69 @@ class HeadScanPanel:
             lines[-1] += "  "
             lines.append(
                 f"closed loop: success {loop['success_knockout']:.2f} knocked out vs {loop['success_original']:.2f}"
-                f", difference {ci(loop['difference'], True)}"
+                f", difference {ci(loop['difference'], True, 2)}"
             )
         self.details.content = "\n".join(lines)
 
-    def _read_loop(self) -> tuple[dict, int, int]:
-        """(the scan, k, scenes per task) at the click; UserError off the suite or before a scan."""
+    def _read_loop(self) -> tuple[dict, dict]:
+        """(the scan, checked values) at the click; UserError off the suite or before a scan."""
         if self.suite_error:
             raise UserError(self.suite_error)
         values = self.loop_controls.values()
         if self.scanned is None:
-            raise UserError(f"run the head scan first: {CLOSED_LOOP_LABEL} rolls out its top k heads")
-        return self.scanned, values["top_k"], values["scenes"]
+            raise UserError(f"run the head scan first: {CLOSED_LOOP_LABEL} rolls out its knockouts")
+        return self.scanned, values
 
     def _closed_loop(self, job, target) -> None:
         from probes.headscan import closed_loop
 
-        handle = self.ui.models[0]
-        result, k, scenes = target
-        self.closed_result.content = f"closed loop of the top {k} heads running…"
-        job.progress(0, 1, f"rolling out the top {k} heads and the original")  # no progress: one step
+        ui, handle = self.ui, self.ui.models[0]
+        result, values = target
+        k, scenes, which = values["top_k"], values["scenes"], values["cells"]
+        self.closed_result.content = f"closed loop ({which}) running…"
+        job.progress(0, 1, f"closed loop: {which}")  # closed_loop reports no progress: one step
         loop = closed_loop(
-            handle.model, handle.frames, result, top_k=k, episodes=scenes, max_steps=self.max_steps
+            handle.model,
+            handle.frames,
+            result,
+            session=ui.session,
+            episodes=scenes,
+            top_k=k,
+            cells=which,
+            max_steps=self.max_steps,
+            workers=1,  # in this process, with the model loaded here (the env workers still batch it)
         )
         job.check()
         if result is self.scanned:
             self.loop = loop
-        tasks = loop["tasks"]
-        mcnemar = any("mcnemar_p" in r for r in loop["rows"])
-        head = "| layer | head | group | scenes | success original | success knockout | difference |"
-        head += " original only | knockout only |" + (" McNemar p |" if mcnemar else "")
-        rows = [head, "|---" * (9 + mcnemar) + "|"]
-        for r in loop["rows"]:
-            rows.append(
-                f"| {r['layer']} | {r['head']} | {r['group']} | {r['scenes']} | {r['success_original']:.2f} "
-                f"| {r['success_knockout']:.2f} | {ci(r['difference'], True)} | {r['original_only']} "
-                f"| {r['knockout_only']} |" + (f" {p_value(r)} |" if mcnemar else "")
-            )
-        self.closed_result.content = (
-            f"closed loop done: top {len(loop['rows'])} heads of the {result['mode']} scan, {scenes} scene"
-            f"{'s' * (scenes != 1)} per task × {len(tasks)} task{'s' * (len(tasks) != 1)} ({', '.join(tasks)}),"
-            f" knocked out vs original on the same scenes and noise; {loop['interval']}\n\n" + "\n".join(rows)
+        self.closed_result.content = loop_text(result, loop, scenes)
+
+
+def loop_text(result: dict, loop: dict, scenes: int) -> str:
+    """The closed loop's result line and its table: per knockout (heads, then groups) both success rates, the
+    paired difference with its interval, the discordant counts, McNemar's p and the scenes a 10-point difference
+    needs."""
+    tasks, timing = loop["tasks"], loop["timing"]
+    rows = [
+        "| knockout | scenes | success original | success knockout | difference | original only "
+        "| knockout only | McNemar p | scenes for ±10 points |",
+        "|---" * 9 + "|",
+    ]
+    named = [(f"layer {r['layer']} head {r['head']} ({r['group']})", r) for r in loop["rows"]]
+    named += [(f"{g['group']} heads {','.join(map(str, g['heads']))}", g) for g in loop["groups"]]
+    for name, r in named:
+        rows.append(
+            f"| {name} | {r['scenes']} | {r['success_original']:.2f} | {r['success_knockout']:.2f} "
+            f"| {ci(r['difference'], True, 2)} | {r['original_only']} | {r['knockout_only']} "
+            f"| {r['mcnemar_p']:.3g} | {r['scenes_needed'] or '–'} |"
         )
-        job.progress(1, 1)
+    return (
+        f"closed loop done: {plural(len(loop['rows']), 'head')} and {plural(len(loop['groups']), 'head group')}"
+        f" of the {result['mode']} scan, {plural(scenes, 'scene')} per task × {plural(len(tasks), 'task')} "
+        f"({', '.join(tasks)}), knocked out vs original on the same scenes and noise; "
+        f"{timing['arms_computed']} arms rolled out, {timing['arms_cached']} read from the session "
+        f"({timing['seconds']:.1f} s)  \n{loop['interval']}\n\n" + "\n".join(rows)
+    )
 
 
 def heatmap(result: dict) -> go.Figure:
