@@ -39,8 +39,8 @@ _CLICK_SCRIPT = """
   function hook() {
     document.querySelectorAll('.js-plotly-plot').forEach(function (div) {
       const title = div.layout && div.layout.title && (div.layout.title.text || div.layout.title);
-      if (!div.on || String(title || '').indexOf(%(title)s) < 0 || div.__wbHooked === div.data) return;
-      div.__wbHooked = div.data;
+      if (!div.on || String(title || '').indexOf(%(title)s) < 0 || div.__wbHeadScan === div.data) return;
+      div.__wbHeadScan = div.data;
       if (div.removeAllListeners) div.removeAllListeners('plotly_click');
       div.on('plotly_click', function (ev) {
         const p = ev.points && ev.points[0];
