@@ -27,14 +27,20 @@ block of rows), so a scan of L*N heads costs L*N expert-only denoising loops at 
 (benchmarks/bench_headscan.py). Each pass also samples the original in its first block of rows (identical
 rows of one batch compute alike), so a head with no effect gives exactly 0 at a cost of one block per pass.
 
-Closed loop (`closed_loop`): the top k cells by `to_original`, each rolled out on the built-in suite
-(`guidedvla.rollout.evaluate`) on the same scenes (episode i: seed `DEFAULT_EVAL_SEED + seed + i`) with the
-same noise (chunk j of a scene: `frame_noise(seed, scene seed, j)`) with and without the knockout; the paired
-success difference has a 95% percentile-bootstrap interval over scenes, with the discordant counts.
+Closed loop (`closed_loop`): the top k cells by `to_original` and/or the head groups, each an arm rolled out on
+the built-in suite (`guidedvla.rollout.evaluate`, one call per arm) on the same scenes (episode i of a task: seed
+`DEFAULT_EVAL_SEED + seed + i`) with the same noise (chunk j of a scene: `frame_noise(seed, scene seed, j)`) as
+the unknocked arm; per arm the paired success difference with its 95% interval, the discordant counts, the exact
+McNemar p and a power line (`guidedvla.stats.paired`). Each arm is a sessions cell (sweep name `headscan`), run
+in this process, a local process pool or on Ray (`probes.sweep.run_tasks`, like the sweeps' cells): an arm's
+outcomes do not depend on where it ran (at one torch thread, as the workers run) or beside which others, and a
+rerun reads finished arms back.
 
 Sessions cache each cell (namespace `headscan`, one entry per checkpoint, dataset, episodes, stride, seed, steps,
-mode, reference set, layer, head): a second scan reads them back. The scan needs no labels (groups come from
-the checkpoint's config), so it runs on any dataset.
+mode, reference set, layer, head): a second scan reads them back. The cells to compute may be split over worker
+processes or Ray tasks (each encodes every prefix once for its share; a pass is laid out for all of the scan's
+cells, so a cell's numbers do not depend on its share). The scan needs no labels (groups come from the
+checkpoint's config), so it runs on any dataset.
 
 ```python
 result = scan(model, frames, session, episodes=[0, 1], mode="mean")
@@ -61,7 +67,8 @@ from guidedvla.errors import UserError
 from guidedvla.model import Pi0Model
 from guidedvla.model.pi0 import PrefixCache
 from guidedvla.rollout import DEFAULT_EVAL_SEED
-from probes.extract import batch_noise, collate, frame_noise, frames_processor, model_id
+from guidedvla.stats import paired
+from probes.extract import batch_noise, collate, frame_noise, frames_processor, load_model, model_id
 from probes.grounding import head_groups, probe_layers
 from sessions import Session
 
@@ -69,6 +76,8 @@ NAMESPACE = "headscan"
 SCHEMA = 1
 MODES = ("zero", "mean", "pi0")
 GROUPS = ("object", "skill", "depth", "free")
+CLOSED_LOOP_CELLS = ("top", "groups", "both")
+ARMS = "headscan"  # the sessions cells (sweep name) of the closed-loop arms
 BOOTSTRAP = 2000
 SPACE = (
     "RMS over the chunk's valid steps and the dataset's action dims, in the model's normalised action space "
@@ -289,14 +298,17 @@ def knock_batch(
     num_steps: int,
     rows_per_pass: int = 256,
     means: torch.Tensor | None = None,
+    stack: int | None = None,
 ):
     """The chunks of one batch of B frames: (original [B, A, 32], {cell: (knocked, its original) [B, A, 32]}
     for each cell in `todo`), on the model's device. The prefix is encoded once; a pass stacks
     rows_per_pass // B copies of the batch: copy 0 unknocked (the original of that pass's cells, computed in the
-    batch, so a head without effect differs from it by exactly 0), the others one cell each."""
+    batch, so a head without effect differs from it by exactly 0), the others one cell each. `stack`: the cells
+    the layout is sized for (default len(todo)); a scan passes all of its cells, so a cell computes alike
+    whichever share of them (a worker's, a rerun's) it is computed in."""
     obs = obs.to(model.device)
     B = obs.batch_size
-    g = min(max(2, rows_per_pass // B), len(todo) + 1)
+    g = min(max(2, rows_per_pass // B), max(stack or 0, len(todo)) + 1)
     cache = _repeat(model.encode_prefix(obs), g)
     state, noise_g = obs.state.repeat(g, 1), noise.repeat(g, 1, 1)
     blocks = [todo[i : i + g - 1] for i in range(0, len(todo), g - 1)] if todo else [[]]
@@ -310,8 +322,12 @@ def knock_batch(
     return base, knocked
 
 
-def _compute(model, frames, items, todo: list[Cell], mode, seed, num_steps, batch_size, rows_per_pass, means):
-    """{cell: (to_original [F], to_expert [F])} and the original's to_expert [F] over `items`, in item order."""
+def _compute(
+    model, frames, items, todo: list[Cell], mode, seed, num_steps, batch_size, rows_per_pass, means, stack,
+    progress: Callable[[int], None] = lambda frames: None,
+):  # fmt: skip
+    """{cell: (to_original [F], to_expert [F])} and the original's to_expert [F] over `items`, in item order;
+    `progress(frames)` after each batch of frames."""
     dims = frames_processor(frames).action_norm.size
     out: dict = {c: ([], []) for c in todo}
     original = []
@@ -321,14 +337,51 @@ def _compute(model, frames, items, todo: list[Cell], mode, seed, num_steps, batc
         valid = ~batch.action_is_pad.to(model.device)
         noise = batch_noise(model, seed, episode, ts)
         base, knocked = knock_batch(
-            model, batch.observation, noise, todo, mode, num_steps, rows_per_pass, means
+            model, batch.observation, noise, todo, mode, num_steps, rows_per_pass, means, stack
         )
         original.append(_rms(base, expert, valid, dims))
-        for cell, (chunk, paired) in knocked.items():
-            out[cell][0].append(_rms(chunk, paired, torch.ones_like(valid), dims))
+        for cell, (chunk, own) in knocked.items():
+            out[cell][0].append(_rms(chunk, own, torch.ones_like(valid), dims))
             out[cell][1].append(_rms(chunk, expert, valid, dims))
+        progress(len(ts))
     cat = lambda parts: torch.cat(parts).float().cpu().numpy()  # noqa: E731
     return {c: (cat(a), cat(b)) for c, (a, b) in out.items()}, cat(original)
+
+
+def _save(session: Session, base: dict, computed: dict, original) -> None:
+    """Cache each computed cell (and the original's distances, unless None)."""
+    if original is not None:
+        _entry(session, base, None).save({"to_expert": original})
+    for c, (to_orig, to_exp) in computed.items():
+        _entry(session, base, c).save({"to_original": to_orig, "to_expert": to_exp})
+
+
+def _placed(session: Session, checkpoint, device, dtype) -> Pi0Model:
+    """The model a task runs: `checkpoint` itself (in this process) or loaded from its path (a worker)."""
+    if isinstance(checkpoint, Pi0Model):
+        return checkpoint
+    return load_model(session, checkpoint, device=device, dtype=dtype)
+
+
+def scan_share(
+    session_root: str, checkpoint, device, dtype, frames, items, share, base: dict, job: dict
+) -> None:
+    """A worker's share of a scan: the cells `share` over every frame (each batch's prefix encoded once), cached
+    in the session under the scan's key `base`; the share with `job["original"]` caches the original too."""
+    session = Session.open(session_root)
+    model = _placed(session, checkpoint, device, dtype)
+    means = None if job["means"] is None else job["means"].to(model.device)
+    computed, original = _compute(
+        model, frames, items, share, job["mode"], job["seed"], job["num_steps"], job["batch_size"],
+        job["rows_per_pass"], means, job["stack"],
+    )  # fmt: skip
+    _save(session, base, computed, original if job["original"] else None)
+
+
+def _checkpoint_path(session: Session, model: Pi0Model) -> str:
+    """The file of `model` that a worker process loads (its bound path in the session)."""
+    cid = model_id(session, model)
+    return next(e["path"] for e in session.reload()["checkpoints"].values() if e["id"] == cid)
 
 
 def scan(
@@ -344,13 +397,22 @@ def scan(
     reference_episodes: Sequence[int] | None = None,
     batch_size: int = 8,
     rows_per_pass: int = 256,
+    workers: int = 0,
+    ray_address: str | None = None,
+    progress: Callable[[int, int], None] | None = None,
 ) -> dict:
     """The open-loop scan of every cell `mode` knocks out (`cells`) on every `stride`-th frame of `episodes`
     (an `open_frames` FrameDataset; default all), cached per cell in `session`. `reference_episodes`: the
-    frames mode "mean" averages over (default: the scanned frames). Returns a JSON-able dict: `matrix`
-    (to_original, to_expert_change: [L][N] means, None where not scanned), `rows` (per-head cells ranked by
-    to_original, with intervals), `groups`, `original` (the unknocked chunk's distance to the expert),
-    `timing` (cells computed / read back, seconds)."""
+    frames mode "mean" averages over (default: the scanned frames). The cells to compute run in this process
+    (workers 0 or 1), split over a local pool of `workers` processes or over Ray tasks at `ray_address`
+    (`probes.sweep.run_tasks`; each worker encodes each prefix once for its share), with the same numbers.
+    `progress(done, total)` counts knockouts (cell x frame) computed, from (0, total) on; it may raise to stop
+    the scan (in a pool, the shares finished by then stay cached). Returns a JSON-able dict: `matrix` (to_original,
+    to_expert_change: [L][N] means, None where not scanned), `rows` (per-head cells ranked by to_original, with
+    intervals), `groups`, `original` (the unknocked chunk's distance to the expert), `timing` (cells computed /
+    read back, seconds)."""
+    from probes.sweep import run_tasks
+
     started = time.perf_counter()
     heads, groups = cells(model, mode)
     items = scan_items(frames, episodes, stride)
@@ -362,6 +424,9 @@ def scan(
     base = _base_key(model, frames, session, episodes, stride, seed, num_steps, mode, reference)
     found = {c: _entry(session, base, c).load() for c in [None, *heads, *groups]}
     todo = [c for c in [*heads, *groups] if found[c] is None]
+    total, done = len(todo) * len(items), 0
+    if progress is not None:
+        progress(0, total)
     if todo or found[None] is None:
         means = None
         if mode == "mean":
@@ -369,12 +434,41 @@ def scan(
                 items if reference is None else scan_items(frames, reference, stride, "--reference-episodes")
             )
             means = head_means(model, frames, ref_items, seed, num_steps, batch_size).to(model.device)
-        computed, original = _compute(
-            model, frames, items, todo, mode, seed, num_steps, batch_size, rows_per_pass, means
-        )
-        found[None] = _entry(session, base, None).save({"to_expert": original})
-        for c, (to_orig, to_exp) in computed.items():
-            found[c] = _entry(session, base, c).save({"to_original": to_orig, "to_expert": to_exp})
+        stack = len(heads) + len(groups)
+        if ray_address is None and workers <= 1:
+
+            def step(n: int) -> None:
+                nonlocal done
+                done += n * len(todo)
+                if progress is not None:
+                    progress(done, total)
+
+            computed, original = _compute(
+                model, frames, items, todo, mode, seed, num_steps, batch_size, rows_per_pass, means, stack, step
+            )  # fmt: skip
+            _save(session, base, computed, original)
+        else:
+            k = max(1, min(workers if workers > 1 else 2, len(todo)))  # Ray: two shares unless more asked
+            shares = [todo[i::k] for i in range(k)] if todo else [[]]
+            job = {
+                "mode": mode, "seed": seed, "num_steps": num_steps, "batch_size": batch_size,
+                "rows_per_pass": rows_per_pass, "means": None if means is None else means.cpu(), "stack": stack,
+            }  # fmt: skip
+            path, device, dtype = _checkpoint_path(session, model), str(model.device), model.compute_dtype
+            common = (str(session.root), path, device, dtype, frames, items)
+            args = [(*common, share, base, job | {"original": i == 0}) for i, share in enumerate(shares)]
+
+            def finished(i: int) -> None:
+                nonlocal done
+                done += len(shares[i]) * len(items)
+                if progress is not None:
+                    progress(done, total)
+
+            errors = run_tasks(scan_share, args, [f"cells {s[0].key if s else '-'}.." for s in shares],
+                               workers, ray_address, on_done=finished)  # fmt: skip
+            if errors:
+                raise RuntimeError(f"the head scan's workers failed: {errors[0]}")
+        found = {c: _entry(session, base, c).load() for c in found}
     original = found[None].tensors["to_expert"]
 
     def summary(c: Cell) -> dict:
@@ -424,25 +518,18 @@ def scan(
 
 
 class ScanPolicy:
-    """The model under knockouts for closed-loop rollouts: the episode with index i runs arm i // per_arm
-    (`arms[a]`: a cell, or None for the unknocked model), and chunk j of the scene with seed s is sampled from
-    `frame_noise(seed, s, j)`, so every arm sees the same noise on the same scene whatever it does."""
+    """The model under one knockout (`cell`; None: unknocked) for closed-loop rollouts. Chunk j of the scene
+    with seed s is sampled from `frame_noise(seed, s, j)`, so every arm sees the same noise on the same scene
+    whatever it does and in whichever process it runs. `trace(i)`: a digest of every chunk episode i was given
+    (two runs of an arm that acted alike have equal traces)."""
 
-    def __init__(
-        self,
-        model: Pi0Model,
-        arms: Sequence[Cell | None],
-        per_arm: int,
-        mode: str,
-        seed: int,
-        num_steps: int,
-        means=None,
-    ):
-        self.model, self.arms, self.per_arm, self.mode, self.seed, self.num_steps, self.means = (
-            model, list(arms), per_arm, mode, seed, num_steps, means,
+    def __init__(self, model: Pi0Model, cell: Cell | None, mode: str, seed: int, num_steps: int, means=None):
+        self.model, self.cell, self.mode, self.seed, self.num_steps, self.means = (
+            model, cell, mode, seed, num_steps, means,
         )  # fmt: skip
         self.calls: dict[int, int] = {}
         self.specs: list = []
+        self.digests: dict[int, hashlib._Hash] = {}
 
     def on_batch(self, specs) -> None:
         self.specs = list(specs)
@@ -456,11 +543,80 @@ class ScanPolicy:
             self.calls[spec.index] = j + 1
             noise.append(frame_noise(self.seed, spec.seed, j, cfg.action_horizon, cfg.action_dim))
         home, obs = obs.images.device, obs.to(self.model.device)
-        block = [self.arms[spec.index // self.per_arm] for spec in self.specs]
-        edits = knockout(self.model, block, 1, self.mode, self.means)
+        edits = knockout(self.model, [self.cell], len(self.specs), self.mode, self.means)
         cache = self.model.encode_prefix(obs)
         chunk, _ = denoise(self.model, obs.state, cache, torch.stack(noise), self.num_steps, edits)
+        for spec, row in zip(self.specs, chunk.float().cpu().numpy(), strict=True):
+            self.digests.setdefault(spec.index, hashlib.sha256()).update(row.tobytes())
         return chunk.to(home)
+
+    def trace(self, index: int) -> str:
+        return self.digests[index].hexdigest()[:16]
+
+
+def arm_params(session: Session, model: Pi0Model, frames, result: dict, cell: Cell | None, tasks, episodes,
+               max_steps, env_workers) -> dict:  # fmt: skip
+    """Everything a closed-loop arm's outcomes depend on (its sessions cell's params). The original arm (None)
+    knocks nothing, so it does not depend on the mode and is shared by the scans of every mode."""
+    params = {
+        "checkpoint": model_id(session, model),
+        "processor": hashlib.sha256(frames_processor(frames).to_json().encode()).hexdigest()[:16],
+        "tasks": list(tasks),
+        "episodes": episodes,
+        "seed": result["seed"],
+        "noise": "frame_noise(seed, scene seed, chunk)",
+        "num_steps": result["num_steps"],
+        "max_steps": max_steps,
+        # the policy's batch is the env workers' episodes: another batch rounds alike only to float32
+        "env_workers": min(env_workers, len(tasks) * episodes),
+        "cell": "original" if cell is None else cell.key,
+        **({"dtype": str(model.compute_dtype)} if model.compute_dtype != torch.float32 else {}),
+    }
+    if cell is not None:
+        params["mode"] = result["mode"]
+        if result["mode"] == "mean":
+            params["reference"] = {
+                "dataset": session.bind_dataset(frames.source.root),
+                "episodes": result["reference_episodes"] or result["episodes"],
+                "stride": result["stride"],
+            }
+    return params
+
+
+def run_arm(session_root: str, checkpoint, device, dtype, processor, cell: Cell | None, params: dict, means):
+    """Roll out one arm (the knockout `cell` of `params`) unless it is done or a live process runs it, and
+    store each scene's outcome in its sessions cell: scenes, success, steps, trace. An arm that raises is marked
+    failed (the next claim runs it again)."""
+    from guidedvla import rollout
+
+    session = Session.open(session_root)
+    arm = session.cell(ARMS, params)
+    if not arm.claim():
+        return
+    try:
+        started = time.perf_counter()
+        model = _placed(session, checkpoint, device, dtype)
+        means = None if means is None else means.to(model.device)
+        policy = ScanPolicy(
+            model, cell, params.get("mode", "zero"), params["seed"], params["num_steps"], means
+        )
+        res = rollout.evaluate(
+            policy, processor, params["tasks"], episodes=params["episodes"],
+            seed=DEFAULT_EVAL_SEED + params["seed"], workers=params["env_workers"],
+            max_steps=params["max_steps"], progress=False,
+        )  # fmt: skip
+        arm.finish(
+            {
+                "scenes": [[e["task"], e["condition"], e["seed"]] for e in res.episodes],
+                "success": [bool(e["success"]) for e in res.episodes],
+                "steps": [int(e["steps"]) for e in res.episodes],
+                "trace": [policy.trace(e["index"]) for e in res.episodes],
+                "seconds": time.perf_counter() - started,
+            }
+        )
+    except BaseException as err:
+        arm.fail(f"{type(err).__name__}: {err}")
+        raise
 
 
 def closed_loop(
@@ -468,61 +624,96 @@ def closed_loop(
     frames,
     result: dict,
     *,
-    top_k: int,
+    session: Session,
     episodes: int,
+    top_k: int | None = None,
+    cells: str = "top",
     max_steps: int | None = None,
     tasks: Sequence[str] | None = None,
-    workers: int = 1,
+    workers: int = 2,
+    ray_address: str | None = None,
 ) -> dict:
-    """Closed-loop success of the top `top_k` per-head cells of an open-loop `result` (from `scan` on `frames`)
-    against the unknocked model, on the built-in suite's `tasks` (default: the dataset's, `task_name`),
-    `episodes` scenes each, paired by scene and noise. All arms run in one `evaluate` (the task list once per
-    arm; one env start-up). Per cell: both success rates, the paired difference (knockout - original) with a
-    95% percentile-bootstrap interval over scenes, and the discordant counts."""
-    from guidedvla import rollout
-    from probes.sweep import dataset_tasks
+    """Closed-loop success of knockouts from an open-loop `result` (from `scan` on `frames`) against the
+    unknocked model, on the built-in suite's `tasks` (default: the dataset's, `task_name`), `episodes` scenes
+    each, paired by scene and noise. `cells`: "top" (the `top_k` per-head cells by to_original), "groups" (the
+    head groups over the group layers, `result["groups"]`: do the object heads carry causal weight?) or "both".
 
-    if top_k < 1 or episodes < 1:
-        raise UserError("--top-k and --closed-loop-episodes must be at least 1")
+    Each arm (the original included) is a sessions cell (`arm_params`): finished arms are read back, an
+    interrupted run resumes with the arms it lacks. Arms run in this process (workers 0 or 1), in a local pool of
+    `workers` processes or as Ray tasks at `ray_address` (`probes.sweep.run_tasks`); each arm is one `evaluate`
+    (its env workers batch the policy), so an arm computes alike alone or beside others. Per knockout
+    (`rows` for heads, `groups`): both success rates, the paired difference knockout - original with its 95%
+    interval, the discordant counts, the exact McNemar p and the power line (`guidedvla.stats.paired`)."""
+    from guidedvla import rollout
+    from probes.sweep import dataset_tasks, run_tasks
+
+    if cells not in CLOSED_LOOP_CELLS:
+        raise UserError(f"--closed-loop-cells {cells!r} must be one of {', '.join(CLOSED_LOOP_CELLS)}")
+    if episodes < 1 or (cells != "groups" and (top_k is None or top_k < 1)):
+        raise UserError(f"--closed-loop-cells {cells} needs --top-k and --closed-loop-episodes of at least 1")
+    started = time.perf_counter()
     mode, seed, num_steps = result["mode"], result["seed"], result["num_steps"]
     processor = frames_processor(frames)
     rollout.check_suite_fit(processor)
     tasks = list(tasks or dataset_tasks(frames.source))
+    top = result["rows"][:top_k] if cells != "groups" else []
+    groups = result["groups"] if cells != "top" else []
+    knocks = [Cell((r["layer"],), (r["head"],)) for r in top]
+    knocks += [Cell(tuple(g["layers"]), tuple(g["heads"]), g["group"]) for g in groups]
+    env_workers = rollout.DEFAULT_EVAL_WORKERS
+    arms = {c: arm_params(session, model, frames, result, c, tasks, episodes, max_steps, env_workers)
+            for c in [None, *knocks]}  # fmt: skip
+    pending = [c for c, p in arms.items() if session.cell(ARMS, p).status != "done"]
     means = None
-    if mode == "mean":
+    if mode == "mean" and any(c is not None for c in pending):
         ref = result["reference_episodes"] or result["episodes"]
         items = scan_items(frames, ref, result["stride"])
-        means = head_means(model, frames, items, seed, num_steps, 8).to(model.device)
-    top = result["rows"][:top_k]
-    arms = [None, *(Cell((r["layer"],), (r["head"],)) for r in top)]
-    per_arm = len(tasks) * episodes
-    res = rollout.evaluate(
-        ScanPolicy(model, arms, per_arm, mode, seed, num_steps, means), processor, tasks * len(arms),
-        episodes=episodes, seed=DEFAULT_EVAL_SEED + seed, workers=workers, max_steps=max_steps, progress=False,
-    )  # fmt: skip
-    success = np.array([e["success"] for e in res.episodes], dtype=np.float64).reshape(len(arms), per_arm)
-    base = success[0]
-    rows = []
-    for r, knocked in zip(top, success[1:], strict=True):
-        rows.append(
-            {
-                "layer": r["layer"],
-                "head": r["head"],
-                "group": r["group"],
-                "scenes": per_arm,
-                "success_original": float(base.mean()),
-                "success_knockout": float(knocked.mean()),
-                "difference": interval(knocked - base, seed),
-                "original_only": int(((base == 1) & (knocked == 0)).sum()),
-                "knockout_only": int(((base == 0) & (knocked == 1)).sum()),
-            }
-        )
+        means = head_means(model, frames, items, seed, num_steps, 8).cpu()
+    inline = ray_address is None and workers <= 1
+    checkpoint = model if inline else _checkpoint_path(session, model)
+    device, dtype = str(model.device), model.compute_dtype
+    args = [(str(session.root), checkpoint, device, dtype, processor, c, arms[c], means) for c in pending]
+    label = lambda c: "original" if c is None else json.dumps(c.key)  # noqa: E731
+    errors = run_tasks(run_arm, args, [label(c) for c in pending], workers, ray_address)
+    states = {c: session.cell(ARMS, p).state() for c, p in arms.items()}
+    failed = [f"{label(c)}: {s['error']}" for c, s in states.items() if s["status"] != "done"]
+    if errors or failed:
+        raise RuntimeError(f"closed-loop arms did not finish ({(errors or failed)[0]}); run again to resume")
+    base = states[None]["result"]
+
+    def compare(cell: Cell) -> dict:
+        arm = states[cell]["result"]
+        assert arm["scenes"] == base["scenes"], "arms of one closed loop run the same scenes"
+        s = paired(base["success"], arm["success"])
+        return {
+            "scenes": s["n"],
+            "success_original": s["a"],
+            "success_knockout": s["b"],
+            "difference": s["difference"],
+            "original_only": s["a_only"],
+            "knockout_only": s["b_only"],
+            "mcnemar_p": s["mcnemar_p"],
+            "scenes_needed": s["scenes_needed"],
+            "power": s["power"],
+        }
+
+    rows = [{"layer": r["layer"], "head": r["head"], "group": r["group"], **compare(c)}
+            for r, c in zip(top, knocks[: len(top)], strict=True)]  # fmt: skip
+    group_rows = [{"group": g["group"], "layers": g["layers"], "heads": g["heads"], **compare(c)}
+                  for g, c in zip(groups, knocks[len(top):], strict=True)]  # fmt: skip
     return {
         "tasks": tasks,
         "episodes_per_task": episodes,
         "max_steps": max_steps,
-        "interval": f"95% percentile bootstrap over scenes ({BOOTSTRAP} resamples) of the paired difference",
+        "cells": cells,
+        "interval": "95% Wald interval of the paired per-scene difference; exact two-sided McNemar p",
         "rows": rows,
+        "groups": group_rows,
+        "timing": {
+            "arms_computed": len(pending),
+            "arms_cached": len(arms) - len(pending),
+            "seconds": time.perf_counter() - started,
+        },
     }
 
 

@@ -5,20 +5,21 @@
 Episodes are paired by (variant, task, condition, seed), the variant named from each file as in
 `results_table.py` (eval_pi0.json and eval_pi0.more.json are both pi0). Only scenes present on both sides count.
 Per variant and pooled: the success of each side, the paired difference B - A with a 95% interval (Wald, on the
-per-scene differences), the discordant pairs (A only / B only) and the exact two-sided McNemar p-value. Pairing
-removes the scene-to-scene spread that dominates two independent rates: a scene one side solves the other
-usually solves too.
+per-scene differences), the discordant pairs (A only / B only) and the exact two-sided McNemar p-value, then per
+row a power line: the scenes the observed discordance needs to resolve a difference of --resolve points
+(`guidedvla.stats`, which computes all of it).
 """
 
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
 from results_table import load  # noqa: E402
+
+from guidedvla.stats import RESOLVE, paired  # noqa: E402
 
 
 def records(files: list[Path]) -> dict[tuple, bool]:
@@ -33,36 +34,7 @@ def records(files: list[Path]) -> dict[tuple, bool]:
     return out
 
 
-def mcnemar_p(a_only: int, b_only: int) -> float:
-    """Exact two-sided McNemar p-value: the binomial test of the discordant pairs against 1/2."""
-    n, k = a_only + b_only, min(a_only, b_only)
-    if n == 0:
-        return 1.0
-    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2**n
-    return min(1.0, 2 * tail)
-
-
-def compare(pairs: list[tuple[bool, bool]]) -> dict:
-    n = len(pairs)
-    a = sum(x for x, _ in pairs)
-    b = sum(y for _, y in pairs)
-    a_only = sum(x and not y for x, y in pairs)
-    b_only = sum(y and not x for x, y in pairs)
-    diff = (b_only - a_only) / n
-    se = math.sqrt(max(0.0, (a_only + b_only) / n - diff**2) / n)
-    return {
-        "n": n,
-        "a": a / n,
-        "b": b / n,
-        "diff": diff,
-        "ci95": (max(-1.0, diff - 1.959964 * se), min(1.0, diff + 1.959964 * se)),
-        "a_only": a_only,
-        "b_only": b_only,
-        "p": mcnemar_p(a_only, b_only),
-    }
-
-
-def table(a_files: list[Path], b_files: list[Path]) -> str:
+def table(a_files: list[Path], b_files: list[Path], resolve: float = RESOLVE) -> str:
     a, b = records(a_files), records(b_files)
     common = sorted(set(a) & set(b))
     if not common:
@@ -75,23 +47,30 @@ def table(a_files: list[Path], b_files: list[Path]) -> str:
         "| variant | scenes | A | B | B - A [95%] | A only / B only | McNemar p |",
         "|---|---|---|---|---|---|---|",
     ]
+    power = []
     for name, keys in groups:
-        r = compare([(a[k], b[k]) for k in keys])
-        lo, hi = r["ci95"]
+        r = paired([a[k] for k in keys], [b[k] for k in keys], resolve)
+        diff, (lo, hi) = r["difference"]["mean"], r["difference"]["ci95"]
         lines.append(
             f"| {name} | {r['n']} | {100 * r['a']:.1f} | {100 * r['b']:.1f} | "
-            f"{100 * r['diff']:+.1f} [{round(100 * lo):+d}, {round(100 * hi):+d}] | {r['a_only']} / {r['b_only']} | "
-            f"{r['p']:.3f} |"
+            f"{100 * diff:+.1f} [{round(100 * lo):+d}, {round(100 * hi):+d}] | {r['a_only']} / {r['b_only']} | "
+            f"{r['mcnemar_p']:.3f} |"
         )
-    return "\n".join(lines)
+        power.append(f"{name}: {r['power']}")
+    return "\n".join([*lines, "", *power])
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("a", nargs="+", type=Path, help="result files of side A")
     p.add_argument("--vs", nargs="+", type=Path, required=True, help="result files of side B")
+    p.add_argument(
+        "--resolve", type=float, default=100 * RESOLVE, help="the difference (points) of the power line"
+    )
     args = p.parse_args(argv)
-    print(table(args.a, args.vs))
+    if not 0 < args.resolve <= 100:
+        p.error(f"--resolve {args.resolve} must be a difference in points in (0, 100]")
+    print(table(args.a, args.vs, args.resolve / 100))
     return 0
 
 

@@ -1,6 +1,6 @@
 """The causal head scan: a knockout of a head the model uses moves the chunk, one of a head it cannot use moves
 nothing (exactly: the pairing shares noise and batch layout), mean/zero/pi0 modes, the seam's SetHeads, the
-cache, the closed-loop pairing and the CLI.
+cache and progress, the closed-loop pairing across processes and the CLI (pool, read-back).
 
 How a head is made "used": the test checkpoint's weights are set, not learned. In guided layer 4 the branch's
 o_proj columns of object head 0 are scaled by 8 (the layer's output then carries mostly that head), and those of
@@ -16,10 +16,10 @@ import torch
 from guidedvla.capture import ScaleHeads, SetHeads
 from guidedvla.checkpoint import load_checkpoint, save_checkpoint
 from guidedvla.errors import UserError
-from guidedvla.rollout import EpisodeSpec
+from guidedvla.rollout import DEFAULT_EVAL_WORKERS, EpisodeSpec
 from probes.cli import probe_main
 from probes.extract import load_model, open_frames
-from probes.headscan import NAMESPACE, Cell, ScanPolicy, denoise, scan
+from probes.headscan import ARMS, NAMESPACE, Cell, ScanPolicy, arm_params, denoise, run_arm, scan
 from sessions import Session
 from tests.e2e.builders import checkpoints, synthetic_dataset
 from tests.helpers import MINI, guided, perturb_weights, random_observation
@@ -133,8 +133,19 @@ def test_cells_are_cached_one_entry_each_and_read_back(setup, tmp_path):
     session = Session.open(tmp_path / "session", create=True)
     model = load_model(session, used)
     frames = open_frames(data, model)
-    first = scan(model, frames, session, mode="pi0", **FAST)
+    calls = []
+
+    def stop(done, total):
+        calls.append((done, total))
+        if done:
+            raise KeyboardInterrupt  # a cancel after the first batch of frames
+
+    with pytest.raises(KeyboardInterrupt):
+        scan(model, frames, session, mode="pi0", progress=stop, **{**FAST, "batch_size": 2})
+    assert calls == [(0, 60), (40, 60)]  # 20 cells x 3 frames; the first batch holds 2 frames
+    first = scan(model, frames, session, mode="pi0", progress=lambda *a: calls.append(a), **FAST)
     cells = len(first["rows"]) + len(first["groups"])
+    assert calls[2:] == [(0, 60), (60, 60)]
     assert first["timing"] == {**first["timing"], "cells_computed": cells, "cells_cached": 0}
     assert len(session.list_entries(NAMESPACE)) == cells + 1  # and the original chunk's distances
     again = scan(model, frames, session, mode="pi0", **FAST)
@@ -150,23 +161,30 @@ def test_closed_loop_arms_share_each_scenes_noise(setup):
     root, used, _, data = setup
     _, model, _ = opened(root, used, data)
     obs = random_observation(model.config, batch=1)
-    arms = [None, Cell((LAYER,), (UNUSED,)), Cell((LAYER,), (USED,))]
-    policy = ScanPolicy(model, arms, per_arm=1, mode="zero", seed=0, num_steps=2)
     chunks = []
-    for index in range(3):  # episode i runs arm i; all three on the scene with seed 7
-        policy.on_batch([EpisodeSpec(index, "push", "none", 7)])
+    for cell in [
+        None,
+        Cell((LAYER,), (UNUSED,)),
+        Cell((LAYER,), (USED,)),
+    ]:  # each arm on the scene with seed 7
+        policy = ScanPolicy(model, cell, mode="zero", seed=0, num_steps=2)
+        policy.on_batch([EpisodeSpec(0, "push", "none", 7)])
         chunks.append(policy.sample_actions(obs))
     assert torch.equal(chunks[0], chunks[1]) and not torch.allclose(chunks[0], chunks[2], atol=1e-3)
     policy.on_batch([EpisodeSpec(0, "push", "none", 7)])  # the scene's next chunk: fresh noise
-    assert not torch.equal(policy.sample_actions(obs), chunks[0])
+    assert not torch.equal(policy.sample_actions(obs), chunks[2])
 
 
-def test_cli_writes_the_ranked_scan_heat_map_and_closed_loop(setup, tmp_path, capsys):
+def test_cli_scans_and_rolls_out_in_a_pool_as_in_process_and_reads_everything_back(setup, tmp_path, capsys):
+    """The scan's cells and the closed loop's arms (top head and head groups) in a pool of 2: the scan equals
+    the in-process one; the original arm, run beside five others in worker processes, acts exactly as it does
+    alone in this process; a rerun computes nothing."""
     root, used, _, data = setup
     out = tmp_path / "out"
     args = ["headscan", "--ckpt", str(used), "--data", str(data), "--episodes", "0", "--stride", "3"]
-    args += ["--num-steps", "2", "--top-k", "1", "--closed-loop-episodes", "1", "--max-steps", "3"]
-    assert probe_main(args + ["--out", str(out)]) == 0
+    args += ["--num-steps", "2", "--top-k", "1", "--closed-loop-episodes", "1", "--max-steps", "2"]
+    args += ["--closed-loop-cells", "both", "--workers", "2", "--out", str(out)]
+    assert probe_main(args) == 0
     said = capsys.readouterr().out
     result = json.loads((out / "headscan.json").read_text())
     assert (out / "headscan.png").stat().st_size > 1000
@@ -175,9 +193,33 @@ def test_cli_writes_the_ranked_scan_heat_map_and_closed_loop(setup, tmp_path, ca
     assert means == sorted(means, reverse=True)
     top = result["rows"][0]
     assert f"largest change: layer {top['layer']} head {top['head']} ({top['group']})" in said
-    (cl,) = result["closed_loop"]["rows"]
-    assert (cl["layer"], cl["head"], cl["scenes"]) == (top["layer"], top["head"], 1)
-    assert cl["difference"]["mean"] == cl["success_knockout"] - cl["success_original"]
+    session, model, frames = opened(tmp_path, used, data)  # another session: everything computed here
+    inline = scan(model, frames, session, episodes=[0], stride=3, num_steps=2)
+    assert inline["timing"]["cells_computed"] == 68
+    assert {k: v for k, v in inline.items() if k != "timing"} == {
+        k: v for k, v in result.items() if k not in ("timing", "closed_loop")
+    }
+    cl = result["closed_loop"]
+    (row,) = cl["rows"]
+    assert (row["layer"], row["head"], row["scenes"]) == (top["layer"], top["head"], 1)
+    assert row["difference"]["mean"] == pytest.approx(row["success_knockout"] - row["success_original"])
+    assert 0 <= row["mcnemar_p"] <= 1 and "scenes" in row["power"]
+    assert [g["group"] for g in cl["groups"]] == ["object", "skill", "depth", "free"]
+    assert cl["groups"][0]["layers"] == [4, 5] and cl["timing"]["arms_computed"] == 6
+    pooled = {json.dumps(c.params["cell"]): c.result for c in Session.open(out / "session").cells(ARMS)}
+    assert len({json.dumps(r["scenes"]) for r in pooled.values()}) == 1  # every arm on the same scene
+    params = arm_params(session, model, frames, inline, None, ["push"], 1, 2, DEFAULT_EVAL_WORKERS)
+    run_arm(str(session.root), model, "cpu", torch.float32, frames.processor, None, params, None)
+    alone = session.cell(ARMS, params).result
+    assert (
+        alone["trace"] == pooled['"original"']["trace"]
+        and alone["success"] == pooled['"original"']["success"]
+    )
+    assert len({r["trace"][0] for r in pooled.values()}) == 6  # every knockout acted otherwise
+    assert probe_main(args) == 0  # read back: no cell, no arm computed
+    again = json.loads((out / "headscan.json").read_text())
+    assert again["timing"]["cells_computed"] == 0 and again["closed_loop"]["timing"]["arms_computed"] == 0
+    assert again["closed_loop"]["rows"] == cl["rows"] and again["closed_loop"]["groups"] == cl["groups"]
 
 
 def test_bad_input_is_one_sentence(setup, tmp_path, capsys):
@@ -186,6 +228,8 @@ def test_bad_input_is_one_sentence(setup, tmp_path, capsys):
     for args, says in [
         (["--ckpt", str(pi0), "--mode", "pi0"], "--mode pi0 switches a factor branch off"),
         (["--ckpt", str(used), "--top-k", "2"], "--top-k and --closed-loop-episodes go together"),
+        (["--ckpt", str(used), "--closed-loop-episodes", "2"], "--closed-loop-cells top rolls out the top"),
+        (["--ckpt", str(used), "--ray", "nohost"], "--ray 'nohost' is not a Ray address"),
         (["--ckpt", str(used), "--episodes", "7"], "--episodes 7 is out of range"),
     ]:
         assert probe_main(base + args) == 2

@@ -1,4 +1,5 @@
-"""scripts/paired_compare.py on files written by `EvalResult.write`: episodes paired by scene, McNemar exact."""
+"""scripts/paired_compare.py on files written by `EvalResult.write` (what `guidedvla eval` writes): episodes
+paired by scene, McNemar exact, the power line."""
 
 import subprocess
 import sys
@@ -29,11 +30,16 @@ def test_pairs_by_scene_and_counts_discordant_pairs(tmp_path):
     _write(a / "eval_pi0.json", [False] * 5 + [True])
     _write(b / "eval_pi0.json", [True] * 3, replan_every=2)
     _write(b / "eval_pi0.more.json", [True] * 3 + [False], seed0=3, replan_every=2)
-    out = _run(a / "eval_pi0.json", "--vs", b / "eval_pi0.json", b / "eval_pi0.more.json")
+    out = _run(a / "eval_pi0.json", "--vs", b / "eval_pi0.json", b / "eval_pi0.more.json", "--resolve", "20")
     assert out.returncode == 0, out.stderr
-    row = out.stdout.strip().splitlines()[2]
+    lines = out.stdout.strip().splitlines()
     # 6 shared scenes; 0 discordant for A, 5 for B: exact two-sided p = 2 / 2^5; Wald interval clipped at 100
-    assert row == "| pi0 | 6 | 16.7 | 100.0 | +83.3 [+54, +100] | 0 / 5 | 0.062 |"
+    assert lines[2] == "| pi0 | 6 | 16.7 | 100.0 | +83.3 [+54, +100] | 0 / 5 | 0.062 |"
+    # discordance 5/6, a 20-point difference: (1.96 sqrt(5/6) + 0.8416 sqrt(5/6 - 0.04))^2 / 0.04 = 161.1
+    assert lines[4] == (
+        "pi0: at the observed discordance (5 of 6 scenes), a 20-point difference needs 162 scenes to resolve "
+        "(McNemar, alpha 0.05, power 0.8)"
+    )
 
 
 def test_sides_without_a_shared_scene_are_refused(tmp_path):
