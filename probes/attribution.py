@@ -292,9 +292,11 @@ def gradient_attribution(
             point[k] = path.reshape(m * B, *x[k].shape[1:]).requires_grad_(True)
         with torch.enable_grad():
             value = target(f(point["images"], point["language"], point["state"])).view(m, B)
-            g = torch.autograd.grad((value * w[:, None]).sum(), list(point.values()))
+            # allow_unused: pi0.5 reads the state as language tokens, so the continuous state is no input
+            g = torch.autograd.grad((value * w[:, None]).sum(), list(point.values()), allow_unused=True)
         for k, gk in zip(point, g, strict=True):
-            grads[k] += gk.view(m, B, *x[k].shape[1:]).sum(0).float()
+            if gk is not None:
+                grads[k] += gk.view(m, B, *x[k].shape[1:]).sum(0).float()
     with torch.no_grad():
         f_x = target(f(x["images"], x["language"], x["state"]))
         f_b = target(f(b["images"], b["language"], b["state"]))

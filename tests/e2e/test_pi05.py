@@ -107,6 +107,19 @@ def test_probe_report_on_a_tiny_pi05_reads_the_action_queries_as_its_record_rows
     np.testing.assert_allclose(recorded.astype(np.float32), direct.numpy(), rtol=2e-3, atol=1e-5)
 
 
+def test_integrated_gradients_of_a_tiny_pi05_are_complete_with_the_state_read_as_text(pi05, tmp_path, capsys):
+    """pi0.5 reads its state as instruction tokens: the attribution has no state part (its gradient never reached
+    the continuous state) and is still complete: the parts sum to f(x) - f(baseline)."""
+    data, guided, _ = pi05
+    out = tmp_path / "attribution"
+    args = ["attribute", "--ckpt", str(guided), "--data", str(data), "--episode", "0", "--frame", "1"]
+    assert probe_main([*args, "--method", "ig", "--ig-steps", "16", "--mode", "step", "--out", str(out)]) == 0
+    (row,) = json.loads((out / "attribution.json").read_text())["frames"]
+    assert set(row["totals"]) == {"image/front", "image/wrist", "language"}
+    assert row["completeness_error"] < 0.01, row
+    assert "completeness: sum" in capsys.readouterr().out
+
+
 def test_eval_rolls_out_a_tiny_pi05_on_the_built_in_suite(pi05, tmp_path):
     _, guided, _ = pi05
     out = tmp_path / "results.json"
