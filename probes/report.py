@@ -5,6 +5,11 @@ Writes into OUT: `results.json` (keys in the README's "Probe reports" section), 
 session (OUT/session unless given), so a second report over the same checkpoints and dataset only redraws, and
 the workbench opened on that session reads the same records; sweep curves are drawn for every sweep the session
 holds.
+
+Beyond attention maps (issue 19, `Sections`), per model on the report's own extracted episodes: the causal head
+scan (`probes.headscan`, OUT/headscan_<label>/), attribution of the keyframe episode's chunk with the
+model-randomisation check (`probes.attribution`, OUT/attribution_<label>/) and a TopK SAE on a place of the
+action path (`probes.sae`, from the records the report extracted; OUT/sae_<label>/).
 """
 
 from __future__ import annotations
@@ -26,12 +31,15 @@ from guidedvla.demo import resolve
 from guidedvla.errors import UserError
 from guidedvla.model import Pi0Model
 from guidedvla.processor import camera_name
+from probes import attribution, headscan, sae
+from probes.attribution import DEFAULT_IG_STEPS
 from probes.embed import DEFAULT_TSNE, decoupling
 from probes.extract import (
     SKILL_KEY,
     ExtractSpec,
     StepRecord,
     extract,
+    frames_processor,
     load_model,
     missing_labels,
     open_frames,
@@ -46,6 +54,100 @@ from sessions import Session, atomic_path, atomic_write_json, atomic_write_text
 RESULTS_SCHEMA = "guidedvla-probe-report/1"
 GROUP_COLOURS = {"object": "#e6b400", "skill": "#2ca02c", "depth": "#1f77b4", "free": "#9a9a9a"}
 KEYFRAMES = 7  # paper appendix: 7 stages of an episode per figure
+HEADSCAN_STRIDE = 8  # the demo's 617 frames -> 80 scanned
+SAE_DEFAULTS = {"width": 64, "k": 4, "steps": 400}  # small: the demo's SAE trains in seconds
+TOP_HEADS, TOP_FEATURES, TOP_TOKENS = 10, 5, 5
+
+
+@dataclasses.dataclass(frozen=True)
+class Sections:
+    """The issue-19 sections of each model and their settings; None leaves a section out. `headscan`: the
+    knockout mode, with `headscan_top_k` heads rolled out on `headscan_scenes` scenes per task (both or neither);
+    `attribution`: the method, on `attribution_frames` of the keyframe episode (None: its middle frame), through
+    the Euler loop or one step (`attribution_mode`), `attribution_ig_steps` integrated-gradients nodes;
+    `sae_place`: where the SAE reads. Build one from command-line flags with `sections(...)`."""
+
+    headscan: str | None = "zero"
+    headscan_stride: int = HEADSCAN_STRIDE
+    headscan_top_k: int | None = None
+    headscan_scenes: int | None = None
+    attribution: str | None = "ig"
+    attribution_frames: tuple[int, ...] | None = None
+    attribution_mode: str = "sample"
+    attribution_ig_steps: int = DEFAULT_IG_STEPS
+    sae_place: str | None = "skill"
+    sae_width: int = SAE_DEFAULTS["width"]
+    sae_k: int = SAE_DEFAULTS["k"]
+    sae_steps: int = SAE_DEFAULTS["steps"]
+
+    def __post_init__(self):
+        if self.headscan is not None and self.headscan not in headscan.MODES:
+            raise UserError(f"--headscan {self.headscan!r} must be one of {', '.join(headscan.MODES)} or off")
+        if (self.headscan_top_k is None) != (self.headscan_scenes is None):
+            raise UserError("--headscan-top-k and --headscan-scenes go together: pass both, or neither")
+        if self.attribution is not None and self.attribution not in attribution.METHODS:
+            raise UserError(
+                f"--attribution {self.attribution!r} must be one of {', '.join(attribution.METHODS)} or off"
+            )
+        if self.attribution_mode not in attribution.MODES:
+            raise UserError(
+                f"--attribution-mode {self.attribution_mode!r} must be one of {', '.join(attribution.MODES)}"
+            )
+        if self.sae_place is not None:
+            sae.place_syntax(self.sae_place)
+            if not 1 <= self.sae_k <= self.sae_width:
+                raise UserError(f"--sae-k {self.sae_k} must lie in 1..--sae-width ({self.sae_width})")
+
+
+def sections(
+    headscan: str = "zero",
+    headscan_stride: int | None = None,
+    headscan_top_k: int | None = None,
+    headscan_scenes: int | None = None,
+    attribution: str = "ig",
+    attribution_frames: str | None = None,
+    attribution_mode: str | None = None,
+    attribution_ig_steps: int | None = None,
+    sae_place: str = "skill",
+    sae_width: int | None = None,
+    sae_k: int | None = None,
+    sae_steps: int | None = None,
+) -> Sections:
+    """`Sections` from the report's flags ("off" leaves a section out; None: a flag not given): a flag that
+    configures a section left out is refused, so nothing the user asked for is silently dropped."""
+    for section, value, flags in (
+        ("--headscan", headscan, {"--headscan-stride": headscan_stride, "--headscan-top-k": headscan_top_k,
+                                  "--headscan-scenes": headscan_scenes}),
+        ("--attribution", attribution, {"--attribution-frames": attribution_frames,
+                                        "--attribution-mode": attribution_mode,
+                                        "--attribution-ig-steps": attribution_ig_steps}),
+        ("--sae-place", sae_place, {"--sae-width": sae_width, "--sae-k": sae_k, "--sae-steps": sae_steps}),
+    ):  # fmt: skip
+        given = [flag for flag, v in flags.items() if v is not None]
+        if value == "off" and given:
+            raise UserError(
+                f"{given[0]} configures the section that {section} off leaves out; drop one of them"
+            )
+    frames = None
+    if attribution_frames is not None:
+        try:
+            frames = tuple(int(t) for t in attribution_frames.split(",") if t)
+        except ValueError:
+            frames = ()
+        if not frames or min(frames) < 0:
+            raise UserError(f"--attribution-frames {attribution_frames!r} must be frame indices like 10,40")
+    tuned = {
+        "headscan_stride": headscan_stride, "headscan_top_k": headscan_top_k, "headscan_scenes": headscan_scenes,
+        "attribution_mode": attribution_mode, "attribution_ig_steps": attribution_ig_steps, "sae_width": sae_width,
+        "sae_k": sae_k, "sae_steps": sae_steps,
+    }  # fmt: skip
+    return Sections(
+        headscan=None if headscan == "off" else headscan,
+        attribution=None if attribution == "off" else attribution,
+        attribution_frames=frames,
+        sae_place=None if sae_place == "off" else sae_place,
+        **{k: v for k, v in tuned.items() if v is not None},  # the rest: Sections' defaults
+    )
 
 
 def _plt():
@@ -190,9 +292,7 @@ def keyframe_grid(
     return _save(fig, out, f"{label}_keyframes"), picks
 
 
-def predicted_skills(
-    records: Sequence[StepRecord], episode: int, model: Pi0Model
-) -> tuple[np.ndarray, str]:
+def predicted_skills(records: Sequence[StepRecord], episode: int, model: Pi0Model) -> tuple[np.ndarray, str]:
     """[T, K] predicted skill distribution over the episode: the skill head's, or (a model without one) the
     paper's linear probe on f-bar trained on the other episodes."""
     rec = next(r for r in records if r.episode == episode)
@@ -263,6 +363,184 @@ def _jsonable(dec: dict) -> dict:
     return {k: v for k, v in dec.items() if not isinstance(v, np.ndarray)}
 
 
+# --- beyond attention maps: head scan, attribution, SAE -----------------------------------------------------------
+
+
+def headscan_section(
+    model: Pi0Model, frames, session: Session, episodes: list[int], spec: ExtractSpec, sections: Sections,
+    label: str, out: Path,
+) -> tuple[dict, str]:  # fmt: skip
+    """`probes.headscan.scan` on every `headscan_stride`-th frame of the report's episodes with the extraction's
+    noise (cached in the session), and with `headscan_top_k` its closed loop of the top heads and of the head
+    groups (arms cached in the session too); headscan.json and the heat map in OUT/headscan_<label>/. Returns
+    (the scan's result, the heat map's name)."""
+    started = time.perf_counter()
+    result = headscan.scan(
+        model, frames, session, episodes=episodes, mode=sections.headscan, stride=sections.headscan_stride,
+        seed=spec.seed, num_steps=spec.num_steps,
+    )  # fmt: skip
+    if sections.headscan_top_k is not None:
+        result["closed_loop"] = headscan.closed_loop(
+            model, frames, result, session=session, top_k=sections.headscan_top_k,
+            episodes=sections.headscan_scenes, cells="both",
+        )  # fmt: skip
+    folder = out / f"headscan_{label}"
+    _, png = headscan.write(result, folder)
+    return result | {
+        "folder": folder.name,
+        "seconds": time.perf_counter() - started,
+    }, f"{folder.name}/{png.name}"
+
+
+def randomisation_verdict(check: dict) -> tuple[bool | None, str]:
+    """(passed, the sentence the page prints) for `attribution.randomisation_check`'s correlations."""
+    random, control = check["random"], check["control"]
+    said = (
+        f"the Spearman correlation of |patch attributions| with a randomised action expert's is {random:.3f}, "
+        f"against {control:.3f} for the trained model under other noise"
+    )
+    if not (np.isfinite(random) and np.isfinite(control)):
+        passed, judged = None, "undefined (constant attributions), so it cannot be judged"
+    elif random < control:
+        passed, judged = True, "random < control, the attribution depends on the trained weights"
+    else:
+        passed = False
+        judged = (
+            "random >= control, the attribution does not depend on the trained weights more than on the noise "
+            "(the check fails; read the maps with care)"
+        )
+    return passed, f"Model randomisation: {said}: {judged}."
+
+
+def attribution_section(
+    model: Pi0Model, frames, episode: int, spec: ExtractSpec, sections: Sections, label: str, out: Path
+) -> tuple[dict, str]:
+    """`probes.attribution.attribute_frames` (method `sections.attribution`, the whole chunk's sum, the
+    extraction's noise, with the model-randomisation check) on `attribution_frames` of `episode` (default its
+    middle frame); attribution.json (every patch) in OUT/attribution_<label>/. Returns (the summary results.json
+    holds: totals per part, completeness, the check and its verdict, the top instruction tokens; the figure)."""
+    started = time.perf_counter()
+    picks = list(sections.attribution_frames or [len(frames.episode_items(episode)) // 2])
+    result = attribution.attribute_frames(
+        model, frames, episode, picks, attribution.Target(), sections.attribution, seed=spec.seed, sanity=True,
+        mode=sections.attribution_mode, ig_steps=sections.attribution_ig_steps,
+    )  # fmt: skip
+    folder = out / f"attribution_{label}"
+    folder.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(folder / "attribution.json", result)
+    figure = attribution_figure(
+        result, attribution.frame_observation(frames, episode, picks).images, label, out
+    )
+    passed, verdict = randomisation_verdict(result["randomisation"])
+    rows = []
+    for row in result["frames"]:
+        language = np.asarray(row["language"])
+        top = np.argsort(-np.abs(language))[:TOP_TOKENS]
+        rows.append(
+            {k: v for k, v in row.items() if k not in ("cameras", "tokens", "language")}
+            | {
+                "top_tokens": [
+                    {"position": int(i), "token": row["tokens"][i], "value": float(language[i])} for i in top
+                ]
+            }
+        )
+    summary = {k: v for k, v in result.items() if k not in ("frames", "randomisation")}
+    return summary | {
+        "frames": rows,
+        "randomisation": {
+            k: (float(v) if np.isfinite(v) else None) for k, v in result["randomisation"].items()
+        }
+        | {"passed": passed, "verdict": verdict},
+        "folder": folder.name,
+        "seconds": time.perf_counter() - started,
+    }, figure
+
+
+def attribution_figure(result: dict, images: torch.Tensor, label: str, out: Path) -> str:
+    """One row per frame: each camera with its patch attributions over the image (signed: red pushes the target
+    up; rollout: mass), then the instruction tokens' and the state's attributions as bars."""
+    plt = _plt()
+    signed = result["method"] != "rollout"
+    g, rows = result["patch_grid"], result["frames"]
+    V = max(len(r["cameras"]) for r in rows)
+    fig, axes = plt.subplots(
+        len(rows), V + 1, figsize=(2.6 * V + 5, 2.6 * len(rows)), squeeze=False, width_ratios=[1] * V + [2]
+    )
+    for i, row in enumerate(rows):
+        for v in range(V):
+            axes[i, v].axis("off")
+        for v, (camera, patches) in enumerate(row["cameras"].items()):
+            heat = np.asarray(patches, np.float32).reshape(g, g)
+            lim = float(np.abs(heat).max()) or 1.0
+            rgb = ((images[i, v].permute(1, 2, 0).float().cpu().numpy() + 1) / 2).clip(0, 1)
+            axes[i, v].imshow(rgb, extent=(0, g, g, 0))
+            axes[i, v].imshow(
+                heat, cmap="RdBu_r" if signed else "inferno", alpha=0.55, extent=(0, g, g, 0),
+                interpolation="nearest", vmin=-lim if signed else 0, vmax=lim,
+            )  # fmt: skip
+            axes[i, v].set_title(f"{camera}, frame {row['frame']}", fontsize=8)
+        names = [*row["tokens"], *(["[state]"] if row["state"] is not None else [])]
+        values = [*row["language"], *([row["state"]] if row["state"] is not None else [])]
+        ax = axes[i, V]
+        ax.bar(range(len(values)), values, color=["#d62728" if x > 0 else "#1f77b4" for x in values])
+        ax.set_xticks(range(len(names)), [json.dumps(n)[1:-1] for n in names], rotation=70, fontsize=6)
+        ax.set_title("instruction tokens and state", fontsize=8)
+    fig.suptitle(f"{label}: {result['method']} attribution of the chunk's sum", fontsize=9)
+    return _save(fig, out, f"{label}_attribution")
+
+
+def sae_place(model: Pi0Model, text: str):
+    """The SAE's `probes.sae.Place` on `model`, or the sentence that says why the section is left out (a skill
+    place on a head partition without skill heads). A bad place is a UserError, before any extraction."""
+    kind, _ = sae.place_syntax(text)
+    if kind == "skill" and "skill" not in head_groups(model.guidance, model.config.expert.num_heads):
+        return f"--sae-place {text}: the model's head partition has no skill heads; pass --sae-place expert.L.residual"
+    return sae.resolve_place(model, text)
+
+
+def sae_section(
+    model: Pi0Model, frames, session: Session, episodes: list[int], spec: ExtractSpec, sections: Sections,
+    place, label: str, out: Path,
+) -> dict:  # fmt: skip
+    """A TopK SAE (`probes.sae`) on `place` over the report's records (`collect` with the report's spec: the
+    extraction's cached records, no second pass), saved in OUT/sae_<label>/; results.json holds its sae.json
+    less the per-feature list, with the top features by each label correlation the data allow."""
+    if isinstance(place, str):
+        return {"skipped": place}
+    if len(episodes) < 2:
+        return {
+            "skipped": f"the SAE holds out whole episodes and needs at least 2, the report has {len(episodes)}; "
+            "pass more --episodes"
+        }
+    started = time.perf_counter()
+    acts = sae.collect(model, frames, session, place, episodes, spec)
+    config = sae.SAEConfig(
+        width=sections.sae_width, k=sections.sae_k, steps=sections.sae_steps, seed=spec.seed
+    )
+    trained, report = sae.analyse(model, frames, acts, config)
+    folder = out / f"sae_{label}"
+    sae.save(folder, trained, acts.place, report)
+    labels = [key for key in ("skill", "object_mass", "task") if key in report["features"][0]]
+    top = {key: top_features(report["features"], key) for key in labels}
+    summary = {k: v for k, v in report.items() if k not in ("features", "loss_curve")}
+    return summary | {"top_features": top, "folder": folder.name, "seconds": time.perf_counter() - started}
+
+
+def top_features(features: list[dict], key: str) -> list[dict]:
+    """The `TOP_FEATURES` SAE features of largest |r| with label `key` (skill, object_mass, task: a float r or
+    {r, class}), each with its firing rate and 3 top frames; features that never vary (r None) are left out."""
+    scored = [
+        (f, f[key] if isinstance(f[key], float) else f[key]["r"]) for f in features if f[key] is not None
+    ]
+    scored.sort(key=lambda fr: -abs(fr[1]))
+    return [
+        {"feature": f["feature"], "rate": f["rate"], "r": r}
+        | ({"class": f[key]["class"]} if isinstance(f[key], dict) else {})
+        | {"top_frames": f["top_frames"][:3]}
+        for f, r in scored[:TOP_FEATURES]
+    ]
+
+
 def analyse(
     label: str,
     path: str | Path,
@@ -278,15 +556,20 @@ def analyse(
     tokenizer: str | Path | None = None,
     device=None,
     dtype=None,
+    sections: Sections = Sections(),
 ) -> dict:
     """Every probe on one checkpoint (`tokenizer`: an official checkpoint's SentencePiece model; `device`,
-    `dtype`: its placement, `load_model`); returns its results.json section (figure names included)."""
+    `dtype`: its placement, `load_model`; `sections`: the head scan, attribution and SAE settings); returns its
+    results.json section (figure names included)."""
     path = resolve(path)
     model = load_model(session, path, tokenizer, device, dtype)
     frames = open_frames(data, model)
     num_steps = 1 if spec.steps == "first" else spec.num_steps or model.config.num_steps
     if isinstance(step, int) and not 0 <= step < num_steps:  # said before the extraction, not after it
-        raise UserError(f"step {step} is past the {num_steps} denoising steps recorded; pass 0..{num_steps - 1}")
+        raise UserError(
+            f"step {step} is past the {num_steps} denoising steps recorded; pass 0..{num_steps - 1}"
+        )
+    place = check_sections(model, frames, sections, keyframe_episode)
     started = time.perf_counter()
     records = extract(model, frames, session, spec, episodes=episodes, step=step, progress=progress)
     extract_seconds = time.perf_counter() - started
@@ -319,6 +602,17 @@ def analyse(
     figures["keyframes"], picks = keyframe_grid(
         model, frames, next(r for r in records if r.episode == keyframe_episode), label, out
     )
+    extracted, beyond = [r.episode for r in records], {}
+    if sections.headscan is not None:
+        beyond["headscan"], figures["headscan"] = headscan_section(
+            model, frames, session, extracted, spec, sections, label, out
+        )
+    if sections.attribution is not None:
+        beyond["attribution"], figures["attribution"] = attribution_section(
+            model, frames, keyframe_episode, spec, sections, label, out
+        )
+    if sections.sae_place is not None:
+        beyond["sae"] = sae_section(model, frames, session, extracted, spec, sections, place, label, out)
     return {
         "checkpoint": {
             "path": str(path),
@@ -341,8 +635,30 @@ def analyse(
         "skill_head": skill_section if "skill" in missing and g.uses_skill else skill_head(records),
         "decoupling": _jsonable(dec),
         "keyframes": {"episode": keyframe_episode, "frames": picks},
+        **beyond,
         "figures": figures,
     }
+
+
+def check_sections(model: Pi0Model, frames, sections: Sections, keyframe_episode: int):
+    """What `sections` asks of `model` and `frames`, checked before the extraction (a pi0 head scan of a model
+    without a factor branch, a closed loop the suite cannot run, a frame past the keyframe episode, a bad SAE
+    place: each one UserError); returns the SAE's place (`sae_place`), or None without the SAE."""
+    if sections.headscan is not None:
+        headscan.cells(model, sections.headscan)  # its own sentence for --headscan pi0 on a plain pi0
+        if sections.headscan_top_k is not None:
+            from guidedvla.rollout import check_suite_fit
+
+            check_suite_fit(frames_processor(frames))
+    if sections.attribution_frames and keyframe_episode in frames.episodes:
+        T = len(frames.episode_items(keyframe_episode))
+        bad = [t for t in sections.attribution_frames if t >= T]
+        if bad:
+            raise UserError(
+                f"--attribution-frames {bad[0]} is out of range: keyframe episode {keyframe_episode} has frames "
+                f"0..{T - 1}"
+            )
+    return None if sections.sae_place is None else sae_place(model, sections.sae_place)
 
 
 def build_report(
@@ -361,10 +677,12 @@ def build_report(
     tokenizer: str | Path | None = None,
     device=None,
     dtype=None,
+    sections: Sections | None = None,
 ) -> dict:
     """Write OUT/report.html, OUT/results.json and the figures for checkpoint A (and B with `compare`), every
     probe read at denoising `step` of the session's records (`EpisodeRecord.at`); returns the results dict.
-    `tokenizer`: the SentencePiece model of an official GuidedVLA checkpoint among them (`load_checkpoint`)."""
+    `tokenizer`: the SentencePiece model of an official GuidedVLA checkpoint among them (`load_checkpoint`);
+    `sections`: the head scan, attribution and SAE sections (default `Sections()`: all three)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     spec = spec or ExtractSpec()
@@ -378,14 +696,19 @@ def build_report(
         if path is not None:
             models[label] = analyse(
                 label, path, data, session, out, spec, step, episodes, keyframe_episode, tsne_method, progress,
-                tokenizer, device, dtype,
-            )
+                tokenizer, device, dtype, sections or Sections(),
+            )  # fmt: skip
     sweeps = sweep_rows(session)
     sweep_figures = {name: sweep_figure(name, rows, out) for name, rows in sweeps.items()}
     results = {
         "schema": RESULTS_SCHEMA,
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "dataset": {"path": str(data.root), "id": dataset_id, "version": data.version, "cameras": data.camera_map},
+        "dataset": {
+            "path": str(data.root),
+            "id": dataset_id,
+            "version": data.version,
+            "cameras": data.camera_map,
+        },
         "extraction": dataclasses.asdict(spec) | {"step": step},
         "session": str(session.root),
         "models": models,
@@ -443,6 +766,168 @@ def _attention_rows(rows: list[dict]) -> list[dict]:
         | {f"mass {c}": "-" if v is None else v for c, v in r["mass_camera"].items()}
         for r in rows
     ]
+
+
+def _interval(name: str, iv: dict) -> dict:
+    return {name: iv["mean"], f"{name} lo": iv["ci95"][0], f"{name} hi": iv["ci95"][1]}
+
+
+def _knockout_rows(rows: list[dict], first: tuple[str, ...]) -> list[dict]:
+    return [
+        {k: str(r[k]) if k == "layer" else r[k] for k in first}
+        | _interval("to original", r["to_original"])
+        | _interval("to expert change", r["to_expert_change"])
+        for r in rows
+    ]
+
+
+def _loop_row(r: dict, first: tuple[str, ...]) -> dict:
+    """A closed-loop knockout row for the page (McNemar p and the power line where the row has them)."""
+    return (
+        {k: str(r[k]) if k == "heads" else r[k] for k in first}
+        | {k: r[k] for k in ("scenes", "success_original", "success_knockout")}
+        | _interval("difference", r["difference"])
+        | {k: r[k] for k in ("original_only", "knockout_only", "mcnemar_p", "power") if k in r}
+    )
+
+
+def _headscan_html(hs: dict, label: str, out: Path, figure: str) -> str:
+    """The head scan: heat map, the top heads and every head (95% intervals), head groups, the closed loop."""
+    o = hs["original"]["to_expert"]
+    t = hs["timing"]
+    parts = [
+        f"<h3>Causal head scan ({html.escape(hs['mode'])} knockout, open loop)</h3>",
+        f"<p>{hs['frames']} frames (stride {hs['stride']} over episodes {hs['episodes']}), {hs['num_steps']} "
+        f"denoising steps, the same noise with and without each knockout. Distances: {html.escape(hs['space'])}; "
+        f"intervals: {html.escape(hs['interval'])}. The original chunk's distance to the expert action: "
+        f"{o['mean']:.4f} [{o['ci95'][0]:.4f}, {o['ci95'][1]:.4f}]. {t['cells_computed']} cells computed, "
+        f"{t['cells_cached']} read back from the session, {hs['seconds']:.1f} s.</p>",
+        _img(out, figure, f"{label}: layer x head knockout effect"),
+    ]
+    rows = _knockout_rows(hs["rows"], ("layer", "head", "group"))
+    columns = list(rows[0])
+    parts.append(f"<h4>Top {min(TOP_HEADS, len(rows))} heads by distance to the original chunk</h4>")
+    parts.append(_table(rows[:TOP_HEADS], columns))
+    parts.append(f"<details><summary>every head ({len(rows)})</summary>{_table(rows, columns)}</details>")
+    groups = [
+        r | {"layers": str(r["layers"])} for r in _knockout_rows(hs["groups"], ("group", "layers", "heads"))
+    ]
+    parts.append("<h4>Head groups, knocked out together over the group layers</h4>")
+    parts.append(_table(groups, list(groups[0])) if groups else "")
+    if "closed_loop" in hs:
+        cl = hs["closed_loop"]
+        parts.append(
+            f"<h4>Closed loop: {cl['episodes_per_task']} scenes per task of {html.escape(', '.join(cl['tasks']))}, "
+            "each knockout paired with the original by scene and noise</h4>"
+            f"<p>difference = knockout - original success; {html.escape(cl['interval'])}; discordant scenes: "
+            "original_only (the knockout failed where the original succeeded) and knockout_only.</p>"
+        )
+        for title, rows, first in (
+            ("top heads", cl["rows"], ("layer", "head", "group")),
+            ("head groups", cl.get("groups", []), ("group", "heads")),
+        ):
+            loop = [_loop_row(r, first) for r in rows]
+            if loop:
+                parts.append(
+                    f"<h4>{title}</h4>" + _table(loop, list(dict.fromkeys(k for r in loop for k in r)))
+                )
+    return "\n".join(parts)
+
+
+def _attribution_html(at: dict, label: str, out: Path, figure: str) -> str:
+    """Attribution: the method and baselines, per frame the totals per part, completeness, the top tokens; the
+    randomisation check's verdict in one sentence; the overlay figure."""
+    target = ", ".join(f"{k} {v}" for k, v in at["target"].items())
+    parts = [
+        f"<h3>Attribution ({html.escape(at['method'])}, {html.escape(at['mode'])}) of the chunk on episode "
+        f"{at['episode']}</h3>",
+        f"<p>target: {html.escape(target)} of the normalised chunk; baselines: "
+        f"{html.escape('; '.join(f'{k} {v}' for k, v in at.get('baselines', {}).items()) or 'none (rollout)')}; "
+        f"{at['seconds']:.1f} s.</p>",
+        f"<p><strong>{html.escape(at['randomisation']['verdict'])}</strong></p>",
+    ]
+    rows = []
+    for r in at["frames"]:
+        row = {"frame": r["frame"]} | r["totals"]
+        if at["method"] == "ig":
+            row |= {k: r[k] for k in ("target", "baseline_target", "attribution_sum", "completeness_error")}
+        row["top tokens"] = ", ".join(f"{t['token']} {t['value']:+.3g}" for t in r["top_tokens"])
+        rows.append(row)
+    parts.append(_table(rows, list(dict.fromkeys(k for r in rows for k in r))))
+    if at["method"] == "ig":
+        parts.append(
+            "<p>completeness_error = |attribution_sum - (target - baseline_target)| / |target - baseline_target|"
+            " (integrated gradients: 0 up to the quadrature's error).</p>"
+        )
+    parts.append(
+        _img(out, figure, f"{label}: attribution over the cameras, the instruction tokens and state")
+    )
+    return "\n".join(parts)
+
+
+SAE_LABELS = {"skill": "skill id", "object_mass": "object heads' mass in the mask", "task": "task"}
+
+
+def _sae_html(section: dict) -> str:
+    """The SAE: reconstruction, the flow-matching loss with it in place, dead features, the top features by
+    label correlation with their top frames, and a sentence per label the data lack."""
+    if "skipped" in section:
+        return "<h3>Sparse autoencoder</h3>" + _missing(section["skipped"])
+    c, ve, fm, dead = section["config"], section["variance_explained"], section["fm_loss"], section["dead"]
+    tokens, episodes = section["tokens"], section["episodes"]
+    recovered = "-" if fm["recovered"] is None else f"{fm['recovered']:.3f}"
+    parts = [
+        f"<h3>Sparse autoencoder on {html.escape(section['place'])} (TopK, width {c['width']}, k {c['k']}, "
+        f"{c['steps']} steps)</h3>",
+        f"<p>{html.escape(section['activation'])}: {tokens['train']} training tokens of dim {section['dim']} "
+        f"(episodes {episodes['train']}), {tokens['test']} held out (episodes {episodes['test']}); trained in "
+        f"{section['train_seconds']:.1f} s, section {section['seconds']:.1f} s.</p>",
+        _table(
+            [
+                {
+                    "variance explained (train)": ve["train"],
+                    "variance explained (held out)": ve["test"],
+                    "FM loss clean": fm["clean"],
+                    "FM loss with SAE": fm["sae"],
+                    "FM loss mean-ablated": fm["mean_ablation"],
+                    "loss recovered": recovered,
+                    "dead (training)": dead["training"],
+                    "never fired": dead["never_fired"],
+                    "L0": section["l0"],
+                }
+            ],
+            [
+                "variance explained (train)",
+                "variance explained (held out)",
+                "FM loss clean",
+                "FM loss with SAE",
+                "FM loss mean-ablated",
+                "loss recovered",
+                "dead (training)",
+                "never fired",
+                "L0",
+            ],
+        ),  # fmt: skip
+        f"<p>flow-matching loss on {fm['frames']} held-out frames, the same noise and times in each run; loss "
+        "recovered = (mean-ablated - SAE) / (mean-ablated - clean).</p>",
+    ]
+    for key, rows in section["top_features"].items():
+        table = [
+            {k: v for k, v in r.items() if k != "top_frames"}
+            | {
+                "top frames": ", ".join(
+                    f"{f['episode']}:{f['frame']} ({f['activation']:.2f})" for f in r["top_frames"]
+                )
+            }
+            for r in rows
+        ]
+        parts.append(
+            f"<h4>Top features by correlation with the {SAE_LABELS[key]} (r; top frames episode:frame)</h4>"
+        )
+        parts.append(_table(table, list(dict.fromkeys(k for r in table for k in r))) if table else "")
+    for key, sentence in section["missing"].items():
+        parts.append(_missing(f"{sentence}: the SAE's {key} correlations are left out"))
+    return "\n".join(parts)
 
 
 def render_html(results: dict, out: Path) -> str:
@@ -504,6 +989,12 @@ def render_html(results: dict, out: Path) -> str:
         )
         parts.append(_img(out, m["figures"]["tsne"], f"{label}: head outputs coloured by head group"))
         parts.append(_img(out, m["figures"]["keyframes"], f"{label}: keyframes"))
+        if "headscan" in m:
+            parts.append(_headscan_html(m["headscan"], label, out, m["figures"]["headscan"]))
+        if "attribution" in m:
+            parts.append(_attribution_html(m["attribution"], label, out, m["figures"]["attribution"]))
+        if "sae" in m:
+            parts.append(_sae_html(m["sae"]))
     if results["sweeps"]:
         parts.append("<h2>Factor-quality sweeps</h2>")
         for name, rows in results["sweeps"].items():
