@@ -130,3 +130,55 @@ def submit_checked(
         return None
     name = title(values) if callable(title) else title
     return ui.submit(name, lambda handle: job(handle, values), key=key, result=result)
+
+
+_CLICK_SCRIPT = """
+(function () {
+  function textInput() {
+    const label = [...document.querySelectorAll('label')].find(l => l.textContent.trim() === %(label)s);
+    let row = label;
+    for (let i = 0; row && i < 6; i++, row = row.parentElement) {
+      const input = row.querySelector('input[type=text], input:not([type])');
+      if (input) return input;
+    }
+    return null;
+  }
+  function hook() {
+    document.querySelectorAll('.js-plotly-plot').forEach(function (div) {
+      const title = div.layout && div.layout.title && (div.layout.title.text || div.layout.title);
+      if (!div.on || String(title || '').indexOf(%(title)s) < 0 || div.%(marker)s === div.data) return;
+      div.%(marker)s = div.data;
+      if (div.removeAllListeners) div.removeAllListeners('plotly_click');
+      div.on('plotly_click', function (ev) {
+        const p = ev.points && ev.points[0];
+        const input = textInput();
+        if (!p || !input) return;
+        const pair = p.customdata || [p.y, p.x];
+        const setter = Object.getOwnPropertyDescriptor(HTMLInputElement.prototype, 'value').set;
+        setter.call(input, pair[0] + ':' + pair[1]);
+        input.dispatchEvent(new Event('input', {bubbles: true}));
+      });
+    });
+  }
+  setInterval(hook, 300);
+})();
+"""
+
+
+def send_click_script(ui, title: str, label: str, marker: str) -> None:
+    """Make a click on a point of any plotly figure whose title holds `title` type "a:b" (the point's
+    customdata[:2], else its y:x) into the text box `label`. viser's plotly element reports no clicks, so this
+    small script is sent once, as viser sends plotly.min.js; the server reads the text with `integer_pair`,
+    nothing else. `marker`: the property the script sets on each figure it hooks (a test finds it by it)."""
+    from viser import _messages
+
+    if not re.fullmatch(r"__wb[A-Za-z]+", marker):
+        raise ValueError(f"marker {marker!r} must be a JavaScript property name __wbName")
+    source = _CLICK_SCRIPT % {"label": repr(label), "title": repr(title), "marker": marker}
+    ui.scene._websock_interface.queue_message(_messages.RunJavascriptMessage(source=source))
+
+
+def integer_pair(text: str | None, digits: tuple[int, int] = (6, 7)) -> tuple[int, int] | None:
+    """(a, b) of a text "a:b" of two whole numbers of at most `digits` digits each, or None."""
+    match = re.fullmatch(rf"\s*(\d{{1,{digits[0]}}})\s*:\s*(\d{{1,{digits[1]}}})\s*", text or "")
+    return None if match is None else (int(match.group(1)), int(match.group(2)))

@@ -6,10 +6,13 @@ from __future__ import annotations
 def build_all(ui) -> None:
     """Build every panel in page order: status and camera images above the tabs, then one tab per task."""
     from workbench.panels import (
+        attribution,
         cameras,
         compare,
         export,
+        features,
         heads,
+        headscan,
         jobs,
         replay,
         scene,
@@ -34,6 +37,9 @@ def build_all(ui) -> None:
         ("skill", skill),
         ("tsne", tsne),
         ("whatif", whatif),
+        ("headscan", headscan),
+        ("attribution", attribution),
+        ("features", features),
         ("compare", compare),
         ("sweep", sweep),
         ("export", export),

@@ -4,15 +4,12 @@ a layer x head heat map, the head groups and the ranked heads with 95% intervals
 in closed loop on the built-in suite, each paired with the unknocked model on the same scenes and noise.
 
 The scan's cells are cached in the shared session: a second scan of the same frames reads them back. Clicking a
-cell of the heat map types "layer:head" into the "Head (layer:head)" field (a small script, sent once as the
-t-SNE panel's); the server parses that text as two integers and nothing else."""
+cell of the heat map types "layer:head" into the "Head (layer:head)" field (`inputs.send_click_script`); the server
+parses that text as two integers and nothing else."""
 
 from __future__ import annotations
 
-import re
-
 import plotly.graph_objects as go
-from viser import _messages
 
 from guidedvla.errors import UserError
 from workbench import inputs
@@ -24,38 +21,6 @@ PICK_LABEL = "Head (layer:head)"
 SCOPES = ("this episode", "all episodes")
 TOP_ROWS = 10  # heads in the ranked table
 FIGURE_TITLE = "head scan"  # the click script hooks the figures whose title holds this
-
-_CLICK_SCRIPT = """
-(function () {
-  function pickInput() {
-    const label = [...document.querySelectorAll('label')].find(l => l.textContent.trim() === %(label)s);
-    let row = label;
-    for (let i = 0; row && i < 6; i++, row = row.parentElement) {
-      const input = row.querySelector('input[type=text], input:not([type])');
-      if (input) return input;
-    }
-    return null;
-  }
-  function hook() {
-    document.querySelectorAll('.js-plotly-plot').forEach(function (div) {
-      const title = div.layout && div.layout.title && (div.layout.title.text || div.layout.title);
-      if (!div.on || String(title || '').indexOf(%(title)s) < 0 || div.__wbHeadScan === div.data) return;
-      div.__wbHeadScan = div.data;
-      if (div.removeAllListeners) div.removeAllListeners('plotly_click');
-      div.on('plotly_click', function (ev) {
-        const p = ev.points && ev.points[0];
-        const input = pickInput();
-        if (!p || !input) return;
-        const cell = p.customdata || [p.y, p.x];  // layer, head
-        const setter = Object.getOwnPropertyDescriptor(HTMLInputElement.prototype, 'value').set;
-        setter.call(input, cell[0] + ':' + cell[1]);
-        input.dispatchEvent(new Event('input', {bubbles: true}));
-      });
-    });
-  }
-  setInterval(hook, 300);
-})();
-"""
 
 
 def ci(summary: dict, signed: bool = False, digits: int = 4) -> str:
@@ -145,11 +110,7 @@ class HeadScanPanel:
         self.scanned: dict | None = None  # the last scan's result (`probes.headscan.scan`)
         self.loop: dict | None = None  # its closed loop (`probes.headscan.closed_loop`)
         self.max_steps: int | None = None  # steps per closed-loop rollout (None: the suite's)
-        ui.scene._websock_interface.queue_message(  # as viser sends plotly.min.js
-            _messages.RunJavascriptMessage(
-                source=_CLICK_SCRIPT % {"label": repr(PICK_LABEL), "title": repr(FIGURE_TITLE)}
-            )
-        )
+        inputs.send_click_script(ui, FIGURE_TITLE, PICK_LABEL, "__wbHeadScan")
         self.run.on_click(
             lambda _: inputs.submit_checked(
                 ui,
@@ -243,8 +204,8 @@ class HeadScanPanel:
 
     def show_head(self, text: str) -> None:
         """The numbers of the head `text` ("layer:head") names in the last scan, with its closed loop if run."""
-        match = re.fullmatch(r"\s*(\d{1,4})\s*:\s*(\d{1,4})\s*", text or "")
-        if match is None:
+        pair = inputs.integer_pair(text, (4, 4))
+        if pair is None:
             if (text or "").strip():
                 self.details.content = f"{PICK_LABEL} takes two whole numbers, e.g. 2:5"
             return
@@ -252,7 +213,7 @@ class HeadScanPanel:
         if result is None:
             self.details.content = "run the head scan first: its numbers are what a cell shows"
             return
-        layer, head = int(match.group(1)), int(match.group(2))
+        layer, head = pair
         rank = next(
             (i for i, r in enumerate(result["rows"]) if (r["layer"], r["head"]) == (layer, head)), None
         )

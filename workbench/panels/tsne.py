@@ -1,53 +1,20 @@
 """t-SNE of per-head outputs (one point per head per frame), coloured by head group; clicking a point jumps to
 its episode and frame.
 
-viser's plotly element reports no clicks, so a small script (sent once, like viser's own plotly.min.js) listens
-for `plotly_click` on this figure and types "episode:frame" into the "Jump to" field; the server parses that text
-as two integers and nothing else."""
+A click on a point types "episode:frame" into the "Jump to" field (`inputs.send_click_script`); the server parses
+that text as two integers and nothing else."""
 
 from __future__ import annotations
 
-import re
-
 import numpy as np
 import plotly.graph_objects as go
-from viser import _messages
+
+from workbench import inputs
 
 TITLE = "t-SNE"
 JUMP_LABEL = "Jump to (episode:frame)"
 GROUP_COLOURS = {"object": "#e6550d", "skill": "#3182bd", "depth": "#31a354", "free": "#969696"}
 MAX_FRAMES = 400
-
-_CLICK_SCRIPT = """
-(function () {
-  function jumpInput() {
-    const label = [...document.querySelectorAll('label')].find(l => l.textContent.trim() === %(label)s);
-    let row = label;
-    for (let i = 0; row && i < 6; i++, row = row.parentElement) {
-      const input = row.querySelector('input[type=text], input:not([type])');
-      if (input) return input;
-    }
-    return null;
-  }
-  function hook() {
-    document.querySelectorAll('.js-plotly-plot').forEach(function (div) {
-      const title = div.layout && div.layout.title && (div.layout.title.text || div.layout.title);
-      if (!div.on || String(title || '').indexOf('t-SNE') < 0 || div.__wbHooked === div.data) return;
-      div.__wbHooked = div.data;
-      if (div.removeAllListeners) div.removeAllListeners('plotly_click');
-      div.on('plotly_click', function (ev) {
-        const p = ev.points && ev.points[0];
-        const input = jumpInput();
-        if (!p || !p.customdata || !input) return;
-        const setter = Object.getOwnPropertyDescriptor(HTMLInputElement.prototype, 'value').set;
-        setter.call(input, p.customdata[0] + ':' + p.customdata[1]);
-        input.dispatchEvent(new Event('input', {bubbles: true}));
-      });
-    });
-  }
-  setInterval(hook, 300);
-})();
-"""
 
 
 class TsnePanel:
@@ -58,19 +25,17 @@ class TsnePanel:
         self.plot = gui.add_plotly(go.Figure(layout={"title": "t-SNE: press the button"}), aspect=1.0)
         self.jump = gui.add_text(JUMP_LABEL, "", hint="click a point, or type e.g. 0:12")
         self.info = gui.add_markdown("")
-        ui.scene._websock_interface.queue_message(  # as viser sends plotly.min.js
-            _messages.RunJavascriptMessage(source=_CLICK_SCRIPT % {"label": repr(JUMP_LABEL)})
-        )
+        inputs.send_click_script(ui, "t-SNE", JUMP_LABEL, "__wbHooked")
         self.run.on_click(
             lambda _: ui.submit("t-SNE of head outputs", self._compute, key="tsne", result=self.info)
         )
         self.jump.on_update(lambda _: self._jump(self.jump.value))
 
     def _jump(self, text: str) -> None:
-        match = re.fullmatch(r"\s*(\d{1,6})\s*:\s*(\d{1,7})\s*", text or "")
-        if match is None:
+        pair = inputs.integer_pair(text)
+        if pair is None:
             return
-        e, t = int(match.group(1)), int(match.group(2))
+        e, t = pair
         if not 0 <= e < len(self.ui.episodes):
             self.ui.notify(f"episode {e} is out of range 0..{len(self.ui.episodes) - 1}")
             return
@@ -103,6 +68,7 @@ class TsnePanel:
                         feats.append(record.head_out[t, row, h])
                         meta.append((record.episode, t, h, names[h]))
         self.info.content = f"t-SNE of {len(feats)} head outputs (every {stride} frames)…"
+
         def embedding(done: int, total: int) -> None:  # raises once the job is cancelled: openTSNE stops
             self.info.content = f"t-SNE of {len(feats)} head outputs: iteration {done}/{total}…"
             job.progress(done, total, "t-SNE iterations")
