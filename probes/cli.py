@@ -85,8 +85,13 @@ def _sets_threads(command):
 
 @_sets_threads
 def cmd_report(args) -> int:
-    from probes.report import build_report
+    from probes.report import build_report, sections
 
+    wanted = sections(  # a bad flag or combination is said before anything loads
+        args.headscan, args.headscan_stride, args.headscan_top_k, args.headscan_scenes, args.attribution,
+        args.attribution_frames, args.attribution_mode, args.attribution_ig_steps, args.sae_place, args.sae_width,
+        args.sae_k, args.sae_steps,
+    )  # fmt: skip
     data = open_data(args.data, args.cameras, args.quiet)
     # with --ray the cluster fills the session first; the driver's models are held so the report reuses them
     held = _on_ray(args, args.session or Path(args.out) / "session", [args.ckpt, args.compare], data)
@@ -105,6 +110,7 @@ def cmd_report(args) -> int:
         tokenizer=args.tokenizer,
         device=args.device,
         dtype=args.dtype,
+        sections=wanted,
     )
     for label, m in results["models"].items():
         gr = m["grounding"]
@@ -118,6 +124,22 @@ def cmd_report(args) -> int:
             f"{label} {m['checkpoint']['variant']}: {grounded}; "
             f"head-group kNN {m['decoupling']['knn_accuracy']:.3f}"
         )
+        if "headscan" in m:
+            top = m["headscan"]["rows"][0]
+            print(
+                f"{label} head scan ({m['headscan']['mode']}): largest change layer {top['layer']} head "
+                f"{top['head']} ({top['group']}) {top['to_original']['mean']:.4f} to the original chunk"
+            )
+        if "attribution" in m:
+            print(f"{label} {m['attribution']['randomisation']['verdict']}")
+        if "sae" in m:
+            s = m["sae"]
+            print(
+                f"{label} SAE: {s['skipped']}"
+                if "skipped" in s
+                else f"{label} SAE {s['place']}: variance explained {s['variance_explained']['test']:.3f} held out, "
+                f"flow-matching loss {s['fm_loss']['clean']:.4f} -> {s['fm_loss']['sae']:.4f} with it"
+            )
     print(f"wrote {args.out}/report.html and results.json")
     del held
     return 0
@@ -200,8 +222,14 @@ def cmd_sae(args) -> int:
 def cmd_headscan(args) -> int:
     from probes import headscan
 
-    if (args.top_k is None) != (args.closed_loop_episodes is None):
+    if args.top_k is not None and args.closed_loop_episodes is None:
         raise UserError("--top-k and --closed-loop-episodes go together: pass both, or neither")
+    if args.closed_loop_episodes is not None and args.closed_loop_cells != "groups" and args.top_k is None:
+        raise UserError(f"--closed-loop-cells {args.closed_loop_cells} rolls out the top heads: pass --top-k")
+    if args.ray is not None:
+        from probes.cluster import check_address
+
+        check_address(args.ray)  # a bad address before the model loads
     session = Session.open(args.session or Path(args.out) / "session", create=True)
     data = open_data(args.data, args.cameras, args.quiet)
     model = load_model(session, args.ckpt, args.tokenizer, args.device, args.dtype)
@@ -209,13 +237,13 @@ def cmd_headscan(args) -> int:
     result = headscan.scan(
         model, frames, session, episodes=_episodes(args.episodes), mode=args.mode, stride=args.stride,
         seed=args.seed, num_steps=args.num_steps, reference_episodes=_episodes(args.reference_episodes),
-        batch_size=args.batch_size,
+        batch_size=args.batch_size, workers=args.workers, ray_address=args.ray,
     )  # fmt: skip
-    if args.top_k is not None:
-        episodes, steps = args.closed_loop_episodes, args.max_steps
+    if args.closed_loop_episodes is not None:
         result["closed_loop"] = headscan.closed_loop(
-            model, frames, result, top_k=args.top_k, episodes=episodes, max_steps=steps
-        )
+            model, frames, result, session=session, episodes=args.closed_loop_episodes, top_k=args.top_k,
+            cells=args.closed_loop_cells, max_steps=args.max_steps, workers=args.workers, ray_address=args.ray,
+        )  # fmt: skip
     paths = headscan.write(result, args.out)
     top, t = result["rows"][0], result["timing"]
     (lo, hi), mean = top["to_original"]["ci95"], top["to_original"]["mean"]
@@ -293,6 +321,41 @@ def _attribute_parser(sub) -> None:
     p.set_defaults(func=cmd_attribute)
 
 
+def _report_sections(rep) -> None:
+    """The report's head scan, attribution and SAE flags ("off" leaves a section out)."""
+    from probes.attribution import DEFAULT_IG_STEPS, METHODS
+    from probes.attribution import MODES as ATTRIBUTION_MODES
+    from probes.headscan import MODES
+    from probes.report import HEADSCAN_STRIDE, SAE_DEFAULTS
+
+    rep.add_argument(
+        "--headscan", choices=(*MODES, "off"), default="zero", help="knockout of the head scan (default zero)"
+    )
+    rep.add_argument(
+        "--headscan-stride", type=positive_int, help=f"scan every STRIDE-th frame (default {HEADSCAN_STRIDE})"
+    )
+    rep.add_argument("--headscan-top-k", type=positive_int, help="closed loop: the K heads of largest effect")
+    rep.add_argument("--headscan-scenes", type=positive_int, help="closed loop: scenes per task (with top-k)")
+    rep.add_argument("--attribution", choices=(*METHODS, "off"), default="ig", help="method (default ig)")
+    rep.add_argument(
+        "--attribution-frames", help="frames of the keyframe episode, e.g. 10,40 (default: its middle frame)"
+    )
+    rep.add_argument(
+        "--attribution-mode",
+        choices=ATTRIBUTION_MODES,
+        help="through the whole Euler loop (sample, the default) or one denoise step (cheaper)",
+    )
+    rep.add_argument(
+        "--attribution-ig-steps", type=positive_int, help=f"IG nodes (default {DEFAULT_IG_STEPS})"
+    )
+    rep.add_argument(
+        "--sae-place", default="skill", help="skill (default), skill.L, expert.L.residual, or off"
+    )
+    sae_flags = (("width", "dictionary size"), ("k", "active features per token"), ("steps", "Adam steps"))
+    for name, what in sae_flags:
+        rep.add_argument(f"--sae-{name}", type=positive_int, help=f"{what} (default {SAE_DEFAULTS[name]})")
+
+
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ckpt", required=True, type=existing_path, help="checkpoint (.safetensors, demo:NAME)")
     add_tokenizer_argument(p)
@@ -350,6 +413,7 @@ def probe_parser() -> argparse.ArgumentParser:
     rep.add_argument(
         "--step", default="first", help="denoising step the probes read: first (t=1), mean, or an index"
     )
+    _report_sections(rep)
     rep.set_defaults(func=cmd_report)
     ext = sub.add_parser("extract", help="cache the extraction of a checkpoint over a dataset in a session")
     _common(ext)
@@ -393,6 +457,19 @@ def probe_parser() -> argparse.ArgumentParser:
     hs.add_argument("--top-k", type=positive_int, help="roll out the K heads of largest open-loop effect")
     hs.add_argument("--closed-loop-episodes", type=positive_int, help="scenes per task of the closed loop")
     hs.add_argument("--max-steps", type=positive_int, help="closed loop: env steps per episode")
+    hs.add_argument(
+        "--closed-loop-cells",
+        choices=("top", "groups", "both"),
+        default="top",
+        help="closed loop: the --top-k heads, the head groups (object/skill/depth/free), or both",
+    )
+    hs.add_argument(
+        "--workers",
+        type=non_negative_int,
+        default=2,
+        help="local worker processes for the scan's cells and the closed-loop arms (0: this process)",
+    )
+    hs.add_argument("--ray", metavar="ADDRESS", help="run them as Ray tasks (HOST:PORT, auto or local)")
     hs.add_argument("--out", required=True, type=output_folder, help="for headscan.json and headscan.png")
     hs.add_argument("--session", type=output_folder, help="session folder (default OUT/session)")
     hs.add_argument("--quiet", action="store_true", help="no dataset mapping printout")

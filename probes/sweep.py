@@ -478,29 +478,7 @@ def run_sweep(
     args = [
         (str(session.root), checkpoint, data, config, level, finetune_fn, evaluate_fn) for level in pending
     ]
-    errors = []
-    if ray_address is not None:
-        errors = _run_ray(ray_address, args)
-    elif workers <= 1:
-        for a in args:
-            try:
-                run_cell(*a)
-            except UserError:
-                raise
-            except Exception as err:
-                errors.append(f"level {a[4]}: {type(err).__name__}: {err}")
-    else:
-        context = multiprocessing.get_context("spawn")
-        with concurrent.futures.ProcessPoolExecutor(
-            workers, mp_context=context, initializer=_worker_init
-        ) as pool:
-            futures = {pool.submit(run_cell, *a): a[4] for a in args}
-            for future in concurrent.futures.as_completed(futures):
-                err = future.exception()
-                if isinstance(err, UserError):
-                    raise err
-                if err is not None:
-                    errors.append(f"level {futures[future]}: {type(err).__name__}: {err}")
+    errors = run_tasks(run_cell, args, [f"level {a[4]}" for a in args], workers, ray_address)
     rows = []
     for level in config.levels:
         cell = session.cell(config.name, cell_params(session, checkpoint, data, config, level))
@@ -513,20 +491,61 @@ def run_sweep(
     return rows
 
 
-def _run_ray(address: str, args: list[tuple]) -> list[str]:
-    with connect(address) as ray:
-        task = ray.remote(num_cpus=1)(run_cell)
-        refs = {task.remote(*a): a[4] for a in args}
-        errors = []
-        for ref, level in refs.items():
+def run_tasks(
+    fn: Callable,
+    args: Sequence[tuple],
+    labels: Sequence[str],
+    workers: int,
+    ray_address: str | None = None,
+    on_done: Callable[[int], None] | None = None,
+) -> list[str]:
+    """`fn(*a)` for each `a` of `args` (the sweeps' cells, the head scan's arms and shares of cells): in this
+    process (workers 0 or 1), in a local pool of `workers` spawned one-thread processes, or as Ray tasks on the
+    cluster at `ray_address`. A UserError is raised as it is; other failures come back as "LABEL: Type: message"
+    (the task's label). `on_done(i)` follows each task that ends (i: its index in `args`; it may raise to stop).
+    Returns those messages; the tasks' own results are what they stored (cells, cache)."""
+    errors = []
+    done = on_done or (lambda i: None)
+    if ray_address is not None:
+        with connect(ray_address) as ray:
+            task = ray.remote(num_cpus=1)(fn)
+            refs = [task.remote(*a) for a in args]
+            for i, ref in enumerate(refs):
+                try:
+                    ray.get(ref)
+                except Exception as err:
+                    cause = user_error(err)
+                    if cause is not None:
+                        raise cause from None
+                    errors.append(f"{labels[i]}: {type(err).__name__}: {err}")
+                done(i)
+    elif workers <= 1:
+        for i, a in enumerate(args):
             try:
-                ray.get(ref)
+                fn(*a)
+            except UserError:
+                raise
             except Exception as err:
-                cause = user_error(err)
-                if cause is not None:
-                    raise cause from None
-                errors.append(f"level {level}: {type(err).__name__}: {err}")
-        return errors
+                errors.append(f"{labels[i]}: {type(err).__name__}: {err}")
+            done(i)
+    else:
+        context = multiprocessing.get_context("spawn")
+        with concurrent.futures.ProcessPoolExecutor(
+            workers, mp_context=context, initializer=_worker_init
+        ) as pool:
+            futures = {pool.submit(fn, *a): i for i, a in enumerate(args)}
+            try:
+                for future in concurrent.futures.as_completed(futures):
+                    err = future.exception()
+                    if isinstance(err, UserError):
+                        raise err
+                    if err is not None:
+                        errors.append(f"{labels[futures[future]]}: {type(err).__name__}: {err}")
+                    done(futures[future])
+            except BaseException:
+                pool.shutdown(cancel_futures=True)  # what has not started never starts
+                raise
+    return errors
 
 
 def sweep_rows(session: Session) -> dict[str, list[dict]]:
@@ -534,6 +553,6 @@ def sweep_rows(session: Session) -> dict[str, list[dict]]:
     out: dict[str, list[dict]] = {}
     for cell in session.cells():
         result = cell.result
-        if result is not None:
+        if result is not None and "level" in cell.params:  # not the head scan's closed-loop arms
             out.setdefault(cell.sweep, []).append(result | {"checkpoint": cell.params["checkpoint"]})
     return {name: sorted(rows, key=lambda r: r["level"]) for name, rows in sorted(out.items())}

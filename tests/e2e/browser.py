@@ -130,7 +130,8 @@ def click_button(page, text: str) -> None:
 
 
 def check(page, label: str) -> None:
-    page.locator(f"label:text-is('{label}')").first.click()
+    """Click the checkbox labelled `label` (matched as a whole; `:text-is()` misses labels with a hyphen)."""
+    page.locator("label").filter(has_text=re.compile(f"^{re.escape(label)}$")).first.click()
 
 
 def select(page, label: str, option: str) -> None:

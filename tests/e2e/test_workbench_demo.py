@@ -5,7 +5,9 @@ What a researcher does first, and what must hold while doing it:
 - each client has its own view: one client's scrubbing, episode and head group never move the other's;
 - the status line says what is on screen (no "analysed" without overlays; queued / analysing with progress);
 - the skill probe and a t-SNE click run on the shipped model (its 3 camera slots, 2 cameras in the data);
-- a sweep runs as a listed job while scrubbing and an export go on, and it can be cancelled.
+- a sweep runs as a listed job while scrubbing and an export go on, and it can be cancelled;
+- a head scan, an attribution with its randomisation check and an SAE run from their tabs, and the SAE steers the
+  what-if.
 Screenshots of each tab go to test-artifacts/e2e-demo/.
 """
 
@@ -61,6 +63,19 @@ def fill(page, label: str, text: str) -> None:
     )
 
 
+def select_first_feature(page) -> None:
+    """Pick the first feature (after "none") of the what-if's "SAE feature" dropdown."""
+    page.evaluate(
+        """() => {
+          const l = [...document.querySelectorAll('label')].find(l => l.textContent.trim() === 'SAE feature');
+          let row = l, input = null;
+          for (let i = 0; row && !input && i < 6; i++, row = row.parentElement) input = row.querySelector('input');
+          input.click();
+        }"""
+    )
+    page.get_by_role("option").filter(has_not_text="none").first.click()
+
+
 def status_contradicts_screen(page) -> str | None:
     """Why the frame line and the analysis lines disagree, or None: an analysed episode shows its overlay, and a
     frame shown without an overlay is not among the frames the status says have one (the analysis goes on
@@ -73,7 +88,7 @@ def status_contradicts_screen(page) -> str | None:
         if "analysed (" in primary:
             return f"{primary!r} but frame {frame} shows {drawn!r}"
         runs = re.search(r"overlays on frames? ([^)]*)\)", primary)
-        for run in (runs.group(1).split(" and ")[0].split(", ") if runs else []):
+        for run in runs.group(1).split(" and ")[0].split(", ") if runs else []:
             lo, _, hi = run.partition("-")
             if int(lo) <= frame <= int(hi or lo):
                 return f"{primary!r} but frame {frame} shows {drawn!r}"
@@ -199,6 +214,53 @@ def test_demo_two_clients_every_tab(tmp_path):
         browser.wait_text(a, "episode 3 · frame 7 / ")
         a.screenshot(path=ARTIFACTS / "11_tsne_jump.png")
         assert shown(b)[:2] == (1, 2)  # the jump moved a only
+
+        # knockout scan of the episode on screen (every 20th frame), then a heat-map cell's numbers
+        browser.click_tab(a, "Head scan")
+        browser.step_slider(a, "Frame stride", 12)
+        browser.click_button(a, "Run head scan")
+        browser.wait_text(a, "head scan done: mode zero, ", timeout=240)
+        assert "(stride 20) of episode 3" in a.inner_text("body")
+        a.wait_for_function(
+            "() => [...document.querySelectorAll('.js-plotly-plot')].some(d => d.__wbHeadScan)"
+        )
+        a.evaluate(
+            """() => [...document.querySelectorAll('.js-plotly-plot')].find(d => d.__wbHeadScan)
+                 .emit('plotly_click', {points: [{customdata: [1, 4]}]})"""
+        )
+        browser.wait_text(a, "layer 1 head 4")
+        a.screenshot(path=ARTIFACTS / "12_head_scan.png")
+
+        # attribution of the frame on screen, with the model-randomisation check
+        browser.click_tab(a, "Attribution")
+        browser.select(a, "Attribution method", "gxi")
+        browser.check(a, "Model-randomisation check")
+        browser.click_button(a, "Attribute this frame")
+        browser.wait_text(a, "attribution done: episode 3 frame 7, gxi", timeout=180)
+        browser.wait_text(a, "model-randomisation check ")
+        assert browser.image_src(a, "front · gxi · episode 3 frame 7") is not None
+        assert "token strip:" in a.inner_text("body")
+        a.screenshot(path=ARTIFACTS / "13_attribution.png")
+
+        # a small SAE on the skill heads of two episodes; its top frame; steering it in what-if
+        browser.click_tab(a, "Features")
+        fill(a, "SAE episodes", "2")
+        fill(a, "SAE steps", "200")
+        browser.click_button(a, "Train SAE")
+        browser.wait_text(a, "trained SAE skill.", timeout=300)
+        browser.wait_text(a, "feature ")
+        top = re.search(r"#1: episode (\d+) frame (\d+)", a.inner_text("body"))
+        assert top, a.inner_text("body")[-2000:]
+        browser.click_button(a, "#1")
+        browser.wait_text(a, f"episode {top.group(1)} · frame {top.group(2)} / ")
+        a.screenshot(path=ARTIFACTS / "14_features.png")
+        browser.click_tab(a, "What if")
+        browser.select(a, "Zero head group", "none")
+        select_first_feature(a)
+        fill(a, "Steer value", "5")
+        browser.click_button(a, "Recompute action chunk")
+        browser.wait_text(a, "edits: SAE feature ", timeout=60)
+        a.screenshot(path=ARTIFACTS / "15_whatif_sae.png")
         b.close()
         browser.wait_text(a, "1 client connected")
     assert external == []
