@@ -343,7 +343,8 @@ def _report_sections(rep) -> None:
     rep.add_argument(
         "--attribution-mode",
         choices=ATTRIBUTION_MODES,
-        help="through the whole Euler loop (sample, the default) or one denoise step (cheaper)",
+        help="one denoise step, x0 at t=1 (step, the default: cheap and complete at 32 IG nodes) or the "
+        "whole Euler loop (sample: the executed chunk; 128 nodes were needed for 1%% completeness on the demo)",
     )
     rep.add_argument(
         "--attribution-ig-steps", type=positive_int, help=f"IG nodes (default {DEFAULT_IG_STEPS})"

@@ -58,6 +58,8 @@ HEADSCAN_STRIDE = 8  # the demo's 617 frames -> 80 scanned
 SAE_DEFAULTS = {"width": 64, "k": 4, "steps": 400}  # small: the demo's SAE trains in seconds
 TOP_HEADS, TOP_FEATURES, TOP_TOKENS = 10, 5, 5
 
+COMPLETENESS_LIMIT = 0.01  # an IG completeness error the page calls out
+
 
 @dataclasses.dataclass(frozen=True)
 class Sections:
@@ -73,7 +75,7 @@ class Sections:
     headscan_scenes: int | None = None
     attribution: str | None = "ig"
     attribution_frames: tuple[int, ...] | None = None
-    attribution_mode: str = "sample"
+    attribution_mode: str = "step"  # complete to ~0.1% at 32 nodes; "sample" needed ~128 on the demo
     attribution_ig_steps: int = DEFAULT_IG_STEPS
     sae_place: str | None = "skill"
     sae_width: int = SAE_DEFAULTS["width"]
@@ -859,6 +861,13 @@ def _attribution_html(at: dict, label: str, out: Path, figure: str) -> str:
             "<p>completeness_error = |attribution_sum - (target - baseline_target)| / |target - baseline_target|"
             " (integrated gradients: 0 up to the quadrature's error).</p>"
         )
+        worst = max((r["completeness_error"] for r in at["frames"]), default=0.0)
+        if worst > COMPLETENESS_LIMIT:
+            parts.append(
+                f"<p><strong>completeness is off by {worst:.1%} (over {COMPLETENESS_LIMIT:.0%}): the attributions "
+                f"do not add up to the target's change; rerun with more --attribution-ig-steps than "
+                f"{at['ig_steps']}, or with --attribution-mode step.</strong></p>"
+            )
     parts.append(
         _img(out, figure, f"{label}: attribution over the cameras, the instruction tokens and state")
     )

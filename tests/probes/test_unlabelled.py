@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from probes.cli import probe_main, sweep_main
-from probes.report import build_report
+from probes.report import Sections, build_report
 from tests.e2e.builders import checkpoints, synthetic_dataset
 
 NO_MASKS = "no object masks in this dataset (observation.object_mask.front, observation.object_mask.wrist)"
@@ -30,10 +30,18 @@ def dataset(tmp_path, annotations):
     return synthetic_dataset(tmp_path / "data", episodes=3, length=6, annotations=annotations)
 
 
+# the issue-19 sections, light (one scanned frame per episode, IG of one step, a small SAE): they need no labels
+# but the SAE's correlations, which these tests check are left out and said so
+LIGHT = Sections(headscan_stride=7, attribution_frames=(1,), attribution_mode="step", attribution_ig_steps=8,
+                 sae_width=16, sae_k=2, sae_steps=50)  # fmt: skip
+SAE_ONLY = Sections(headscan=None, attribution=None, sae_width=16, sae_k=2, sae_steps=50)
+OFF = ["--headscan", "off", "--attribution", "off", "--sae-place", "off"]
+
+
 def test_report_without_annotations_names_the_columns_and_ranks_heads_without_labels(ckpts, tmp_path, capsys):
     guided, pi0 = ckpts
     data = dataset(tmp_path, False)
-    results = build_report(guided, data, tmp_path / "out", compare=pi0, progress=False)
+    results = build_report(guided, data, tmp_path / "out", compare=pi0, progress=False, sections=LIGHT)
     on_disk = json.loads((tmp_path / "out" / "results.json").read_text())
     json.dumps(on_disk, allow_nan=False)  # every number finite: no NaN standing in for a missing label
     html = (tmp_path / "out" / "report.html").read_text()
@@ -59,6 +67,10 @@ def test_report_without_annotations_names_the_columns_and_ranks_heads_without_la
             assert 0.0 < row["entropy"] <= math.log(2 * 16 + 48 + 1 + 10)
         assert [g["group"] for g in model["attention"]["per_group"]][:2] == ["object", "skill"]
         assert (tmp_path / "out" / model["figures"]["heads"]).stat().st_size > 1000
+        # the causal sections need no labels; the SAE's label correlations are left out with their sentences
+        assert model["headscan"]["rows"] and model["attribution"]["frames"]
+        assert model["sae"]["missing"]["skill"] == NO_SKILL and model["sae"]["missing"]["object"] == NO_MASKS
+        assert "skill" not in model["sae"]["top_features"] and "object_mass" not in model["sae"]["top_features"]
     guided_model, pi0_model = results["models"]["A"], results["models"]["B"]
     assert guided_model["skill_head"] == {"missing": NO_SKILL}
     assert pi0_model["skill_head"] is None  # no skill head: nothing to score, no label involved
@@ -75,7 +87,7 @@ def test_report_without_annotations_names_the_columns_and_ranks_heads_without_la
     assert "Heads ranked by attention entropy over the joint keys, lowest first" in html
     # the console script says the same in its summary line (reading the records back from the session)
     args = ["report", "--ckpt", str(guided), "--data", str(data), "--out", str(tmp_path / "cli"), "--quiet"]
-    assert probe_main([*args, "--session", str(tmp_path / "out" / "session")]) == 0
+    assert probe_main([*args, *OFF, "--session", str(tmp_path / "out" / "session")]) == 0
     line = capsys.readouterr().out.splitlines()[0]
     assert line.startswith(f"A all: {NO_MASKS}, heads ranked by attention entropy"), line
 
@@ -83,7 +95,8 @@ def test_report_without_annotations_names_the_columns_and_ranks_heads_without_la
 def test_report_with_masks_but_no_skill_ids(ckpts, tmp_path):
     guided, _ = ckpts
     data = dataset(tmp_path, ["mask"])
-    model = build_report(guided, data, tmp_path / "out", progress=False)["models"]["A"]
+    model = build_report(guided, data, tmp_path / "out", progress=False, sections=SAE_ONLY)["models"]["A"]
+    assert set(model["sae"]["missing"]) == {"skill"} and "object_mass" in model["sae"]["top_features"]
     assert model["missing"] == {"skill": NO_SKILL, "depth": NO_DEPTH}
     assert model["head_ranking"]["by"] == "object mass inside the mask, highest first"
     assert model["head_ranking"]["because"] is None
@@ -97,7 +110,8 @@ def test_report_with_masks_but_no_skill_ids(ckpts, tmp_path):
 def test_report_with_skill_ids_but_no_masks(ckpts, tmp_path):
     guided, _ = ckpts
     data = dataset(tmp_path, ["skill"])
-    model = build_report(guided, data, tmp_path / "out", progress=False)["models"]["A"]
+    model = build_report(guided, data, tmp_path / "out", progress=False, sections=SAE_ONLY)["models"]["A"]
+    assert set(model["sae"]["missing"]) == {"object"} and "skill" in model["sae"]["top_features"]
     assert model["missing"] == {"object": NO_MASKS, "depth": NO_DEPTH}
     assert model["grounding"] == {"missing": NO_MASKS}
     assert model["head_ranking"]["because"] == NO_MASKS
