@@ -132,6 +132,20 @@ def submit_checked(
     return ui.submit(name, lambda handle: job(handle, values), key=key, result=result)
 
 
+def telling(read: Callable[[], Any], markdown) -> Callable[[], Any]:
+    """`read` for `submit_checked` whose refusal (UserError) is also written into the panel's `markdown`, beside
+    the status line where `submit_checked` tells it."""
+
+    def checked():
+        try:
+            return read()
+        except UserError as err:
+            markdown.content = plain(err)
+            raise
+
+    return checked
+
+
 _CLICK_SCRIPT = """
 (function () {
   function textInput() {

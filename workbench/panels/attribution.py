@@ -15,7 +15,6 @@ import plotly.graph_objects as go
 
 from guidedvla.errors import UserError
 from workbench import inputs, overlay
-from workbench.panels.headscan import told
 from workbench.render import DISPLAY_SIZE
 
 TITLE = "Attribution"
@@ -151,7 +150,7 @@ class AttributionPanel:
             lambda _: inputs.submit_checked(
                 ui,
                 lambda v: f"attribution ({v[3]['method']}) of episode {v[0]} frame {v[1]}",
-                told(self._read, self.result),
+                inputs.telling(self._read, self.result),
                 self._compute,
                 key="attribution",
                 result=self.result,

@@ -115,7 +115,7 @@ class HeadScanPanel:
             lambda _: inputs.submit_checked(
                 ui,
                 lambda v: f"head scan ({v[1]['mode']}, every {v[1]['stride']} frames)",
-                told(self._read, self.result),
+                inputs.telling(self._read, self.result),
                 self._scan,
                 key="headscan",
                 result=self.result,
@@ -125,7 +125,7 @@ class HeadScanPanel:
             lambda _: inputs.submit_checked(
                 ui,
                 lambda v: f"closed loop ({v[1]['cells']}, top {v[1]['top_k']})",
-                told(self._read_loop, self.closed_result),
+                inputs.telling(self._read_loop, self.closed_result),
                 self._closed_loop,
                 key="headscan-closed-loop",
                 result=self.closed_result,
@@ -344,20 +344,6 @@ def heatmap(result: dict) -> go.Figure:
         margin={"l": 50, "r": 10, "t": 40, "b": 50},
     )
     return fig
-
-
-def told(read, markdown):
-    """`read`, whose refusal (UserError) is also written in the panel's `markdown` (submit_checked tells it in
-    the status line)."""
-
-    def checked():
-        try:
-            return read()
-        except UserError as err:
-            markdown.content = inputs.plain(err)
-            raise
-
-    return checked
 
 
 def build(ui) -> HeadScanPanel:
