@@ -72,14 +72,40 @@ def test_probe_report_on_an_official_folder_measures_the_object_heads_in_the_ori
     assert err.startswith(f"error: official GuidedVLA checkpoint {bare} cannot read data: no PaliGemma tokenizer")
     assert "--tokenizer PATH" in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
 
-    assert probe_main([*args, "--tokenizer", str(tokenizer), "--out", str(tmp_path / "report")]) == 0
+    # the issue-19 sections, light: the head scan (a branch in every layer, over 3 x 224 px) has its own test at
+    # one denoising step below; gradient x input of one step (IG's 3 x 8 gradients through SigLIP at 224 px took
+    # 157 s here); a small SAE
+    light = ["--headscan", "off", "--attribution", "gxi", "--attribution-mode", "step"]
+    light += ["--sae-width", "16", "--sae-k", "2", "--sae-steps", "50"]
+    assert probe_main([*args, *light, "--tokenizer", str(tokenizer), "--out", str(tmp_path / "report")]) == 0
     results = json.loads((tmp_path / "report" / "results.json").read_text())
+    attribution, sae = results["models"]["A"]["attribution"], results["models"]["A"]["sae"]
+    assert attribution["randomisation"]["verdict"] and set(attribution["frames"][0]["totals"]) >= {"language"}
+    assert sae["place"].startswith("skill.") and sae["fm_loss"]["sae"] > 0
     grounding = results["models"]["A"]["grounding"]
     places = {(r["layer"], r["head"]): r["place"] for r in grounding["per_head"] if r["group"] == "object"}
     assert {(layer, h): f"expert.{layer}.attn" for layer in GUIDED for h in (0, 1)}.items() <= places.items()
     assert grounding["object"]["heads"] == [0, 1] and grounding["object"]["layers"] == list(GUIDED)
     per_layer = {r["layer"]: r["places"] for r in grounding["per_layer"]}
     assert all(per_layer[layer] == [f"expert.{layer}.attn", f"expert.{layer}.branch"] for layer in GUIDED)
+
+
+def test_the_head_scan_knocks_out_the_official_branch_heads_one_by_one(official, tmp_path):
+    """Mode pi0 on an official checkpoint (a branch in every expert layer): one cell per branch head, and each
+    group's cell over the guided layers; one frame at one denoising step keeps it cheap."""
+    from probes.headscan import scan
+    from sessions import Session
+
+    data, folder, _, _ = official
+    session = Session.open(tmp_path / "session", create=True)
+    model = extract.load_model(session, folder)
+    frames = extract.open_frames(data, model)
+    result = scan(model, frames, session, episodes=[0], stride=LENGTH, num_steps=1, mode="pi0", workers=0)
+    depth, heads = model.config.expert.depth, model.config.expert.num_heads
+    assert result["frames"] == 1 and len(result["rows"]) == depth * heads
+    assert {g["group"] for g in result["groups"]} >= {"object", "depth"}
+    assert all(np.isfinite(r["to_original"]["mean"]) for r in result["rows"])
+    assert max(r["to_original"]["mean"] for r in result["rows"]) > 0  # a branch head the chunk reads
 
 
 def test_the_workbench_opens_an_official_folder_with_its_overlays_on_the_supervised_heads(official, tmp_path):

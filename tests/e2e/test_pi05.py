@@ -80,9 +80,22 @@ def test_probe_report_on_a_tiny_pi05_reads_the_action_queries_as_its_record_rows
     data, guided, plain = pi05
     out = tmp_path / "report"
     args = ["report", "--ckpt", str(guided), "--compare", str(plain), "--data", str(data), "--out", str(out)]
-    assert probe_main([*args, "--capture-steps", "first", "--quiet"]) == 0
+    light = [
+        "--headscan-stride",
+        "40",
+        "--attribution-ig-steps",
+        "8",
+        "--sae-width",
+        "16",
+        "--sae-steps",
+        "50",
+    ]
+    assert probe_main([*args, *light, "--capture-steps", "first", "--quiet"]) == 0
     results = json.loads((out / "results.json").read_text())
     model_a = results["models"]["A"]
+    # the issue-19 sections on a model with no state token: no state part in the attribution
+    assert model_a["headscan"]["rows"] and "state" not in model_a["attribution"]["frames"][0]["totals"]
+    assert model_a["sae"]["variance_explained"]["train"] > 0
     assert model_a["grounding"]["object"]["heads"] == [0, 1] and model_a["grounding"]["per_head"]
     assert model_a["skill_probe"]["rows"] and model_a["skill_head"]["frames"] > 0
     assert results["models"]["B"]["grounding"]["per_group"]
