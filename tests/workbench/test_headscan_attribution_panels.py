@@ -88,7 +88,7 @@ def test_a_scan_fills_the_heat_map_with_the_scans_numbers_and_a_second_reads_the
     assert panel.details.content == "Head (layer:head) takes two whole numbers, e.g. 2:5"
 
 
-def test_pi0_mode_is_not_offered_on_a_plain_pi0_and_a_crafted_pi0_is_refused(setup):
+def test_pi0_mode_is_refused_on_a_plain_pi0_and_the_top_head_rolls_out_paired_from_the_panel(setup):
     wb, ui = page(setup, 1, "pi0-session")
     try:
         panel = ui.panels["headscan"]
@@ -103,6 +103,19 @@ def test_pi0_mode_is_not_offered_on_a_plain_pi0_and_a_crafted_pi0_is_refused(set
         click(ui, panel.closed)
         assert panel.closed_result.content.startswith("run the head scan first")
         assert len(ui.jobs.jobs()) == jobs  # nothing was run
+        # after a scan: the top head in closed loop on one scene of "push" (2 env steps), paired with the original
+        panel.mode.value, panel.stride.value = "zero", LENGTH
+        click(ui, panel.run)
+        panel.top_k.value, panel.scenes.value, panel.cells.value, panel.max_steps = 1, 1, "top", 2
+        click(ui, panel.closed)
+        (row,) = panel.loop["rows"]
+        top = panel.scanned["rows"][0]
+        assert (row["layer"], row["head"], row["scenes"]) == (top["layer"], top["head"], 1)
+        said = panel.closed_result.content
+        assert said.startswith(
+            "closed loop done: 1 head and 0 head groups of the zero scan, 1 scene per task"
+        )
+        assert f"| layer {top['layer']} head {top['head']} ({top['group']}) | 1 |" in said
     finally:
         wb.close()
         wb.server.stop()
