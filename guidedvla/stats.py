@@ -1,9 +1,11 @@
 """Paired binary outcomes: two arms (checkpoints, a checkpoint and an intervention, two sweep levels) run on the
 same scenes with the same noise, so per scene the pair (a, b) of successes differs only by what the arms do.
 
-`paired(a, b)` gives both rates, the difference b - a with a 95% Wald interval on the per-scene differences, the
-discordant counts (a only, b only), the exact two-sided McNemar p-value, and a power line: the scenes needed to
-resolve a difference at the observed discordance (`scenes_needed`). Pairing removes the scene-to-scene spread
+`paired(a, b)` gives both rates, the difference b - a with a 95% interval (Agresti-Min: Wald after adding 1/2 to
+each cell of the paired 2x2 table, which keeps its coverage at small n where the plain Wald interval collapses to a
+point with no or one-sided discordance), the discordant counts (a only, b only), the exact two-sided McNemar
+p-value, and a power line: the scenes needed to resolve a difference at the observed discordance
+(`scenes_needed`). Pairing removes the scene-to-scene spread
 that dominates two independent rates: a scene one arm solves the other usually solves too, and only the
 discordant scenes carry information about the difference.
 """
@@ -46,7 +48,8 @@ def scenes_needed(discordant: float, difference: float) -> int | None:
 
 def paired(a: Sequence[bool], b: Sequence[bool], resolve: float = RESOLVE) -> dict:
     """The paired comparison of outcomes `a` and `b` (one pair per scene, in the same order): n, both rates,
-    `difference` {mean, ci95} of b - a (Wald on the per-scene differences, clipped to [-1, 1]), the discordant
+    `difference` {mean, ci95} of b - a (Agresti & Min 2005: the Wald interval of the table with 1/2 added to each
+    cell, clipped to [-1, 1]; `mean` is the observed difference), the discordant
     counts `a_only` / `b_only`, `mcnemar_p`, `scenes_needed` to resolve `resolve` at the observed discordance, and
     `power`, that line in words."""
     if len(a) != len(b) or not len(a):
@@ -55,7 +58,9 @@ def paired(a: Sequence[bool], b: Sequence[bool], resolve: float = RESOLVE) -> di
     a_only = sum(bool(x) and not y for x, y in zip(a, b, strict=True))
     b_only = sum(bool(y) and not x for x, y in zip(a, b, strict=True))
     diff = (b_only - a_only) / n
-    se = math.sqrt(max(0.0, (a_only + b_only) / n - diff**2) / n)
+    n12, n21, m = a_only + 0.5, b_only + 0.5, n + 2  # Agresti-Min: 1/2 added to each of the 4 cells
+    centre = (n21 - n12) / m
+    se = math.sqrt(max(0.0, (n12 + n21) - (n21 - n12) ** 2 / m)) / m
     discordant = (a_only + b_only) / n
     needed = scenes_needed(discordant, resolve)
     if needed is None:
@@ -71,7 +76,7 @@ def paired(a: Sequence[bool], b: Sequence[bool], resolve: float = RESOLVE) -> di
         "n": n,
         "a": sum(map(bool, a)) / n,
         "b": sum(map(bool, b)) / n,
-        "difference": {"mean": diff, "ci95": [max(-1.0, diff - Z95 * se), min(1.0, diff + Z95 * se)]},
+        "difference": {"mean": diff, "ci95": [max(-1.0, centre - Z95 * se), min(1.0, centre + Z95 * se)]},
         "a_only": a_only,
         "b_only": b_only,
         "mcnemar_p": mcnemar_p(a_only, b_only),

@@ -683,7 +683,8 @@ def closed_loop(
 
     def compare(cell: Cell) -> dict:
         arm = states[cell]["result"]
-        assert arm["scenes"] == base["scenes"], "arms of one closed loop run the same scenes"
+        if arm["scenes"] != base["scenes"]:
+            raise RuntimeError("the arms of one closed loop ran different scenes: their pairing is broken")
         s = paired(base["success"], arm["success"])
         return {
             "scenes": s["n"],
@@ -706,7 +707,7 @@ def closed_loop(
         "episodes_per_task": episodes,
         "max_steps": max_steps,
         "cells": cells,
-        "interval": "95% Wald interval of the paired per-scene difference; exact two-sided McNemar p",
+        "interval": "95% Agresti-Min interval of the paired difference; exact two-sided McNemar p",
         "rows": rows,
         "groups": group_rows,
         "timing": {

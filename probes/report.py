@@ -384,7 +384,7 @@ def headscan_section(
     if sections.headscan_top_k is not None:
         result["closed_loop"] = headscan.closed_loop(
             model, frames, result, session=session, top_k=sections.headscan_top_k,
-            episodes=sections.headscan_scenes, cells="both",
+            episodes=sections.headscan_scenes, cells="both", workers=0,  # the model loaded here, no copies
         )  # fmt: skip
     folder = out / f"headscan_{label}"
     _, png = headscan.write(result, folder)
@@ -650,8 +650,10 @@ def check_sections(model: Pi0Model, frames, sections: Sections, keyframe_episode
         headscan.cells(model, sections.headscan)  # its own sentence for --headscan pi0 on a plain pi0
         if sections.headscan_top_k is not None:
             from guidedvla.rollout import check_suite_fit
+            from probes.sweep import dataset_tasks
 
             check_suite_fit(frames_processor(frames))
+            dataset_tasks(frames.source)  # the closed loop rolls out the dataset's suite tasks
     if sections.attribution_frames and keyframe_episode in frames.episodes:
         T = len(frames.episode_items(keyframe_episode))
         bad = [t for t in sections.attribution_frames if t >= T]
@@ -693,13 +695,17 @@ def build_report(
     dataset_id = session.bind_dataset(data.root)
     if keyframe_episode is None:
         keyframe_episode = episodes[0] if episodes else 0
+    sections = sections or Sections()
+    checkpoints = [(label, path) for label, path in (("A", checkpoint), ("B", compare)) if path is not None]
+    for _, path in checkpoints:  # what the sections ask of B said before A's extraction, not after it
+        model = load_model(session, resolve(path), tokenizer, device, dtype)
+        check_sections(model, open_frames(data, model), sections, keyframe_episode)
     models = {}
-    for label, path in (("A", checkpoint), ("B", compare)):
-        if path is not None:
-            models[label] = analyse(
-                label, path, data, session, out, spec, step, episodes, keyframe_episode, tsne_method, progress,
-                tokenizer, device, dtype, sections or Sections(),
-            )  # fmt: skip
+    for label, path in checkpoints:
+        models[label] = analyse(
+            label, path, data, session, out, spec, step, episodes, keyframe_episode, tsne_method, progress,
+            tokenizer, device, dtype, sections,
+        )  # fmt: skip
     sweeps = sweep_rows(session)
     sweep_figures = {name: sweep_figure(name, rows, out) for name, rows in sweeps.items()}
     results = {

@@ -4,10 +4,10 @@
 
 Episodes are paired by (variant, task, condition, seed), the variant named from each file as in
 `results_table.py` (eval_pi0.json and eval_pi0.more.json are both pi0). Only scenes present on both sides count.
-Per variant and pooled: the success of each side, the paired difference B - A with a 95% interval (Wald, on the
-per-scene differences), the discordant pairs (A only / B only) and the exact two-sided McNemar p-value, then per
-row a power line: the scenes the observed discordance needs to resolve a difference of --resolve points
-(`guidedvla.stats`, which computes all of it).
+Per variant and pooled: the success of each side, the paired difference B - A with a 95% interval (Agresti-Min:
+Wald on the paired table with 1/2 added to each cell), the discordant pairs (A only / B only) and the exact
+two-sided McNemar p-value, then per row a power line: the scenes the observed discordance needs to resolve a
+difference of --resolve points (`guidedvla.stats`, which computes all of it).
 """
 
 from __future__ import annotations

@@ -29,9 +29,13 @@ def test_paired_counts_discordant_scenes_and_states_the_power_line():
     b = [1, 0, 1, 1, 1, 1, 1, 1]
     r = paired(a, b)
     assert (r["n"], r["a"], r["b"], r["a_only"], r["b_only"]) == (8, 5 / 8, 7 / 8, 1, 3)
-    se = np.sqrt((4 / 8 - 0.25**2) / 8)
+    # Agresti-Min: 1/2 added to each cell, (1.5, 3.5) discordant of 10: centre 0.2, se sqrt(5 - 2^2/10) / 10
+    se = np.sqrt(5 - 0.4) / 10
     assert r["difference"]["mean"] == 0.25
-    assert r["difference"]["ci95"] == pytest.approx([0.25 - 1.959964 * se, 0.25 + 1.959964 * se])
+    assert r["difference"]["ci95"] == pytest.approx([0.2 - 1.959964 * se, 0.2 + 1.959964 * se])
+    # no discordance in 40 scenes is not certainty: the interval keeps a width (plain Wald gives [0, 0])
+    lo, hi = paired([1] * 34 + [0] * 6, [1] * 34 + [0] * 6)["difference"]["ci95"]
+    assert lo < -0.02 and hi > 0.02 and lo == pytest.approx(-hi)
     assert r["mcnemar_p"] == 2 * 5 / 16 and r["scenes_needed"] == scenes_needed(0.5, 0.1)
     assert f"needs {r['scenes_needed']} scenes" in r["power"] and "4 of 8 scenes" in r["power"]
     assert "no discordant scene in 2" in paired([1, 0], [1, 0])["power"]

@@ -12,11 +12,12 @@ import sys
 import pytest
 
 from guidedvla.checkpoint import save_checkpoint
+from guidedvla.model import Pi0Model
 from probes.cli import probe_main, sweep_main
 from probes.report import Sections, build_report
 from sessions import Session
 from tests.fixture_paths import REPO
-from tests.helpers import guided, perturb_weights
+from tests.helpers import MINI, guided, perturb_weights
 from tests.probes.test_probes import write_dataset
 
 
@@ -236,6 +237,12 @@ def test_report_sections_refuse_bad_flags_before_any_work_and_off_drops_them(set
         err = capsys.readouterr().err.strip()
         assert err.startswith("error: ") and words in err and "\n" not in err, (extra, err)
     assert not (tmp_path / "bad" / "session" / "cache").exists()  # refused before any extraction
+    # what a section asks of the compared checkpoint B is checked before A's extraction too
+    save_checkpoint(tmp_path / "pi0.safetensors", Pi0Model(MINI).eval())
+    compare = ["--compare", str(tmp_path / "pi0.safetensors"), "--headscan", "pi0"]
+    assert probe_main([*common, "--out", str(tmp_path / "bad"), *compare]) == 2
+    assert "this checkpoint has none (a plain" in capsys.readouterr().err
+    assert not (tmp_path / "bad" / "session" / "cache").exists()
     # every section off: the report is the attention-map one (the records read back from the first test's session)
     off = [
         "--headscan",

@@ -33,8 +33,9 @@ def test_pairs_by_scene_and_counts_discordant_pairs(tmp_path):
     out = _run(a / "eval_pi0.json", "--vs", b / "eval_pi0.json", b / "eval_pi0.more.json", "--resolve", "20")
     assert out.returncode == 0, out.stderr
     lines = out.stdout.strip().splitlines()
-    # 6 shared scenes; 0 discordant for A, 5 for B: exact two-sided p = 2 / 2^5; Wald interval clipped at 100
-    assert lines[2] == "| pi0 | 6 | 16.7 | 100.0 | +83.3 [+54, +100] | 0 / 5 | 0.062 |"
+    # 6 shared scenes; 0 discordant for A, 5 for B: exact two-sided p = 2 / 2^5; Agresti-Min interval (0.5 and
+    # 5.5 of 8): 0.625 -+ 1.96 sqrt(6 - 25/8) / 8 = [0.210, 1.040], clipped at 100
+    assert lines[2] == "| pi0 | 6 | 16.7 | 100.0 | +83.3 [+21, +100] | 0 / 5 | 0.062 |"
     # discordance 5/6, a 20-point difference: (1.96 sqrt(5/6) + 0.8416 sqrt(5/6 - 0.04))^2 / 0.04 = 161.1
     assert lines[4] == (
         "pi0: at the observed discordance (5 of 6 scenes), a 20-point difference needs 162 scenes to resolve "

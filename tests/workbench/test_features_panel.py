@@ -190,9 +190,16 @@ def test_a_crafted_feature_or_a_folder_outside_the_session_is_one_sentence(ui):
             assert inputs.submit_checked(ui, "load", panel._read_load, panel._open) is None
             assert f"{name!r} is not a name inside {ui.session.root.resolve()}" in note(ui)
             assert "\n" not in note(ui) and "Traceback" not in note(ui)
-        panel.path.value = "results"
+        panel.path.value = "results"  # inside the session, but not this checkpoint's SAEs on this dataset
         assert inputs.submit_checked(ui, "load", panel._read_load, panel._open) is None
-        assert "SAE folder 'results' holds no sae.safetensors and sae.json" in note(ui)
+        assert (
+            "SAE folder 'results' is not one of this checkpoint's SAEs on this dataset; load one under sae/"
+            in (note(ui))
+        )
+        empty = str(panel.model_folder().relative_to(ui.session.root) / "empty")
+        panel.path.value = empty
+        assert inputs.submit_checked(ui, "load", panel._read_load, panel._open) is None
+        assert f"SAE folder {empty!r} holds no sae.safetensors and sae.json" in note(ui)
         panel.k.value = 32  # k over the width: said before anything runs
         assert inputs.submit_checked(ui, "sae", panel._read_train, panel._open) is None
         assert "SAE k 32 must be at most SAE width 16; lower k or widen the SAE; nothing was run" in note(ui)

@@ -189,6 +189,12 @@ class FeaturesPanel:
         if not text:
             raise UserError("SAE folder is empty; type a folder inside the session that holds an SAE")
         folder = resolve_inside(self.ui.session.root, text)
+        own, inside = self.model_folder().resolve(), folder.resolve()
+        if own != inside and own not in inside.parents:  # its top frames index another dataset or checkpoint
+            raise UserError(
+                f"SAE folder {text!r} is not one of this checkpoint's SAEs on this dataset; load one under "
+                f"{self.model_folder().relative_to(self.ui.session.root)}"
+            )
         if not (folder / sae.SAE_FILE).is_file() or not (folder / sae.REPORT_FILE).is_file():
             raise UserError(
                 f"SAE folder {text!r} holds no {sae.SAE_FILE} and {sae.REPORT_FILE}; train an SAE first"

@@ -104,7 +104,7 @@ class HeadScanPanel:
             disabled=self.suite_error is not None,
             hint=self.suite_error or "the top k heads of the last scan knocked out in closed loop",
         )
-        self.closed_result = gui.add_markdown(self.suite_error or "")
+        self.closed_result = gui.add_markdown(inputs.plain(self.suite_error or ""))
         self.controls = inputs.Controls(mode=self.mode, stride=self.stride, scope=self.scope)
         self.loop_controls = inputs.Controls(top_k=self.top_k, scenes=self.scenes, cells=self.cells)
         self.scanned: dict | None = None  # the last scan's result (`probes.headscan.scan`)

@@ -12,9 +12,9 @@ import plotly.graph_objects as go
 from guidedvla.capture import ClampObjectMass, ControlOff, MixDepth, ScaleHeads, ShiftHeads, ShiftResidual
 from probes import sae
 from workbench import analysis, inputs, lift
+from workbench.panels.features import NO_SAE
 
 TITLE = "What if"
-NO_SAE = "train or load an SAE in Features"
 STEER_LIMIT = 1000.0  # |value| the steering input takes (in units of the place's typical activation norm)
 
 
