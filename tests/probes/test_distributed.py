@@ -74,6 +74,7 @@ def test_report_on_ray_stores_the_local_records_bit_for_bit_and_sends_only_what_
     out = root / "report"
     argv = ["report", "--ckpt", str(ckpt), "--data", str(data), "--cameras", SWAPPED, "--out", str(out)]
     argv += ["--session", str(session.root), "--capture-steps", "first", "--device", "cpu", "--quiet"]
+    argv += ["--headscan", "off", "--attribution", "off", "--sae-place", "off"]  # the records alone, counted below
     assert probe_main([*argv, "--ray", "local"]) == 0
     assert "2 episodes extracted on the Ray cluster local" in capsys.readouterr().out
     assert json.loads((out / "results.json").read_text())["models"]["A"]["grounding"]["object"]["mass"] > 0
