@@ -416,6 +416,17 @@ PRESETS["pi05"] = dataclasses.replace(PRESETS["pi0"], family="pi05", max_token_l
 PRESETS["tiny05"] = dataclasses.replace(PRESETS["tiny"], family="pi05", max_token_len=48)
 
 
+# `guidedvla eval --intervene`: what destroys each factor, run closed loop as a positive control beside the model
+INTERVENTIONS = {
+    "zero:object": "the object heads' outputs zeroed (ScaleHeads) in the guided layers",
+    "zero:skill": "the skill heads' outputs zeroed",
+    "zero:depth": "the depth heads' outputs zeroed",
+    "depth-noise:D": "the depth features replaced by D*f + (1-D)*noise (MixDepth; D in [0, 1], 0: noise alone)",
+    "branch-off": "the factor branch switched off (ControlOff): the pretrained attention alone",
+}
+
+
+
 def preset(name: str) -> Pi0Config:
     if name not in PRESETS:
         raise ValueError(f"unknown model preset {name!r}; choose one of {sorted(PRESETS)}")

@@ -7,7 +7,11 @@ and sends each worker the first `replan_every` of them. Workers render only at r
 sees no other frame), and no depth or masks.
 
 Episode i of a task uses seed `seed + i` under every condition, so conditions are compared on the same scenes.
-Eval seeds start at 100000 by default, apart from collection's (0, 1, ...).
+Eval seeds start at 100000 by default, apart from collection's (0, 1, ...). With `noise_seed`, chunk j of the scene
+with seed s is sampled from `guidedvla.noise.frame_noise(noise_seed, s, j)` whatever else runs beside it: two
+evaluations with the same seeds (two checkpoints, a checkpoint and an intervention, two sweep levels) meet the
+same flow noise on the same scene at the same replanning point (common random numbers), so their paired difference
+(`guidedvla compare`) carries only what the policies do. Without it the noise comes from torch's global RNG.
 
 A policy may define `on_batch(specs: list[EpisodeSpec])`; it is called before each `sample_actions` with the
 episode of every batch row. Real models ignore it; the expert-replay reference policy uses it to step its own
@@ -33,6 +37,7 @@ from guidedvla.atomic import atomic_write_json
 from guidedvla.data.annotate import MODEL_DIM
 from guidedvla.demo import resolve
 from guidedvla.errors import UserError
+from guidedvla.noise import ROLLOUT_NOISE, frame_noise
 from guidedvla.observation import Observation
 from guidedvla.processor import Processor, saved_processor
 from guidedvla.sim.env import SuiteEnv
@@ -243,8 +248,13 @@ def evaluate(
     max_steps: int | None = None,
     progress: bool = True,
     on_episode: Callable[[int, int], None] | None = None,
+    noise_seed: int | None = None,
 ) -> EvalResult:
     """Run `episodes` closed-loop episodes per task and condition; returns every outcome and the summary.
+
+    `noise_seed`: the flow noise of each chunk from `frame_noise(noise_seed, scene seed, chunk)`, given to
+    `policy.sample_actions(obs, noise=...)` (the policy needs pi0's `config.action_horizon` / `action_dim`);
+    None: the policy draws its own.
 
     `on_episode(done, total)` is called after each finished episode (a caller's progress; it may raise to stop
     the evaluation, which then closes its env workers and lets the exception through)."""
@@ -279,7 +289,7 @@ def evaluate(
             for w in idle:
                 spec = queue.pop()
                 pool.send(w, "reset", spec.task, spec.condition, spec.seed, max_steps)
-                slots[w] = {"spec": spec, "steps": 0}
+                slots[w] = {"spec": spec, "steps": 0, "chunks": 0}
             t0 = time.perf_counter()
             for w in idle:
                 frame, instruction, build_s, reset_s = pool.recv(w)
@@ -293,11 +303,25 @@ def evaluate(
             obs = processor.env_observation(
                 [slots[w]["frame"] for w in active], [slots[w]["instruction"] for w in active]
             )
+            noise = {}
+            if noise_seed is not None:
+                cfg = policy.config
+                noise["noise"] = torch.stack(
+                    [
+                        frame_noise(
+                            noise_seed, slots[w]["spec"].seed, slots[w]["chunks"], cfg.action_horizon,
+                            cfg.action_dim,
+                        )
+                        for w in active
+                    ]
+                )  # fmt: skip
+            for w in active:
+                slots[w]["chunks"] += 1
             t1 = time.perf_counter()
             if hasattr(policy, "on_batch"):
                 policy.on_batch([slots[w]["spec"] for w in active])
             with torch.no_grad():
-                chunk = policy.sample_actions(obs)  # the model moves it to its device (guidedvla.devices)
+                chunk = policy.sample_actions(obs, **noise)  # the model moves it to its device (guidedvla.devices)
             t2 = time.perf_counter()
             states = np.stack([slots[w]["frame"].state for w in active])  # delta actions are added to it
             actions = processor.env_action(chunk, states)[:, :replan_every]
@@ -354,8 +378,61 @@ def evaluate(
         "replan_every": replan_every,
         "workers": len(pool.conns),
         "max_steps": max_steps,
+        **({} if noise_seed is None else {"noise": ROLLOUT_NOISE, "noise_seed": noise_seed}),
     }
     return EvalResult(sorted(results, key=lambda r: r["index"]), config, timing)
+
+
+# --- interventions -------------------------------------------------------------------------------------------
+
+def parse_intervention(text: str, model) -> list:
+    """The interventions of `--intervene TEXT` (`INTERVENTIONS`, several joined by '+') for `model`; UserError
+    naming what is wrong. Depth noise is mixed with statistics measured on each policy batch (the eval has no
+    dataset), from a fixed seed."""
+    from guidedvla.capture import ControlOff, MixDepth, ScaleHeads
+    from guidedvla.config import INTERVENTIONS
+
+    out = []
+    for part in text.split("+"):
+        name, _, value = part.strip().partition(":")
+        if name == "zero" and value in ("object", "skill", "depth"):
+            if not model.guidance.enabled and value == "depth":
+                raise UserError(f"--intervene {part}: the checkpoint has no depth heads")
+            out.append(ScaleHeads(heads=value, scale=0.0, layers=model.guided_layers))
+        elif name == "depth-noise":
+            try:
+                delta = float(value)
+            except ValueError:
+                delta = float("nan")
+            if not 0.0 <= delta <= 1.0:
+                raise UserError(f"--intervene {part}: the depth mix must be a number in [0, 1]")
+            if not model.guidance.uses_depth:
+                raise UserError(f"--intervene {part}: the checkpoint reads no depth")
+            out.append(MixDepth(delta))
+        elif name == "branch-off" and not value:
+            if not model.guidance.enabled:
+                raise UserError(f"--intervene {part}: the checkpoint has no factor branch")
+            out.append(ControlOff())
+        else:
+            raise UserError(f"--intervene {part!r} is not one of {', '.join(INTERVENTIONS)}")
+    return out
+
+
+class InterventionPolicy(torch.nn.Module):
+    """A model whose `sample_actions` always applies `intervene` (how an intervention is rolled out)."""
+
+    def __init__(self, model, intervene: Sequence):
+        super().__init__()
+        self.model, self.intervene = model, list(intervene)
+
+    def __getattr__(self, name: str):
+        try:
+            return super().__getattr__(name)
+        except AttributeError:
+            return getattr(self.model, name)
+
+    def sample_actions(self, obs, noise=None, num_steps=None, capture=None, intervene=()):
+        return self.model.sample_actions(obs, noise, num_steps, capture, [*self.intervene, *intervene])
 
 
 # --- reference policies ---

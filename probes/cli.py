@@ -30,7 +30,7 @@ from guidedvla.cli import (
 from guidedvla.errors import UserError
 from probes.embed import DEFAULT_TSNE, TSNE_METHODS
 from probes.extract import ExtractSpec, extract, load_model, open_frames
-from probes.sweep import DEFAULT_LEVELS, FACTORS, SweepConfig, run_sweep
+from probes.sweep import DEFAULT_LEVELS, FACTORS, SweepConfig, run_sweep, slope_test
 from sessions import Session
 
 
@@ -526,6 +526,10 @@ def cmd_sweep(args) -> int:
                 f"level {row['level']:g}: {q['metric']} {q['value']:.3f}{control}, success {row['success']:.3f} "
                 f"[{row['ci'][0]:.3f}, {row['ci'][1]:.3f}] over {row['episodes']} episodes"
             )
+    test = slope_test(rows, seed=args.seed)
+    print(test["verdict"])
+    if test["slope"] is not None:
+        print(f"lowest vs highest quality: {test['lowest_vs_highest']['power']}")
     if args.json:
         print(json.dumps(rows))
     return 0 if all("error" not in r for r in rows) else 1

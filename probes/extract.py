@@ -60,6 +60,7 @@ from guidedvla.devices import place_model, resolve_device, resolve_dtype
 from guidedvla.errors import UserError
 from guidedvla.model import Pi0Model
 from guidedvla.model.depth import channel_stats
+from guidedvla.noise import frame_noise
 from guidedvla.processor import Processor, processor_for
 from sessions import Session, check_no_nan
 
@@ -408,13 +409,6 @@ def collate(frames: FrameDataset, items: Sequence[int]) -> TrainingBatch:
 
 
 # --- the batched pass ------------------------------------------------------------------------------------------
-
-
-def frame_noise(seed: int, episode: int, frame: int, horizon: int, action_dim: int) -> torch.Tensor:
-    """Deterministic noise [A, action_dim] of one frame."""
-    state = np.random.SeedSequence([int(seed), int(episode), int(frame)]).generate_state(2, np.uint32)
-    gen = torch.Generator().manual_seed(int(state[0]) << 31 | int(state[1]) >> 1)
-    return torch.randn(horizon, action_dim, generator=gen)
 
 
 def batch_noise(model: Pi0Model, seed: int, episode: int, frames: Sequence[int]) -> torch.Tensor:

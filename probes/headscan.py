@@ -2,7 +2,7 @@
 changes. Attention maps say where a head looks; a knockout says whether the action needs it.
 
 Open loop, on a dataset's frames: for a cell (one head of one layer, or one head group over the group layers)
-the frame's chunk is sampled with and without the knockout from the same noise (`probes.extract.frame_noise`),
+the frame's chunk is sampled with and without the knockout from the same noise (`guidedvla.noise.frame_noise`),
 so every difference is paired. Distances are RMS over the chunk's valid steps and the dataset's action dims, in
 the model's normalised action space (what `sample_actions` returns and the training target `collate(...).actions`
 holds: the checkpoint processor's normalisation): `to_original` (knocked vs original chunk) and `to_expert`
@@ -68,7 +68,7 @@ from guidedvla.model import Pi0Model
 from guidedvla.model.pi0 import PrefixCache
 from guidedvla.rollout import DEFAULT_EVAL_SEED
 from guidedvla.stats import paired
-from probes.extract import batch_noise, collate, frame_noise, frames_processor, load_model, model_id
+from probes.extract import batch_noise, collate, frames_processor, load_model, model_id
 from probes.grounding import head_groups, probe_layers
 from sessions import Session
 
@@ -518,34 +518,29 @@ def scan(
 
 
 class ScanPolicy:
-    """The model under one knockout (`cell`; None: unknocked) for closed-loop rollouts. Chunk j of the scene
-    with seed s is sampled from `frame_noise(seed, s, j)`, so every arm sees the same noise on the same scene
-    whatever it does and in whichever process it runs. `trace(i)`: a digest of every chunk episode i was given
-    (two runs of an arm that acted alike have equal traces)."""
+    """The model under one knockout (`cell`; None: unknocked) for closed-loop rollouts, evaluated with
+    `noise_seed=seed`: chunk j of the scene with seed s is sampled from `frame_noise(seed, s, j)`, so every arm sees
+    the same noise on the same scene whatever it does and in whichever process it runs. `trace(i)`: a digest of
+    every chunk episode i was given (two runs of an arm that acted alike have equal traces)."""
 
-    def __init__(self, model: Pi0Model, cell: Cell | None, mode: str, seed: int, num_steps: int, means=None):
-        self.model, self.cell, self.mode, self.seed, self.num_steps, self.means = (
-            model, cell, mode, seed, num_steps, means,
-        )  # fmt: skip
-        self.calls: dict[int, int] = {}
+    def __init__(self, model: Pi0Model, cell: Cell | None, mode: str, num_steps: int, means=None):
+        self.model, self.cell, self.mode, self.num_steps, self.means = model, cell, mode, num_steps, means
         self.specs: list = []
         self.digests: dict[int, hashlib._Hash] = {}
 
     def on_batch(self, specs) -> None:
         self.specs = list(specs)
 
+    @property
+    def config(self):
+        return self.model.config
+
     @torch.no_grad()
-    def sample_actions(self, obs, **_) -> torch.Tensor:
-        cfg = self.model.config
-        noise = []
-        for spec in self.specs:
-            j = self.calls.get(spec.index, 0)
-            self.calls[spec.index] = j + 1
-            noise.append(frame_noise(self.seed, spec.seed, j, cfg.action_horizon, cfg.action_dim))
+    def sample_actions(self, obs, noise: torch.Tensor, **_) -> torch.Tensor:
         home, obs = obs.images.device, obs.to(self.model.device)
         edits = knockout(self.model, [self.cell], len(self.specs), self.mode, self.means)
         cache = self.model.encode_prefix(obs)
-        chunk, _ = denoise(self.model, obs.state, cache, torch.stack(noise), self.num_steps, edits)
+        chunk, _ = denoise(self.model, obs.state, cache, noise, self.num_steps, edits)
         for spec, row in zip(self.specs, chunk.float().cpu().numpy(), strict=True):
             self.digests.setdefault(spec.index, hashlib.sha256()).update(row.tobytes())
         return chunk.to(home)
@@ -564,7 +559,7 @@ def arm_params(session: Session, model: Pi0Model, frames, result: dict, cell: Ce
         "tasks": list(tasks),
         "episodes": episodes,
         "seed": result["seed"],
-        "noise": "frame_noise(seed, scene seed, chunk)",
+        "noise": "frame_noise(seed, scene seed, chunk)",  # = rollout's ROLLOUT_NOISE with noise_seed=seed
         "num_steps": result["num_steps"],
         "max_steps": max_steps,
         # the policy's batch is the env workers' episodes: another batch rounds alike only to float32
@@ -597,13 +592,11 @@ def run_arm(session_root: str, checkpoint, device, dtype, processor, cell: Cell 
         started = time.perf_counter()
         model = _placed(session, checkpoint, device, dtype)
         means = None if means is None else means.to(model.device)
-        policy = ScanPolicy(
-            model, cell, params.get("mode", "zero"), params["seed"], params["num_steps"], means
-        )
+        policy = ScanPolicy(model, cell, params.get("mode", "zero"), params["num_steps"], means)
         res = rollout.evaluate(
             policy, processor, params["tasks"], episodes=params["episodes"],
             seed=DEFAULT_EVAL_SEED + params["seed"], workers=params["env_workers"],
-            max_steps=params["max_steps"], progress=False,
+            max_steps=params["max_steps"], progress=False, noise_seed=params["seed"],
         )  # fmt: skip
         arm.finish(
             {

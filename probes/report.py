@@ -48,7 +48,7 @@ from probes.extract import (
 )
 from probes.grounding import GROUPS, attention_measures, grounding, head_groups, probe_layers
 from probes.skill import fit_linear_probe, skill_features, skill_head, skill_probes
-from probes.sweep import sweep_rows
+from probes.sweep import slope_test, sweep_rows
 from sessions import Session, atomic_path, atomic_write_json, atomic_write_text
 
 RESULTS_SCHEMA = "guidedvla-probe-report/1"
@@ -721,6 +721,7 @@ def build_report(
         "session": str(session.root),
         "models": models,
         "sweeps": sweeps,
+        "sweep_slopes": {name: slope_test(rows) for name, rows in sweeps.items()},
         "figures": {"sweeps": sweep_figures},
     }
     atomic_write_json(out / "results.json", results)
@@ -1025,6 +1026,7 @@ def render_html(results: dict, out: Path) -> str:
                 for r in rows
             ]
             parts.append(f"<h3>{html.escape(name)}</h3>" + _table(table, list(table[0])))
+            parts.append(f"<p>{html.escape(results['sweep_slopes'][name]['verdict'])}</p>")
             parts.append(_img(out, results["figures"]["sweeps"][name], f"sweep {name}"))
     parts.append("</body></html>")
     return "\n".join(parts)

@@ -23,7 +23,6 @@ from __future__ import annotations
 import concurrent.futures
 import copy
 import dataclasses
-import math
 import multiprocessing
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -37,7 +36,9 @@ from guidedvla.config import GuidanceConfig
 from guidedvla.errors import UserError
 from guidedvla.model import Pi0Model
 from guidedvla.model.depth import mix_with_noise
+from guidedvla.noise import ROLLOUT_NOISE
 from guidedvla.processor import saved_processor
+from guidedvla.stats import paired
 from probes.cluster import connect, user_error
 from probes.extract import (
     ExtractSpec,
@@ -59,19 +60,10 @@ DEFAULT_LEVELS = {"object": (0.25, 0.5, 0.75, 1.0), "skill": (0.25, 0.5, 0.75, 1
 # finetune_fn(model, data_root, *, guidance, steps, batch_size, seed[, intervene]) -> fine-tuned copy
 FinetuneFn = Callable[..., Pi0Model]
 # evaluate_fn(model, *, extras, intervene, data, tasks (None: the dataset's), condition, episodes, seed
-#   [, progress]) -> {"successes": int, "episodes": int}; `progress(done, total)` (rollouts) is passed only when
-#   the caller of run_cell asked for it, so stand-ins without it still work
+#   [, progress]) -> {"successes": int, "episodes": int[, "scenes": [[task, condition, seed]], "outcomes":
+#   [bool]]} (per-scene outcomes pair the levels: `slope_test`); `progress(done, total)` (rollouts) is passed
+#   only when the caller of run_cell asked for it, so stand-ins without it still work
 EvaluateFn = Callable[..., dict]
-
-
-def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95% Wilson score interval of a success rate."""
-    if n == 0:
-        return (0.0, 1.0)
-    p = successes / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return (max(0.0, centre - half), min(1.0, centre + half))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -221,23 +213,6 @@ def measure(
     }
 
 
-class InterventionPolicy(torch.nn.Module):
-    """A model whose `sample_actions` always applies `intervene` (how an inference-time cell is rolled out)."""
-
-    def __init__(self, model: Pi0Model, intervene: Sequence):
-        super().__init__()
-        self.model, self.intervene = model, list(intervene)
-
-    def __getattr__(self, name: str):
-        try:
-            return super().__getattr__(name)
-        except AttributeError:
-            return getattr(self.model, name)
-
-    def sample_actions(self, obs, noise=None, num_steps=None, capture=None, intervene=()):
-        return self.model.sample_actions(obs, noise, num_steps, capture, [*self.intervene, *intervene])
-
-
 # what each factor's quality is measured with (`measure`)
 FACTOR_MEASURES = {
     "object": "object mass inside the mask",
@@ -285,7 +260,9 @@ def rollout_success(
 ) -> dict:
     """Closed-loop success on the built-in suite (`guidedvla.rollout.evaluate`, the checkpoint's processor) on
     `tasks`, by default the suite tasks the dataset was collected on. `progress(done, total)` is called before
-    the first rollout and after each (it may raise to stop)."""
+    the first rollout and after each (it may raise to stop). Every cell of a sweep rolls out the same scenes
+    with the same flow noise per scene and chunk (`noise_seed=seed`), so the levels' outcomes pair scene by
+    scene."""
     from guidedvla import rollout
     from guidedvla.sim.perturb import Perturbation
 
@@ -294,7 +271,7 @@ def rollout_success(
     if progress is not None:
         progress(0, len(tasks) * episodes)  # a stop asked for while the cell fine-tuned or measured
     result = rollout.evaluate(
-        InterventionPolicy(model, intervene),
+        rollout.InterventionPolicy(model, intervene),
         processor,
         tasks,
         [Perturbation.parse(condition)],
@@ -303,9 +280,15 @@ def rollout_success(
         workers=1,
         progress=False,
         on_episode=progress,
+        noise_seed=seed,
     )
     row = next(r for r in result.summary() if r["task"] == "all")
-    return {"successes": int(row["successes"]), "episodes": int(row["episodes"])}
+    return {
+        "successes": int(row["successes"]),
+        "episodes": int(row["episodes"]),
+        "scenes": [[e["task"], e["condition"], e["seed"]] for e in result.episodes],
+        "outcomes": [bool(e["success"]) for e in result.episodes],
+    }
 
 
 def default_finetune(model: Pi0Model, data: str | Path, **kwargs) -> Pi0Model:
@@ -362,6 +345,8 @@ def run_cell(
     between rollouts: the cell is then marked failed with the error "cancelled" and the exception goes on. Failed,
     not pending again: the cell's file says what happened to it, the next `claim()` retries it all the same, and
     a fine-tuned cell resumes after its saved fine-tuning."""
+    from guidedvla import rollout
+
     session = Session.open(session_root)
     cell = session.cell(config.name, cell_params(session, checkpoint, data, config, level))
     if not cell.claim():
@@ -411,7 +396,8 @@ def run_cell(
                 "success": k / n if n else 0.0,
                 "successes": k,
                 "episodes": n,
-                "ci": list(wilson(k, n)),
+                "ci": list(rollout.wilson_interval(k, n)),
+                **{key: outcome[key] for key in ("scenes", "outcomes") if key in outcome},
             }
         )
     except BaseException as err:
@@ -433,6 +419,7 @@ def cell_params(session: Session, checkpoint: str, data: str, config: SweepConfi
             "dataset": session.bind_dataset(data),
         }
         | ({"depth_noise": "dataset feature statistics"} if config.factor == "depth" else {})
+        | {"rollout_noise": ROLLOUT_NOISE}
     )
 
 
@@ -556,3 +543,65 @@ def sweep_rows(session: Session) -> dict[str, list[dict]]:
         if result is not None and "level" in cell.params:  # not the head scan's closed-loop arms
             out.setdefault(cell.sweep, []).append(result | {"checkpoint": cell.params["checkpoint"]})
     return {name: sorted(rows, key=lambda r: r["level"]) for name, rows in sorted(out.items())}
+
+
+# --- does success depend on the quality? ------------------------------------------------------------------------
+
+SLOPE_RESOLVE = 0.10  # a slope is resolved when its interval excludes 0 or is narrower than +-10 points per unit
+SLOPE_RESAMPLES = 2000
+
+
+def slope_test(rows: Sequence[dict], seed: int = 0, resamples: int = SLOPE_RESAMPLES) -> dict:
+    """The least-squares slope of closed-loop success on the measured quality across a sweep's done cells, with a
+    95% percentile interval from a paired bootstrap over scenes (one resample of the scenes applied to every
+    level, as the levels ran the same scenes with the same noise), and the paired difference between the cells of
+    lowest and highest quality (`guidedvla.stats.paired`). `resolved`: the interval excludes 0 or its half-width
+    is at most 10 points of success per unit of quality; `scenes_needed`, else, scales the scenes to reach that
+    half-width (half-width ~ 1/sqrt(scenes)). `verdict`: the result in one sentence."""
+    done = [r for r in rows if "error" not in r]
+    if len(done) < 2 or any("outcomes" not in r for r in done):
+        why = "fewer than two done cells" if len(done) < 2 else "cells without per-scene outcomes (rerun them)"
+        return {"slope": None, "verdict": f"no slope: {why}"}
+    scenes = done[0]["scenes"]
+    if any(r["scenes"] != scenes for r in done):
+        raise RuntimeError("the cells of one sweep ran different scenes: their pairing is broken")
+    q = np.array([r["quality"]["value"] for r in done], np.float64)
+    if not np.all(np.isfinite(q)) or np.ptp(q) == 0:
+        return {"slope": None, "verdict": "no slope: the measured quality did not vary across the cells"}
+    y = np.array([r["outcomes"] for r in done], np.float64)  # [levels, scenes]
+    qc = q - q.mean()
+
+    def fit(means: np.ndarray) -> np.ndarray:  # means [levels, ...] -> slope [...]
+        return np.tensordot(qc, means - means.mean(0), axes=(0, 0)) / (qc @ qc)
+
+    n = y.shape[1]
+    slope = float(fit(y.mean(1)))
+    picks = np.random.default_rng(seed).integers(0, n, (resamples, n))
+    boots = fit(y[:, picks].mean(2))  # [resamples]
+    lo, hi = (float(v) for v in np.percentile(boots, [2.5, 97.5]))
+    half = (hi - lo) / 2
+    resolved = lo > 0 or hi < 0 or half <= SLOPE_RESOLVE
+    needed = None if resolved else int(np.ceil(n * (half / SLOPE_RESOLVE) ** 2))
+    low, high = int(np.argmin(q)), int(np.argmax(q))
+    extremes = paired(done[low]["outcomes"], done[high]["outcomes"])
+    metric = done[0]["quality"].get("metric", "quality")
+    said = f"slope of success on {metric}: {100 * slope:+.1f} points per unit [{100 * lo:+.1f}, {100 * hi:+.1f}]"
+    said += f" (paired bootstrap over {n} scenes, {len(done)} cells): "
+    if lo > 0 or hi < 0:
+        said += "resolved, the interval excludes 0"
+    elif resolved:
+        said += "resolved, flat within +-10 points per unit"
+    else:
+        said += f"unresolved at {n} scenes; about {needed} would narrow it to +-10 points per unit"
+    return {
+        "slope": slope,
+        "ci95": [lo, hi],
+        "scenes": n,
+        "cells": len(done),
+        "quality": q.tolist(),
+        "resolved": resolved,
+        "scenes_needed": needed,
+        "lowest_vs_highest": extremes | {"levels": [done[low]["level"], done[high]["level"]]},
+        "interval": f"95% percentile interval, {resamples} paired bootstrap resamples of the scenes",
+        "verdict": said,
+    }

@@ -1,13 +1,13 @@
-"""Compare two eval protocols (or two checkpoints) on the same scenes: paired success, episode by episode.
+"""Compare two eval protocols (or two checkpoints) on the same scenes, per demo variant: the multi-variant form of
+`guidedvla compare`, which computes the table.
 
     .venv/bin/python scripts/paired_compare.py runs/demo5/eval_*.json --vs runs/r2/eval_*.json
 
 Episodes are paired by (variant, task, condition, seed), the variant named from each file as in
 `results_table.py` (eval_pi0.json and eval_pi0.more.json are both pi0). Only scenes present on both sides count.
-Per variant and pooled: the success of each side, the paired difference B - A with a 95% interval (Agresti-Min:
-Wald on the paired table with 1/2 added to each cell), the discordant pairs (A only / B only) and the exact
-two-sided McNemar p-value, then per row a power line: the scenes the observed discordance needs to resolve a
-difference of --resolve points (`guidedvla.stats`, which computes all of it).
+Per variant and pooled: the success of each side, the paired difference B - A with a 95% interval (Agresti-Min),
+the discordant pairs (A only / B only), the exact two-sided McNemar p-value and the power line
+(`guidedvla.stats`); then whether the sides also share each scene's flow noise.
 """
 
 from __future__ import annotations
@@ -19,45 +19,31 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 from results_table import load  # noqa: E402
 
-from guidedvla.stats import RESOLVE, paired  # noqa: E402
+from guidedvla.commands.compare import paired_table, pairing, read_results  # noqa: E402
+from guidedvla.errors import UserError  # noqa: E402
+from guidedvla.stats import RESOLVE  # noqa: E402
 
 
-def records(files: list[Path]) -> dict[tuple, bool]:
-    """{(variant, task, condition, seed): success} over the files (an episode in two files counts once)."""
-    out: dict[tuple, bool] = {}
+def records(files: list[Path]) -> tuple[list[dict], dict[tuple, bool]]:
+    """(configs, {(variant, task, condition, seed): success}) over the files (an episode in two files counts
+    once)."""
+    configs, out = [], {}
     for path in files:
         if not path.exists():
             sys.exit(f"{path} does not exist; pass result files written by `guidedvla eval`.")
+        configs.append(read_results(path)[0])
         name, _, episodes = load(path)
         for (task, condition, seed), success in episodes.items():
             out.setdefault((name, task, condition, seed), success)
-    return out
+    return configs, out
 
 
 def table(a_files: list[Path], b_files: list[Path], resolve: float = RESOLVE) -> str:
-    a, b = records(a_files), records(b_files)
-    common = sorted(set(a) & set(b))
-    if not common:
-        sys.exit("the two sides share no (variant, task, condition, seed); compare evals of the same scenes.")
-    variants = list(dict.fromkeys(k[0] for k in common))
-    groups = [(v, [k for k in common if k[0] == v]) for v in variants]
-    if len(variants) > 1:
-        groups.append(("pooled", common))
-    lines = [
-        "| variant | scenes | A | B | B - A [95%] | A only / B only | McNemar p |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    power = []
-    for name, keys in groups:
-        r = paired([a[k] for k in keys], [b[k] for k in keys], resolve)
-        diff, (lo, hi) = r["difference"]["mean"], r["difference"]["ci95"]
-        lines.append(
-            f"| {name} | {r['n']} | {100 * r['a']:.1f} | {100 * r['b']:.1f} | "
-            f"{100 * diff:+.1f} [{round(100 * lo):+d}, {round(100 * hi):+d}] | {r['a_only']} / {r['b_only']} | "
-            f"{r['mcnemar_p']:.3f} |"
-        )
-        power.append(f"{name}: {r['power']}")
-    return "\n".join([*lines, "", *power])
+    (a_configs, a), (b_configs, b) = records(a_files), records(b_files)
+    try:
+        return paired_table(a, b, lambda k: k[0], resolve) + "\n" + pairing(a_configs, b_configs)
+    except UserError as err:
+        sys.exit(str(err))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -12,6 +12,7 @@ from guidedvla.cli import (
     output_file,
     positive_int,
 )
+from guidedvla.config import INTERVENTIONS
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -45,8 +46,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--seed", type=non_negative_int, help="episode i uses seed SEED+i (default 100000)")
     p.add_argument("--max-steps", type=positive_int, help="episode horizon (default: the task's)")
+    p.add_argument(
+        "--noise-seed",
+        type=non_negative_int,
+        default=0,
+        help="chunk j of the scene with seed s starts from the flow noise frame_noise(NOISE_SEED, s, j), so two "
+        "evaluations with the same seeds meet the same noise on the same scene (`guidedvla compare`; default 0)",
+    )
+    p.add_argument(
+        "--intervene",
+        metavar="SPEC",
+        help="roll the model out under an intervention (a positive control; compare with the plain run): "
+        + "; ".join(f"{k}: {v}" for k, v in INTERVENTIONS.items())
+        + "; several joined by +",
+    )
     add_device_arguments(p)
     p.set_defaults(func=run)
+
 
 
 def run(args: argparse.Namespace) -> int:
@@ -57,6 +73,8 @@ def run(args: argparse.Namespace) -> int:
     tasks = resolve_tasks(args.suite, args.tasks)
     conditions = [NONE] + parse_conditions(args.perturb, all_levels_for_bare=True)
     policy, processor = rollout.load_policy(args.ckpt, args.tokenizer, args.device, args.dtype)
+    if args.intervene:
+        policy = rollout.InterventionPolicy(policy, rollout.parse_intervention(args.intervene, policy))
     result = rollout.evaluate(
         policy,
         processor,
@@ -67,8 +85,11 @@ def run(args: argparse.Namespace) -> int:
         replan_every=rollout.DEFAULT_REPLAN_EVERY if args.replan_every is None else args.replan_every,
         workers=rollout.DEFAULT_EVAL_WORKERS if args.workers is None else args.workers,
         max_steps=args.max_steps,
+        noise_seed=args.noise_seed,
     )
     result.config.update(ckpt=str(args.ckpt), device=args.device, dtype=args.dtype)
+    if args.intervene:
+        result.config["intervene"] = args.intervene
     result.write(args.out)
     print(result.table())
     t = result.timing

@@ -4,12 +4,16 @@ success with Wilson intervals."""
 from __future__ import annotations
 
 import json
+import re
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
 
 from guidedvla.cli import main
+from guidedvla.data.annotate import MODEL_DIM
+from guidedvla.noise import ROLLOUT_NOISE, frame_noise
 from guidedvla.processor import Processor
 from guidedvla.rollout import (
     EvalResult,
@@ -103,6 +107,40 @@ def test_more_workers_than_episodes_left_when_several_finish_in_one_round(proces
     assert result.config["workers"] == 3
 
 
+class NoiseRecorder(RandomChunkPolicy):
+    """Records, per episode, the noise `evaluate` hands each of its chunks."""
+
+    def __init__(self):
+        super().__init__()
+        self.config = SimpleNamespace(action_horizon=self.horizon, action_dim=MODEL_DIM)
+        self.given: dict[int, list[torch.Tensor]] = {}
+
+    def on_batch(self, specs):
+        self.seeds = [s.seed for s in specs]
+
+    def sample_actions(self, obs, noise=None, **_):
+        for seed, row in zip(self.seeds, noise, strict=True):
+            self.given.setdefault(seed, []).append(row)
+        return super().sample_actions(obs)
+
+
+@pytest.mark.parametrize("workers", [1, 3])
+def test_each_chunk_gets_the_noise_of_its_scene_and_index_whatever_the_batch(processor, workers):
+    """Common random numbers: chunk j of the scene with seed s starts from frame_noise(noise seed, s, j), in a
+    batch of one or of three episodes alike."""
+    policy = NoiseRecorder().eval()
+    result = evaluate(
+        policy, processor, ["button-press-topdown"], [NONE], 3, workers=workers, max_steps=5, replan_every=2,
+        progress=False, noise_seed=4,
+    )  # fmt: skip
+    assert result.config["noise_seed"] == 4 and result.config["noise"] == ROLLOUT_NOISE
+    assert sorted(policy.given) == [100_000, 100_001, 100_002]
+    for seed, chunks in policy.given.items():
+        assert len(chunks) == 3  # 5 steps at 2 per chunk
+        for j, noise in enumerate(chunks):
+            assert torch.equal(noise, frame_noise(4, seed, j, 50, MODEL_DIM))
+
+
 def test_eval_command_runs_a_saved_checkpoint_and_writes_results(processor, tmp_path, capsys):
     from guidedvla.checkpoint import save_checkpoint
     from guidedvla.config import preset
@@ -114,7 +152,8 @@ def test_eval_command_runs_a_saved_checkpoint_and_writes_results(processor, tmp_
     args = ["eval", "--ckpt", str(tmp_path / "m.safetensors"), "--tasks", "button-press-topdown"]
     args += ["--episodes", "1", "--max-steps", "5", "--out", str(out), "--workers", "1"]
     assert main(args) == 0
-    assert json.loads(out.read_text())["episodes"][0]["steps"] == 5
+    written = json.loads(out.read_text())
+    assert written["episodes"][0]["steps"] == 5 and written["config"]["noise_seed"] == 0  # the default
     assert "button-press-topdown" in capsys.readouterr().out
 
 
@@ -141,3 +180,36 @@ def test_eval_with_a_count_below_one_is_one_sentence(flag, tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert flag in err and len(err.splitlines()) == 1
     assert not (tmp_path / "r").exists()
+
+
+def test_interventions_of_eval_act_on_their_heads_and_bad_specs_are_one_sentence():
+    from guidedvla.capture import ControlOff, MixDepth, ScaleHeads
+    from guidedvla.errors import UserError
+    from guidedvla.rollout import InterventionPolicy, parse_intervention
+    from tests.helpers import MINI, guided, perturb_weights, random_observation
+
+    model = guided("all")
+    perturb_weights(model)
+    specs = parse_intervention("zero:skill+depth-noise:0.5+branch-off", model)
+    assert specs == [ScaleHeads("skill", 0.0, model.guided_layers), MixDepth(0.5), ControlOff()]
+    obs = random_observation(model.config, batch=2)
+    noise = torch.randn(2, MINI.action_horizon, MINI.action_dim, generator=torch.Generator().manual_seed(0))
+    plain = model.sample_actions(obs, noise=noise, num_steps=2)
+    same = InterventionPolicy(model, parse_intervention("depth-noise:1", model))
+    assert torch.equal(same.sample_actions(obs, noise=noise, num_steps=2), plain)  # delta 1: the features
+    zeroed = InterventionPolicy(model, parse_intervention("zero:object", model))
+    assert not torch.allclose(zeroed.sample_actions(obs, noise=noise, num_steps=2), plain, atol=1e-4)
+    assert zeroed.config is model.config  # evaluate's noise reads the wrapped model's config
+    from guidedvla.model.pi0 import Pi0Model
+
+    plain_pi0 = Pi0Model(MINI)
+    for spec, said in [
+        ("zero:heads", "is not one of zero:object"),
+        ("depth-noise:2", "must be a number in [0, 1]"),
+        ("depth-noise:x", "must be a number in [0, 1]"),
+    ]:
+        with pytest.raises(UserError, match=re.escape(said)):
+            parse_intervention(spec, model)
+    for spec in ("branch-off", "depth-noise:0", "zero:depth"):
+        with pytest.raises(UserError, match=f"--intervene {spec}: the checkpoint"):
+            parse_intervention(spec, plain_pi0)

@@ -8,12 +8,13 @@ import subprocess
 import sys
 import textwrap
 
+import numpy as np
 import pytest
 import torch
 
 from guidedvla.checkpoint import save_checkpoint
 from guidedvla.errors import UserError
-from probes.sweep import SweepConfig, control_heads, run_sweep, wilson
+from probes.sweep import SweepConfig, control_heads, run_sweep, slope_test
 from sessions import Session
 from tests.fixture_paths import REPO
 from tests.helpers import guided, perturb_weights, random_observation
@@ -68,10 +69,43 @@ def strip(rows):
     return [{k: v for k, v in r.items() if k != "checkpoint"} for r in rows]
 
 
-def test_wilson_interval_matches_hand_computation():
-    lo, hi = wilson(8, 10)
-    assert lo == pytest.approx(0.4902, abs=1e-4) and hi == pytest.approx(0.9433, abs=1e-4)
-    assert wilson(0, 0) == (0.0, 1.0)
+def _cells(quality, successes, scenes):
+    """Done sweep cells on `scenes` shared scenes: cell i solves its first successes[i] scenes."""
+    keys = [["push", "none", 100_000 + j] for j in range(scenes)]
+    return [
+        {"level": q, "quality": {"value": q, "metric": "mass"}, "scenes": keys,
+         "outcomes": [j < k for j in range(scenes)]}
+        for q, k in zip(quality, successes, strict=True)
+    ]  # fmt: skip
+
+
+def test_slope_of_success_on_quality_is_least_squares_with_a_paired_bootstrap_interval():
+    rows = _cells([0.2, 0.5, 0.8], [20, 50, 80], 100)  # success = quality: slope 1 per unit
+    test = slope_test(rows)
+    assert test["slope"] == pytest.approx(1.0) and test["resolved"] and test["scenes_needed"] is None
+    lo, hi = test["ci95"]
+    # nested successes (a scene solved at a lower level is solved above): the paired spread is small; every
+    # resample's slope lies in (0, 2)
+    assert 0.8 < lo < 1.0 < hi < 1.2
+    assert test["lowest_vs_highest"]["a_only"] == 0 and test["lowest_vs_highest"]["b_only"] == 60
+    assert "resolved, the interval excludes 0" in test["verdict"]
+    flat = slope_test(_cells([0.2, 0.8], [5, 6], 10))  # one discordant scene in ten
+    assert not flat["resolved"] and flat["ci95"][0] <= 0 <= flat["ci95"][1]
+    half = (flat["ci95"][1] - flat["ci95"][0]) / 2
+    assert (
+        flat["scenes_needed"] == int(np.ceil(10 * (half / 0.10) ** 2))
+        and "unresolved at 10 scenes" in flat["verdict"]
+    )
+
+
+def test_slope_needs_paired_cells_with_outcomes():
+    rows = _cells([0.2, 0.8], [1, 2], 4)
+    rows[1]["scenes"] = rows[1]["scenes"][::-1]
+    with pytest.raises(RuntimeError, match="pairing is broken"):
+        slope_test(rows)
+    assert slope_test(_cells([0.5, 0.5], [1, 2], 4))["verdict"].startswith("no slope: the measured quality")
+    old = [{k: v for k, v in r.items() if k != "outcomes"} for r in _cells([0.2, 0.8], [1, 2], 4)]
+    assert slope_test(old)["slope"] is None
 
 
 def test_interrupted_cell_resumes_to_the_result_of_a_straight_run_and_done_cells_never_rerun(setup):

@@ -41,6 +41,7 @@ def test_pairs_by_scene_and_counts_discordant_pairs(tmp_path):
         "pi0: at the observed discordance (5 of 6 scenes), a 20-point difference needs 162 scenes to resolve "
         "(McNemar, alpha 0.05, power 0.8)"
     )
+    assert lines[5].startswith("paired by scene only")  # these files drew their flow noise from the global RNG
 
 
 def test_sides_without_a_shared_scene_are_refused(tmp_path):
@@ -48,4 +49,4 @@ def test_sides_without_a_shared_scene_are_refused(tmp_path):
     _write(tmp_path / "eval_all.json", [True])
     out = _run(tmp_path / "eval_pi0.json", "--vs", tmp_path / "eval_all.json")
     assert out.returncode == 1 and out.stdout == ""
-    assert "share no (variant, task, condition, seed)" in out.stderr
+    assert "share no (task, condition, seed)" in out.stderr
