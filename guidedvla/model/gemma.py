@@ -193,20 +193,23 @@ def lm_prefix_forward(
     eager: bool = False,
 ) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """Run the PaliGemma LM over the prefix alone (it never attends to the suffix, so this equals the joint
-    layer's prefix half). Returns the post-RoPE K/V of every layer, [B, G, P, H]: all the suffix reads."""
+    layer's prefix half). Returns the post-RoPE K/V of every layer, [B, G, P, H]: all the suffix reads, so the
+    last layer stops at its K/V (its attention output and MLP would feed nothing)."""
     rope = rope_tables(positions, cfg.head_dim, cfg.rope_theta)
     scale = cfg.head_dim**-0.5
     cache = []
-    for layer in lm.layers:
+    for i, layer in enumerate(lm.layers):
         h = layer.input_layernorm(x)
         q, k, v, _ = layer.self_attn.qkv(h, rope)
+        cache.append((k, v))
+        if i == len(lm.layers) - 1:
+            break
         if eager:
             heads = torch.matmul(eager_probs(q, k, mask, scale), expand_kv(v, q.shape[1]))
         else:
             heads = sdpa(q, k, v, mask, scale)
         x = x + layer.self_attn.out(heads)
         x = x + layer.mlp(layer.post_attention_layernorm(x))
-        cache.append((k, v))
     return cache
 
 

@@ -124,11 +124,13 @@ class PaliGemmaWithExpert(nn.Module):
 
 @dataclasses.dataclass
 class PrefixCache:
-    """What the suffix needs from the prefix: per-layer post-RoPE K/V [B, G, P, H], validity, depth K/V."""
+    """What the suffix needs from the prefix: per-layer post-RoPE K/V [B, G, P, H], validity, depth K/V. A
+    compacted prefix also has `keys`: each joint key's index [P + Q] in the full layout (`KeyLayout`)."""
 
     kv: list[tuple[torch.Tensor, torch.Tensor]]
     pad: torch.Tensor  # [B, P]
     depth_kv: list[tuple[torch.Tensor, torch.Tensor]] | None
+    keys: torch.Tensor | None = None
 
 
 @dataclasses.dataclass
@@ -154,6 +156,9 @@ class Pi0Model(nn.Module):
         self.config = config
         self.guidance = guidance if guidance is not None else GuidanceConfig(variant="pi0")
         self.attn_impl = "sdpa"  # or "eager": every softmax explicit, as the reference computes it
+        # sample_actions leaves out the prefix tokens no row attends (`encode_prefix(compact=True)`); False: the
+        # whole key layout, as before (benchmarks/bench_eval.py measures both)
+        self.compact_prefix = True
         # training-time corruption of the depth features (the depth sweep's fine-tuning: fresh noise per batch)
         self.depth_noise: Callable[[torch.Tensor], torch.Tensor] | None = None
         we = config.expert.width
@@ -206,8 +211,12 @@ class Pi0Model(nn.Module):
                     f"for the guided layers {self.guided_layers}"
                 )
             if depth_encoder is not None and not isinstance(depth_encoder, DA3DepthEncoder):
-                raise ValueError(f"depth_source 'da3' reads a DA3DepthEncoder, not {type(depth_encoder).__name__}")
-            self.depth_module = depth_encoder or DA3DepthEncoder(g.da3, token_dim, precision=g.depth_precision)
+                raise ValueError(
+                    f"depth_source 'da3' reads a DA3DepthEncoder, not {type(depth_encoder).__name__}"
+                )
+            self.depth_module = depth_encoder or DA3DepthEncoder(
+                g.da3, token_dim, precision=g.depth_precision
+            )
             self.depth_module.da3_model.requires_grad_(False).eval()
             self.depth_token_proj = DepthKVProjector(
                 token_dim, len(self.guided_layers), ex.num_heads, ex.head_dim, bias=True
@@ -234,7 +243,7 @@ class Pi0Model(nn.Module):
         model = cls(base.config, None)
         model.load_state_dict(base.state_dict())
         model.guidance = guidance
-        model.attn_impl = base.attn_impl
+        model.attn_impl, model.compact_prefix = base.attn_impl, base.compact_prefix
         if guidance.enabled:
             model._add_guidance(depth_encoder)
         return model
@@ -292,12 +301,25 @@ class Pi0Model(nn.Module):
         pads.append(obs.token_masks)
         return torch.cat(tokens, dim=1), torch.cat(pads, dim=1)
 
-    def encode_prefix(self, obs: Observation, intervene: Sequence[Intervention] = ()) -> PrefixCache:
+    def encode_prefix(
+        self, obs: Observation, intervene: Sequence[Intervention] = (), compact: bool = False
+    ) -> PrefixCache:
         """Prefix K/V of every layer (computed once per observation) and the depth heads' K/V, on the model's
-        device (the observation may be anywhere)."""
+        device (the observation may be anywhere).
+
+        compact: leave out the prefix tokens invalid in every row (a camera masked for the whole batch,
+        language pad past the longest prompt). Equal up to float32 rounding: masked keys get probability
+        exactly 0 and positions count valid tokens only. The cache's `keys` maps its key axis back to the full
+        layout, so captures and clamps see the full layout's shapes (guidedvla.model.attention)."""
         obs = obs.to(self.device)
         embs, pad = self.embed_prefix(obs)
         positions = torch.cumsum(pad.long(), dim=1) - 1
+        keys = None
+        keep = pad.any(0)
+        if compact and keep.any() and not keep.all():
+            embs, pad, positions = embs[:, keep], pad[:, keep], positions[:, keep]
+            P, Q = keep.numel(), self.key_layout().suffix_len
+            keys = torch.cat([keep.nonzero()[:, 0], torch.arange(P, P + Q, device=keep.device)])
         kv = lm_prefix_forward(
             self.paligemma_with_expert.paligemma.model.language_model,
             self.config.lm,
@@ -306,7 +328,7 @@ class Pi0Model(nn.Module):
             positions,
             eager=self.attn_impl == "eager",
         )
-        return PrefixCache(kv=kv, pad=pad, depth_kv=self.depth_kv(obs, intervene))
+        return PrefixCache(kv=kv, pad=pad, depth_kv=self.depth_kv(obs, intervene), keys=keys)
 
     def depth_features(self, obs: Observation) -> torch.Tensor:
         """Frozen depth encoder on the primary camera (camera 0): [B, C, h, w]. DA3's per-layer features are
@@ -400,9 +422,8 @@ class Pi0Model(nn.Module):
 
         q, k, v, _ = main.qkv(h, rope)
         site = tap.site(layer_idx, "attn")
-        heads_out = attend(
-            q, torch.cat([k_pre, k], 2), torch.cat([v_pre, v], 2), mask, scale, site, all_heads, eager
-        )
+        k, v, keys = torch.cat([k_pre, k], 2), torch.cat([v_pre, v], 2), cache.keys
+        heads_out = attend(q, k, v, mask, scale, site, all_heads, eager, keys=keys)
         if site is not None:
             heads_out = site.finish_heads(heads_out)
         out = main.out(heads_out)
@@ -414,15 +435,15 @@ class Pi0Model(nn.Module):
         bk, bv = torch.cat([k_pre, bk], 2), torch.cat([v_pre, bv], 2)
         bsite = tap.site(layer_idx, "branch")
         if cache.depth_kv is None or layer_idx not in self.guided_layers:
-            bheads = attend(bq, bk, bv, mask, scale, bsite, all_heads, eager)
+            bheads = attend(bq, bk, bv, mask, scale, bsite, all_heads, eager, keys=keys)
         else:
             depth_kv = cache.depth_kv[self.guided_layers.index(layer_idx)]
             if self.guidance.variant == "mixture":
-                bheads = attend_joint_and_depth(bq, bk, bv, depth_kv, mask, scale, bsite, eager)
+                bheads = attend_joint_and_depth(bq, bk, bv, depth_kv, mask, scale, bsite, eager, keys)
             else:
                 depth_heads = self.guidance.heads("depth", cfg.num_heads)
                 bheads = attend_depth_heads_apart(
-                    bq, bk, bv, depth_kv, mask, scale, bsite, depth_heads, eager
+                    bq, bk, bv, depth_kv, mask, scale, bsite, depth_heads, eager, keys
                 )
         if bsite is not None:
             bheads = bsite.finish_heads(bheads)
@@ -522,7 +543,7 @@ class Pi0Model(nn.Module):
         B = obs.batch_size
         if noise is None:
             noise = torch.randn(B, cfg.action_horizon, cfg.action_dim)
-        cache = self.encode_prefix(obs, intervene)
+        cache = self.encode_prefix(obs, intervene, compact=self.compact_prefix)
         dt = -1.0 / num_steps
         x = noise.to(self.device, torch.float32)
         records = []
