@@ -124,13 +124,12 @@ class NoiseRecorder(RandomChunkPolicy):
         return super().sample_actions(obs)
 
 
-@pytest.mark.parametrize("workers", [1, 3])
-def test_each_chunk_gets_the_noise_of_its_scene_and_index_whatever_the_batch(processor, workers):
-    """Common random numbers: chunk j of the scene with seed s starts from frame_noise(noise seed, s, j), in a
-    batch of one or of three episodes alike."""
+def test_each_chunk_gets_the_noise_of_its_scene_and_index_whatever_the_batch(processor):
+    """Common random numbers: chunk j of the scene with seed s starts from frame_noise(noise seed, s, j),
+    whichever episodes share its batch (2 workers, 3 episodes: the third runs in a batch of one)."""
     policy = NoiseRecorder().eval()
     result = evaluate(
-        policy, processor, ["button-press-topdown"], [NONE], 3, workers=workers, max_steps=5, replan_every=2,
+        policy, processor, ["button-press-topdown"], [NONE], 3, workers=2, max_steps=5, replan_every=2,
         progress=False, noise_seed=4,
     )  # fmt: skip
     assert result.config["noise_seed"] == 4 and result.config["noise"] == ROLLOUT_NOISE
