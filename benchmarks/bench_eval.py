@@ -1,11 +1,12 @@
 """Closed-loop evaluation throughput with the tiny pi0 at random weights: env steps per second for each env
 worker count (the policy batched in the parent over every running episode, a chunk replanned every 2 steps),
 with the policy's prefix compacted (`Pi0Model.compact_prefix = True`, the default: the prefix tokens no row
-attends, the empty third camera slot and the language pad, left out) and full (False, the path before), and where
-the time goes. Runs are interleaved so load from other processes hits every setting alike; medians are printed
-with the ratio compact / full of env steps/s, policy vs env seconds, and the ratio to the first worker count.
-A policy-only line times `sample_actions` alone on an eval-like batch (8 rows of the 4 tasks' instructions, the
-third camera slot masked), both paths interleaved: the same comparison without the env's noise.
+attends, the empty third camera slot and the language pad, left out) and full (False, the key layout before;
+both stop the LM's last layer at its K/V, bitwise as before and ~1.09x on its own), and where the time goes.
+Runs are interleaved so load from other processes hits every setting alike; medians are printed with the ratio
+compact / full of env steps/s, policy vs env seconds, and the ratio to the first worker count. A policy-only
+line times `sample_actions` alone on an eval-like batch (8 rows of the 4 tasks' instructions, the third camera
+slot masked), both paths interleaved: the same comparison without the env's noise.
 
     .venv/bin/python benchmarks/bench_eval.py [--repeats 3] [--threads 1] [--workers 8] [--paths full,compact]
 """
