@@ -166,6 +166,9 @@ class GuidanceConfig:
       bias) or "da3" (Depth Anything 3 features of `da3.out_layers`, one per guided layer, one shared
       TokenMerging2D conv, projector with bias: the official depth path).
     depth_token_dim: width of the merged depth tokens (None: the expert width; official 1024).
+    detach_branch_input: the factor branch reads its layer's input detached, so the object and skill losses train
+      the branch (its projections, gate, fusion), the skill classifier and the depth projections, never the
+      shared expert below it (a demo knob: strong guidance without moving the flow-matching path).
     depth_precision: how the DA3 encoder runs: "official" (as the public code: bf16 autocast where a bf16 CUDA
       GPU is present, else fp16 autocast, also on a CPU), "float16_autocast", "bfloat16_autocast" or "float32"
       (features within ~3e-3 of fp16, 4.5x faster on a CPU).
@@ -193,6 +196,7 @@ class GuidanceConfig:
     skill_reads: Reads = "branch"
     control_layers: ControlLayers = "guided"
     branch_init: BranchInit = "copy"
+    detach_branch_input: bool = False
     depth_source: DepthSource = "tiny"
     depth_token_dim: int | None = None
     depth_precision: DepthPrecision = "official"

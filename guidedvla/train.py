@@ -52,7 +52,7 @@ OFFICIAL_SEMANTICS = {
 # TrainConfig's numbers by what they may be: counts of at least 1, amounts of at least 0, finite rates >= 0
 _COUNTS = ("batch_size", "val_every", "val_batches", "ckpt_every", "log_every")
 _AMOUNTS = ("stage1_steps", "stage2_steps", "warmup_steps", "augment_shift", "seed", "threads")
-_RATES = ("lr", "stage2_lr", "weight_decay", "grad_clip", "stage1_ema")
+_RATES = ("lr", "stage2_lr", "weight_decay", "grad_clip", "stage1_ema", "branch_lr_scale")
 _OPTIONAL = ("sample_seed", "skill_num_classes")  # None, or a whole number
 
 
@@ -70,6 +70,9 @@ class TrainConfig:
     batch_size: int = 16
     lr: float = 5e-4
     stage2_lr: float = 2e-4
+    # stage 2: the guided modules (factor branch, fusion, skill classifier, depth projections) learn at
+    # stage2_lr times this, the rest of the expert at stage2_lr
+    branch_lr_scale: float = 1.0
     warmup_steps: int = 200
     weight_decay: float = 0.01
     grad_clip: float = 1.0
@@ -255,13 +258,28 @@ def lr_at(step: int, total: int, peak: float, warmup: int) -> float:
     return peak * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
 
 
-def _optimizer(model: Pi0Model, lr: float, weight_decay: float) -> torch.optim.AdamW:
-    decay, no_decay = [], []
+# the parameters GuidedVLA adds to pi0 (what `branch_lr_scale` applies to)
+GUIDED_MODULES = ("object_branch", "zero_conv", "fusion_gate", "skill_head", "depth_branch", "depth_token_proj")
+
+
+def _optimizer(model: Pi0Model, lr: float, weight_decay: float, branch_lr_scale: float = 1.0):
+    """AdamW with decay / no-decay groups, each split into the guided modules (their `lr_scale` is
+    `branch_lr_scale`) and the rest (1); the schedule sets each group's lr to the step's rate times its scale."""
+    groups: dict[tuple[bool, bool], list] = {}
     for name, p in model.named_parameters():
         if p.requires_grad:
-            (no_decay if p.ndim < 2 or "norm" in name else decay).append(p)
+            guided = any(part in GUIDED_MODULES for part in name.split("."))
+            groups.setdefault((p.ndim < 2 or "norm" in name, guided), []).append(p)
     return torch.optim.AdamW(
-        [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}], lr=lr
+        [
+            {
+                "params": params,
+                "weight_decay": 0.0 if no_decay else weight_decay,
+                "lr_scale": branch_lr_scale if guided else 1.0,
+            }
+            for (no_decay, guided), params in sorted(groups.items())
+        ],
+        lr=lr,
     )
 
 
@@ -394,7 +412,7 @@ def run_stage(
 ) -> Pi0Model:
     """Train `model` for `steps` steps, resuming from `out/state.safetensors` when present."""
     guided = model.guidance.enabled
-    opt = _optimizer(model, peak_lr, cfg.weight_decay)
+    opt = _optimizer(model, peak_lr, cfg.weight_decay, cfg.branch_lr_scale if stage == 2 else 1.0)
     ema = Ema(model, cfg.stage1_ema) if stage == 1 and cfg.stage1_ema > 0 else None
     state_path = out / "state.safetensors"
     start = load_state(state_path, model, opt, ema) if state_path.exists() else 0
@@ -414,7 +432,7 @@ def run_stage(
         t1 = time.perf_counter()
         torch.manual_seed(hash((cfg.step_seed, stage, step)) % 2**31)  # noise and time of this step
         for group in opt.param_groups:
-            group["lr"] = lr_at(step, steps, peak_lr, cfg.warmup_steps)
+            group["lr"] = lr_at(step, steps, peak_lr, cfg.warmup_steps) * group["lr_scale"]
         terms = _loss(model, batch, action_dims, guided, cfg.bf16)
         opt.zero_grad(set_to_none=True)
         terms.total.backward()

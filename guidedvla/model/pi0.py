@@ -431,7 +431,7 @@ class Pi0Model(nn.Module):
             return out
 
         branch = attn.object_branch
-        bq, bk, bv, gate_logits = branch.qkv(h, rope)
+        bq, bk, bv, gate_logits = branch.qkv(h.detach() if self.guidance.detach_branch_input else h, rope)
         bk, bv = torch.cat([k_pre, bk], 2), torch.cat([v_pre, bv], 2)
         bsite = tap.site(layer_idx, "branch")
         if cache.depth_kv is None or layer_idx not in self.guided_layers:

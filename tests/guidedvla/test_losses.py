@@ -22,7 +22,7 @@ from guidedvla.losses import (
 )
 from guidedvla.model import ForwardOutput
 from guidedvla.observation import GuidanceTargets
-from tests.helpers import guided, random_observation
+from tests.helpers import guided, perturb_weights, random_observation
 
 # 2 cameras x 4 patches, 2 language tokens, 2 actions: keys = 8 + 2 + 1 + 2 = 13, queries = 3
 LAYOUT = KeyLayout(num_cameras=2, tokens_per_view=4, num_language=2, action_horizon=2)
@@ -162,3 +162,26 @@ def test_guidance_config_refuses_an_unknown_object_loss_and_a_non_positive_sigma
         GuidanceConfig(object_loss="gaussian")
     with pytest.raises(ValueError, match="object_sigma"):
         GuidanceConfig(object_loss="gaussian_kl", object_sigma=0.0)
+
+
+@pytest.mark.parametrize("detach", [False, True])
+def test_a_detached_branch_input_keeps_the_guidance_losses_out_of_the_shared_expert(detach):
+    """With detach_branch_input the object and skill losses train the branch and the skill classifier only:
+    the expert layers below the guided one get no gradient from them (without it they do)."""
+    model = guided("all", detach_branch_input=detach)
+    perturb_weights(model)
+    model.train()
+    obs = random_observation()
+    maps = torch.zeros(2, 3, model.config.tokens_per_view)
+    maps[:, 0, :3] = 1
+    targets = GuidanceTargets(
+        object_maps=maps,
+        object_valid=torch.ones(2, 3, dtype=torch.bool),
+        skill_soft=torch.tensor([[0.5, 0.5, 0, 0], [0, 0, 0, 1.0]]),
+    )
+    terms = training_loss(model, obs, torch.randn(2, model.config.action_horizon, 32), targets, action_dims=4)
+    (terms.object + terms.skill).backward()
+    below = model.expert_layers[0].mlp.gate_proj.weight.grad
+    assert (below is None or below.abs().sum() == 0) == detach
+    assert model.expert_layers[4].self_attn.object_branch.q_proj.weight.grad.abs().sum() > 0
+    assert model.skill_head.weight.grad.abs().sum() > 0

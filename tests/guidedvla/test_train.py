@@ -14,6 +14,7 @@ from safetensors.torch import load_file, save_file
 from guidedvla.checkpoint import load_checkpoint, save_checkpoint
 from guidedvla.config import GuidanceConfig
 from guidedvla.errors import UserError
+from guidedvla.model.pi0 import Pi0Model
 from guidedvla.train import (
     Batches,
     Ema,
@@ -24,7 +25,7 @@ from guidedvla.train import (
     train,
     train_depth_encoder,
 )
-from tests.helpers import guided
+from tests.helpers import MINI, guided
 
 
 @pytest.fixture(scope="module")
@@ -357,3 +358,17 @@ def test_a_fresh_pi05_expert_modulation_does_not_depend_on_the_time():
     dense = model.paligemma_with_expert.gemma_expert.model.layers[0].input_layernorm.dense
     cond = torch.randn(2, dense.in_features)
     assert torch.equal(dense(cond)[0], dense(cond)[1])
+
+
+def test_the_guided_modules_learn_at_branch_lr_scale_times_the_rate():
+    from guidedvla.train import _optimizer
+
+    model = guided("all")
+    opt = _optimizer(model, 1e-3, 0.01, branch_lr_scale=5.0)
+    scaled = {id(p) for g in opt.param_groups if g["lr_scale"] == 5.0 for p in g["params"]}
+    names = {n for n, p in model.named_parameters() if id(p) in scaled}
+    assert any("object_branch" in n for n in names) and "skill_head.weight" in names
+    assert not any("mlp" in n or "origin" in n for n in names)  # the pretrained expert keeps the base rate
+    assert sum(len(g["params"]) for g in opt.param_groups) == sum(p.requires_grad for p in model.parameters())
+    plain = _optimizer(Pi0Model(MINI), 1e-3, 0.01, branch_lr_scale=5.0)
+    assert [g["lr_scale"] for g in plain.param_groups] == [1.0, 1.0]  # pi0 has no guided modules
