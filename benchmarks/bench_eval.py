@@ -1,14 +1,17 @@
 """Closed-loop evaluation throughput with the tiny pi0 at random weights: env steps per second for each env
-worker count (the policy batched in the parent over every running episode, a chunk replanned every 2 steps),
-with the policy's prefix compacted (`Pi0Model.compact_prefix = True`, the default: the prefix tokens no row
-attends, the empty third camera slot and the language pad, left out) and full (False, the key layout before;
-both stop the LM's last layer at its K/V, bitwise as before and ~1.09x on its own), and where the time goes.
+worker count (a chunk replanned every 2 steps) and path, and where the time goes. Paths:
+  full     the loop before issue 16: every running episode in one lockstep batch, the full prefix
+           (`Pi0Model.compact_prefix = False`; it does stop the LM's last layer at its K/V, bitwise as before and
+           ~1.09x on its own);
+  compact  the prefix tokens no row attends (the empty third camera slot, the language pad) left out;
+  overlap  compact, with evaluate's two worker groups taking turns, one executing its chunk while the other's
+           policy call runs (the default of `guidedvla eval`).
 Runs are interleaved so load from other processes hits every setting alike; medians are printed with the ratio
-compact / full of env steps/s, policy vs env seconds, and the ratio to the first worker count. A policy-only
-line times `sample_actions` alone on an eval-like batch (8 rows of the 4 tasks' instructions, the third camera
-slot masked), both paths interleaved: the same comparison without the env's noise.
+of each path to full in env steps/s, policy vs env seconds, and the ratio to the first worker count. A
+policy-only line times `sample_actions` alone on an eval-like batch (8 rows of the 4 tasks' instructions, the
+third camera slot masked), full and compact interleaved: the same comparison without the env's noise.
 
-    .venv/bin/python benchmarks/bench_eval.py [--repeats 3] [--threads 1] [--workers 8] [--paths full,compact]
+    .venv/bin/python benchmarks/bench_eval.py [--repeats 3] [--threads 1] [--workers 8] [--paths full,compact,overlap]
 """
 
 from __future__ import annotations
@@ -31,7 +34,8 @@ from guidedvla.sim.tasks import TASKS
 from guidedvla.tokenizer import WordTokenizer
 
 TASKS_USED = ["pick-place", "button-press-topdown", "drawer-open", "push"]  # x 2 episodes: 8 workers all busy
-PATHS = {"full": False, "compact": True}  # path name -> Pi0Model.compact_prefix
+# path name -> (Pi0Model.compact_prefix, evaluate's overlap); "full" is the loop before issue 16
+PATHS = {"full": (False, False), "compact": (True, False), "overlap": (True, True)}
 
 
 def policy_only(model: Pi0Model, processor: Processor, paths: list[str], repeats: int) -> dict[str, float]:
@@ -53,7 +57,7 @@ def policy_only(model: Pi0Model, processor: Processor, paths: list[str], repeats
     times: dict[str, list[float]] = {p: [] for p in paths}
     for _ in range(repeats):
         for path in paths:
-            model.compact_prefix = PATHS[path]
+            model.compact_prefix = PATHS[path][0]
             t0 = time.perf_counter()
             model.sample_actions(obs, noise=noise)
             times[path].append(time.perf_counter() - t0)
@@ -68,7 +72,9 @@ def main() -> None:
     parser.add_argument(
         "--workers", default="8", help="comma-separated worker counts; the first is the base (e.g. 1,2,8)"
     )
-    parser.add_argument("--paths", default="full,compact", help="comma-separated of full, compact")
+    parser.add_argument(
+        "--paths", default="full,compact,overlap", help="comma-separated of full, compact, overlap"
+    )
     parser.add_argument("--replan-every", type=int, default=2)
     args = parser.parse_args()
     counts = [int(w) for w in args.workers.split(",")]
@@ -82,7 +88,7 @@ def main() -> None:
     unit = Normalizer(np.zeros(4, np.float32), np.full(4, 0.3, np.float32))
     processor = Processor(tokenizer, unit, unit, max_token_len=model.config.max_token_len)
     print(f"load average before: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
-    alone = policy_only(model, processor, paths, 5 * args.repeats)
+    alone = policy_only(model, processor, [p for p in paths if p != "overlap"], 5 * args.repeats)
     print(
         "policy only, sample_actions at batch 8: "
         + ", ".join(f"{p} {1000 * t:.0f} ms" for p, t in alone.items())
@@ -92,7 +98,7 @@ def main() -> None:
     for _ in range(args.repeats):
         for workers in counts:
             for path in paths:
-                model.compact_prefix = PATHS[path]
+                model.compact_prefix, overlap = PATHS[path]
                 result = evaluate(
                     model,
                     processor,
@@ -102,6 +108,7 @@ def main() -> None:
                     replan_every=args.replan_every,
                     max_steps=args.steps,
                     progress=False,
+                    overlap=overlap,
                 )
                 runs[workers, path].append(result.timing)
     print(
@@ -120,13 +127,15 @@ def main() -> None:
             f"{workers:>8} {path:>8} {row['steps_per_s']:>8.1f} {row['wall_s']:>7.1f} {row['policy_s']:>9.2f} "
             f"{row['env_wait_s']:>11.2f} {row['policy_s'] / row['env_wait_s']:>11.2f} {row['env_step_s']:>11.2f}"
         )
-    if {"full", "compact"} <= set(paths):
+    if "full" in paths:
         for workers in counts:
-            full, compact = med[workers, "full"], med[workers, "compact"]
-            print(
-                f"{workers} workers, compact / full: env steps/s {compact['steps_per_s'] / full['steps_per_s']:.2f}x, "
-                f"policy time {full['policy_s'] / compact['policy_s']:.2f}x faster"
-            )
+            full = med[workers, "full"]
+            for path in [p for p in paths if p != "full"]:
+                row = med[workers, path]
+                print(
+                    f"{workers} workers, {path} / full: env steps/s {row['steps_per_s'] / full['steps_per_s']:.2f}x, "
+                    f"policy time {full['policy_s'] / row['policy_s']:.2f}x faster"
+                )
     base = counts[0]
     for workers in counts[1:]:
         for path in paths:

@@ -1,10 +1,12 @@
 """Closed-loop evaluation on the built-in suite: any policy with pi0's `sample_actions` interface.
 
-The loop: worker processes each hold one `SuiteEnv`; the parent batches the current frame of every running
-episode through the checkpoint's `guidedvla.processor.Processor` into one `Observation`, calls
+The loop: worker processes each hold one `SuiteEnv`; the parent batches the current frames of a group of running
+episodes through the checkpoint's `guidedvla.processor.Processor` into one `Observation`, calls
 `policy.sample_actions` once, turns the normalised chunk [B, horizon, 32] back into env actions [B, horizon, 4],
-and sends each worker the first `replan_every` of them. Workers render only at replanning points (the policy
-sees no other frame), and no depth or masks.
+and sends each worker the first `replan_every` of them. The workers form two groups that take turns (`overlap`):
+while one group executes its chunk, the parent runs the other's policy call, so the envs and the policy work at
+the same time (`overlap=False`: one group, in lockstep, as before). Workers render only at replanning points (the
+policy sees no other frame), and no depth or masks.
 
 Episode i of a task uses seed `seed + i` under every condition, so conditions are compared on the same scenes.
 Eval seeds start at 100000 by default, apart from collection's (0, 1, ...). With `noise_seed`, chunk j of the scene
@@ -14,8 +16,9 @@ same flow noise on the same scene at the same replanning point (common random nu
 (`guidedvla compare`) carries only what the policies do. Without it the noise comes from torch's global RNG.
 
 A policy may define `on_batch(specs: list[EpisodeSpec])`; it is called before each `sample_actions` with the
-episode of every batch row. Real models ignore it; the expert-replay reference policy uses it to step its own
-copy of each scene.
+episode of every batch row (one group's episodes, not every running one), and `on_episode_end(spec)` when an
+episode ends. Real models ignore them; the expert-replay reference policy uses them to step its own copy of each
+scene and to close it.
 """
 
 from __future__ import annotations
@@ -249,12 +252,15 @@ def evaluate(
     progress: bool = True,
     on_episode: Callable[[int, int], None] | None = None,
     noise_seed: int | None = None,
+    overlap: bool = True,
 ) -> EvalResult:
     """Run `episodes` closed-loop episodes per task and condition; returns every outcome and the summary.
 
     `noise_seed`: the flow noise of each chunk from `frame_noise(noise_seed, scene seed, chunk)`, given to
     `policy.sample_actions(obs, noise=...)` (the policy needs pi0's `config.action_horizon` / `action_dim`);
-    None: the policy draws its own.
+    None: the policy draws its own. `overlap`: two groups of env workers take turns, one executing its chunk while
+    the other's policy call runs (False: every running episode in one batch, in lockstep); episodes are batched
+    differently, so actions agree with the lockstep loop's to float32 rounding.
 
     `on_episode(done, total)` is called after each finished episode (a caller's progress; it may raise to stop
     the evaluation, which then closes its env workers and lets the exception through)."""
@@ -281,84 +287,98 @@ def evaluate(
         "env_build_s": 0.0,
     }
     policy_steps = chunks = reported = 0
+    # with overlap, the workers form two groups: while one group's envs execute their chunk, the parent reads the
+    # other's frames and runs its policy call, so env stepping and the policy share the machine instead of
+    # taking turns; without it (or with one worker) every running episode is one batch, in lockstep
+    n = len(pool.conns)
+    groups = [list(range(g, n, 2)) for g in range(2)] if overlap and n > 1 else [list(range(n))]
+    in_flight: list[list[int]] = [[] for _ in groups]  # each group's workers executing a chunk
     bar = tqdm(total=len(specs), disable=not progress, unit="ep")
     try:
         while queue or any(slots):
-            # free slots, as many as there are episodes left (several can free up in one round)
-            idle = [w for w, s in enumerate(slots) if s is None][: len(queue)]
-            for w in idle:
-                spec = queue.pop()
-                pool.send(w, "reset", spec.task, spec.condition, spec.seed, max_steps)
-                slots[w] = {"spec": spec, "steps": 0, "chunks": 0}
-            t0 = time.perf_counter()
-            for w in idle:
-                frame, instruction, build_s, reset_s = pool.recv(w)
-                slots[w].update(frame=frame, instruction=instruction)
-                timing["env_build_s"] += build_s
-                timing["env_reset_s"] += reset_s
-            timing["env_wait_s"] += time.perf_counter() - t0
-
-            active = [w for w, s in enumerate(slots) if s is not None]
-            t0 = time.perf_counter()
-            obs = processor.env_observation(
-                [slots[w]["frame"] for w in active], [slots[w]["instruction"] for w in active]
-            )
-            noise = {}
-            if noise_seed is not None:
-                cfg = policy.config
-                noise["noise"] = torch.stack(
-                    [
-                        frame_noise(
-                            noise_seed, slots[w]["spec"].seed, slots[w]["chunks"], cfg.action_horizon,
-                            cfg.action_dim,
+            for g, members in enumerate(groups):
+                t0 = time.perf_counter()
+                for w in in_flight[g]:
+                    frame, success, out_of_time, steps, step_s = pool.recv(w)
+                    slot = slots[w]
+                    slot["steps"] += steps
+                    slot["frame"] = frame
+                    policy_steps += steps
+                    timing["env_step_s"] += step_s
+                    if success or out_of_time:
+                        spec = slot["spec"]
+                        results.append(
+                            {
+                                "index": spec.index,
+                                "task": spec.task,
+                                "condition": spec.condition,
+                                "seed": spec.seed,
+                                "instruction": slot["instruction"],
+                                "success": bool(success),
+                                "steps": slot["steps"],
+                            }
                         )
-                        for w in active
-                    ]
-                )  # fmt: skip
-            for w in active:
-                slots[w]["chunks"] += 1
-            t1 = time.perf_counter()
-            if hasattr(policy, "on_batch"):
-                policy.on_batch([slots[w]["spec"] for w in active])
-            with torch.no_grad():
-                chunk = policy.sample_actions(obs, **noise)  # the model moves it to its device (guidedvla.devices)
-            t2 = time.perf_counter()
-            states = np.stack([slots[w]["frame"].state for w in active])  # delta actions are added to it
-            actions = processor.env_action(chunk, states)[:, :replan_every]
-            timing["processor_s"] += (t1 - t0) + (time.perf_counter() - t2)
-            timing["policy_s"] += t2 - t1
-            chunks += 1
+                        slots[w] = None
+                        bar.update(1)
+                        if hasattr(policy, "on_episode_end"):
+                            policy.on_episode_end(spec)
+                in_flight[g] = []
+                timing["env_wait_s"] += time.perf_counter() - t0
+                # after the group's answers are read (in lockstep: every worker's), so a callback that stops the
+                # loop leaves no worker of it mid-send
+                while on_episode is not None and reported < len(results):
+                    reported += 1
+                    on_episode(reported, len(specs))
 
-            for row, w in enumerate(active):
-                pool.send(w, "act", actions[row], slots[w]["steps"])
-            t0 = time.perf_counter()
-            for w in active:
-                frame, success, out_of_time, steps, step_s = pool.recv(w)
-                slot = slots[w]
-                slot["steps"] += steps
-                slot["frame"] = frame
-                policy_steps += steps
-                timing["env_step_s"] += step_s
-                if success or out_of_time:
-                    spec = slot["spec"]
-                    results.append(
-                        {
-                            "index": spec.index,
-                            "task": spec.task,
-                            "condition": spec.condition,
-                            "seed": spec.seed,
-                            "instruction": slot["instruction"],
-                            "success": bool(success),
-                            "steps": slot["steps"],
-                        }
-                    )
-                    slots[w] = None
-                    bar.update(1)
-            timing["env_wait_s"] += time.perf_counter() - t0
-            # after every worker's answer is read, so a callback that stops the loop leaves no worker mid-send
-            while on_episode is not None and reported < len(results):
-                reported += 1
-                on_episode(reported, len(specs))
+                # free slots, as many as there are episodes left (several can free up in one round)
+                idle = [w for w in members if slots[w] is None][: len(queue)]
+                for w in idle:
+                    spec = queue.pop()
+                    pool.send(w, "reset", spec.task, spec.condition, spec.seed, max_steps)
+                    slots[w] = {"spec": spec, "steps": 0, "chunks": 0}
+                t0 = time.perf_counter()
+                for w in idle:
+                    frame, instruction, build_s, reset_s = pool.recv(w)
+                    slots[w].update(frame=frame, instruction=instruction)
+                    timing["env_build_s"] += build_s
+                    timing["env_reset_s"] += reset_s
+                timing["env_wait_s"] += time.perf_counter() - t0
+
+                active = [w for w in members if slots[w] is not None]
+                if not active:
+                    continue
+                t0 = time.perf_counter()
+                obs = processor.env_observation(
+                    [slots[w]["frame"] for w in active], [slots[w]["instruction"] for w in active]
+                )
+                noise = {}
+                if noise_seed is not None:
+                    cfg = policy.config
+                    noise["noise"] = torch.stack(
+                        [
+                            frame_noise(
+                                noise_seed, slots[w]["spec"].seed, slots[w]["chunks"], cfg.action_horizon,
+                                cfg.action_dim,
+                            )
+                            for w in active
+                        ]
+                    )  # fmt: skip
+                for w in active:
+                    slots[w]["chunks"] += 1
+                t1 = time.perf_counter()
+                if hasattr(policy, "on_batch"):
+                    policy.on_batch([slots[w]["spec"] for w in active])
+                with torch.no_grad():
+                    chunk = policy.sample_actions(obs, **noise)  # the model moves it to its device
+                t2 = time.perf_counter()
+                states = np.stack([slots[w]["frame"].state for w in active])  # delta actions are added to it
+                actions = processor.env_action(chunk, states)[:, :replan_every]
+                timing["processor_s"] += (t1 - t0) + (time.perf_counter() - t2)
+                timing["policy_s"] += t2 - t1
+                chunks += 1
+                for row, w in enumerate(active):
+                    pool.send(w, "act", actions[row], slots[w]["steps"])
+                in_flight[g] = active
     finally:
         bar.close()
         pool.close()
@@ -378,6 +398,7 @@ def evaluate(
         "replan_every": replan_every,
         "workers": len(pool.conns),
         "max_steps": max_steps,
+        "overlap": len(groups) > 1,
         **({} if noise_seed is None else {"noise": ROLLOUT_NOISE, "noise_seed": noise_seed}),
     }
     return EvalResult(sorted(results, key=lambda r: r["index"]), config, timing)
@@ -461,15 +482,15 @@ class ExpertReplayPolicy:
     def on_batch(self, specs: list[EpisodeSpec]) -> None:
         from guidedvla.sim.expert import BranchTracer, make_expert
 
-        live = {s.index for s in specs}
-        for index in [i for i in self._copies if i not in live]:
-            self._copies.pop(index)[0].close()
         for spec in specs:
             if spec.index not in self._copies:
                 env = SuiteEnv(spec.task, Perturbation.parse(spec.condition), render=False)
                 env.reset(spec.seed)
                 self._copies[spec.index] = (env, BranchTracer(make_expert(env.task)))
         self._rows = list(specs)
+
+    def on_episode_end(self, spec: EpisodeSpec) -> None:
+        self._copies.pop(spec.index)[0].close()
 
     def sample_actions(self, obs: Observation, **_) -> torch.Tensor:
         seen = self.processor.state_norm.unnormalize(obs.state.numpy())

@@ -96,15 +96,18 @@ def test_expert_replay_through_the_eval_loop_reaches_the_expert_success(processo
     assert "pick-place" in EvalResult(saved["episodes"], saved["config"], saved["timing"]).table()
 
 
-def test_more_workers_than_episodes_left_when_several_finish_in_one_round(processor):
+@pytest.mark.parametrize("overlap", [False, True])
+def test_more_workers_than_episodes_left_when_several_finish_in_one_round(processor, overlap):
     """3 workers, 4 episodes that all run out of time in their first round: three slots free up at once with
-    one episode left in the queue. Every episode is run exactly once."""
+    one episode left in the queue (in lockstep; with overlap, groups {0, 2} and {1} free up in turn). Every
+    episode is run exactly once."""
     policy = RandomChunkPolicy().eval()
     result = evaluate(
-        policy, processor, ["button-press-topdown"], [NONE], 4, workers=3, max_steps=2, progress=False
-    )
+        policy, processor, ["button-press-topdown"], [NONE], 4, workers=3, max_steps=2, progress=False,
+        overlap=overlap,
+    )  # fmt: skip
     assert [(e["seed"], e["steps"]) for e in result.episodes] == [(100_000 + i, 2) for i in range(4)]
-    assert result.config["workers"] == 3
+    assert result.config["workers"] == 3 and result.config["overlap"] == overlap
 
 
 class NoiseRecorder(RandomChunkPolicy):
