@@ -215,3 +215,20 @@ def test_interventions_of_eval_act_on_their_heads_and_bad_specs_are_one_sentence
     for spec in ("branch-off", "depth-noise:0", "zero:depth"):
         with pytest.raises(UserError, match=f"--intervene {spec}: the checkpoint"):
             parse_intervention(spec, plain_pi0)
+
+
+def test_tour_eval_with_an_intervention_then_compare_pairs_by_scene_and_noise(tmp_path, capsys):
+    """README tour: `guidedvla eval ... --intervene zero:object --out ko.json`, then `guidedvla compare`; a bad
+    spec is one sentence before any env starts."""
+    base = ["eval", "--ckpt", "demo:guidedvla", "--tasks", "button-press-topdown", "--episodes", "1"]
+    base += ["--max-steps", "4", "--workers", "1"]
+    assert main([*base, "--out", str(tmp_path / "results.json")]) == 0
+    assert main([*base, "--intervene", "zero:object", "--out", str(tmp_path / "ko.json")]) == 0
+    assert json.loads((tmp_path / "ko.json").read_text())["config"]["intervene"] == "zero:object"
+    capsys.readouterr()
+    assert main(["compare", str(tmp_path / "results.json"), "--vs", str(tmp_path / "ko.json")]) == 0
+    out = capsys.readouterr().out
+    assert "| button-press-topdown | 1 |" in out and out.strip().endswith("common random numbers")
+    assert main([*base, "--intervene", "zero:everything", "--out", str(tmp_path / "bad.json")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: --intervene 'zero:everything' is not one of") and len(err.splitlines()) == 1
