@@ -203,6 +203,11 @@ class GuidanceConfig:
     da3: DA3Config | None = None
 
     def __post_init__(self):
+        if self.detach_branch_input and "origin" in (self.object_reads, self.skill_reads):
+            raise ValueError(
+                "detach_branch_input keeps the guidance losses in the branch; with object or skill read from the "
+                "origin heads they would still train the shared expert"
+            )
         sets = [set(self.object_heads), set(self.depth_heads), set(self.skill_heads)]
         if self.variant != "mixture" and any(a & b for i, a in enumerate(sets) for b in sets[i + 1 :]):
             raise ValueError("object, depth and skill head sets must be disjoint")

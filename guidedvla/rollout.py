@@ -52,7 +52,7 @@ DEFAULT_EVAL_SEED = 100_000
 # 70.0%; paired over 960 scenes of every variant, 2 vs 5 gains 2.6 points in domain (docs/results.md, "Actions
 # per chunk"). 2 makes half of 1's policy calls.
 DEFAULT_REPLAN_EVERY = 2
-# Env processes. The parent batches every running episode into one policy call, so more workers mean larger,
+# Env processes. The parent batches a group's running episodes into one policy call, so more workers mean larger,
 # cheaper-per-episode batches (benchmarks/bench_eval.py, tiny pi0 on 2 cores: 1.77x the env steps/s of 1 worker).
 DEFAULT_EVAL_WORKERS = 8
 
@@ -123,7 +123,8 @@ def _env_worker(conn) -> None:
 
 
 class _EnvPool:
-    """`workers` env processes (spawned: each gets its own EGL context), driven in lockstep by the parent."""
+    """`workers` env processes (spawned: each gets its own EGL context), driven by the parent (in two groups
+    that take turns, or in lockstep)."""
 
     def __init__(self, workers: int):
         ctx = multiprocessing.get_context("spawn")
@@ -406,6 +407,7 @@ def evaluate(
 
 # --- interventions -------------------------------------------------------------------------------------------
 
+
 def parse_intervention(text: str, model) -> list:
     """The interventions of `--intervene TEXT` (`INTERVENTIONS`, several joined by '+') for `model`; UserError
     naming what is wrong. Depth noise is mixed with statistics measured on each policy batch (the eval has no
@@ -417,8 +419,8 @@ def parse_intervention(text: str, model) -> list:
     for part in text.split("+"):
         name, _, value = part.strip().partition(":")
         if name == "zero" and value in ("object", "skill", "depth"):
-            if not model.guidance.enabled and value == "depth":
-                raise UserError(f"--intervene {part}: the checkpoint has no depth heads")
+            if not getattr(model.guidance, f"uses_{value}"):
+                raise UserError(f"--intervene {part}: the checkpoint has no {value} heads")
             out.append(ScaleHeads(heads=value, scale=0.0, layers=model.guided_layers))
         elif name == "depth-noise":
             try:

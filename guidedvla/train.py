@@ -345,7 +345,10 @@ def load_state(path: Path, model: Pi0Model, opt: torch.optim.Optimizer, ema: Ema
         # AdamW's moments have their parameter's shape; torch itself would only notice at the first step
         if any(v.ndim and v.shape != params[i].shape for i, st in state.items() for v in st.values()):
             raise unfit
+        scales = [g["lr_scale"] for g in opt.param_groups]  # a file from before lr_scale lacks them
         opt.load_state_dict({"state": state, "param_groups": json.loads(meta["param_groups"])})
+        for group, scale in zip(opt.param_groups, scales, strict=True):
+            group["lr_scale"] = scale
         step = int(meta["step"])
     except (KeyError, ValueError, IndexError, RuntimeError):
         raise unfit from None

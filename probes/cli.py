@@ -526,7 +526,7 @@ def cmd_sweep(args) -> int:
                 f"level {row['level']:g}: {q['metric']} {q['value']:.3f}{control}, success {row['success']:.3f} "
                 f"[{row['ci'][0]:.3f}, {row['ci'][1]:.3f}] over {row['episodes']} episodes"
             )
-    test = slope_test(rows, seed=args.seed)
+    test = slope_test(rows)
     print(test["verdict"])
     if test["slope"] is not None:
         print(f"lowest vs highest quality: {test['lowest_vs_highest']['power']}")

@@ -547,7 +547,9 @@ def sweep_rows(session: Session) -> dict[str, list[dict]]:
 
 # --- does success depend on the quality? ------------------------------------------------------------------------
 
-SLOPE_RESOLVE = 0.10  # a slope is resolved when its interval excludes 0 or is narrower than +-10 points per unit
+SLOPE_RESOLVE = (
+    0.10  # a slope is resolved when its interval excludes 0 or is narrower than +-10 points per unit
+)
 SLOPE_RESAMPLES = 2000
 
 
@@ -557,14 +559,19 @@ def slope_test(rows: Sequence[dict], seed: int = 0, resamples: int = SLOPE_RESAM
     level, as the levels ran the same scenes with the same noise), and the paired difference between the cells of
     lowest and highest quality (`guidedvla.stats.paired`). `resolved`: the interval excludes 0 or its half-width
     is at most 10 points of success per unit of quality; `scenes_needed`, else, scales the scenes to reach that
-    half-width (half-width ~ 1/sqrt(scenes)). `verdict`: the result in one sentence."""
-    done = [r for r in rows if "error" not in r]
-    if len(done) < 2 or any("outcomes" not in r for r in done):
-        why = "fewer than two done cells" if len(done) < 2 else "cells without per-scene outcomes (rerun them)"
-        return {"slope": None, "verdict": f"no slope: {why}"}
-    scenes = done[0]["scenes"]
-    if any(r["scenes"] != scenes for r in done):
-        raise RuntimeError("the cells of one sweep ran different scenes: their pairing is broken")
+    half-width (half-width ~ 1/sqrt(scenes)). A session may hold one sweep from several runs (another checkpoint,
+    more episodes): the test reads the largest set of done cells of one checkpoint on the same scenes, and cells
+    without per-scene outcomes (from before they were kept) are left out. `verdict`: the result in one sentence."""
+    runs: dict[tuple, list[dict]] = {}
+    for r in rows:
+        if "error" not in r and "outcomes" in r:
+            runs.setdefault((str(r.get("checkpoint")), repr(r["scenes"])), []).append(r)
+    done = max(runs.values(), key=len, default=[])
+    if len(done) < 2:
+        return {
+            "slope": None,
+            "verdict": "no slope: fewer than two done cells with per-scene outcomes on one set of scenes",
+        }
     q = np.array([r["quality"]["value"] for r in done], np.float64)
     if not np.all(np.isfinite(q)) or np.ptp(q) == 0:
         return {"slope": None, "verdict": "no slope: the measured quality did not vary across the cells"}
@@ -585,7 +592,9 @@ def slope_test(rows: Sequence[dict], seed: int = 0, resamples: int = SLOPE_RESAM
     low, high = int(np.argmin(q)), int(np.argmax(q))
     extremes = paired(done[low]["outcomes"], done[high]["outcomes"])
     metric = done[0]["quality"].get("metric", "quality")
-    said = f"slope of success on {metric}: {100 * slope:+.1f} points per unit [{100 * lo:+.1f}, {100 * hi:+.1f}]"
+    said = (
+        f"slope of success on {metric}: {100 * slope:+.1f} points per unit [{100 * lo:+.1f}, {100 * hi:+.1f}]"
+    )
     said += f" (paired bootstrap over {n} scenes, {len(done)} cells): "
     if lo > 0 or hi < 0:
         said += "resolved, the interval excludes 0"

@@ -31,7 +31,10 @@ def records(files: list[Path]) -> tuple[list[dict], dict[tuple, bool]]:
     for path in files:
         if not path.exists():
             sys.exit(f"{path} does not exist; pass result files written by `guidedvla eval`.")
-        configs.append(read_results(path)[0])
+        try:
+            configs.append(read_results(path)[0])
+        except UserError as err:
+            sys.exit(str(err))
         name, _, episodes = load(path)
         for (task, condition, seed), success in episodes.items():
             out.setdefault((name, task, condition, seed), success)

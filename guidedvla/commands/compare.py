@@ -27,6 +27,8 @@ def read_results(path: str | Path) -> tuple[dict, dict[tuple, bool]]:
     try:
         data = json.loads(Path(path).read_text())
         config = data["config"]
+        if not isinstance(config, dict):
+            raise TypeError("its config is not an object")
         episodes = {(e["task"], e["condition"], int(e["seed"])): bool(e["success"]) for e in data["episodes"]}
     except (OSError, ValueError, KeyError, TypeError) as err:
         raise UserError(
@@ -38,14 +40,14 @@ def read_results(path: str | Path) -> tuple[dict, dict[tuple, bool]]:
 
 def noise_of(config: dict) -> tuple | None:
     """What a result's flow noise was keyed by: (scheme, noise seed), or None for torch's global RNG."""
-    return (config["noise"], config["noise_seed"]) if "noise_seed" in config else None
+    return (config.get("noise"), config["noise_seed"]) if "noise_seed" in config else None
 
 
 def pairing(a_configs: Iterable[dict], b_configs: Iterable[dict]) -> str:
     """One sentence: whether the two sides share each scene's flow noise as well as the scene."""
     noises = {noise_of(c) for c in [*a_configs, *b_configs]}
     if len(noises) == 1 and None not in noises:
-        (scheme, seed), = noises
+        ((scheme, seed),) = noises
         return f"paired by scene and by flow noise ({scheme}, noise seed {seed}): common random numbers"
     return (
         "paired by scene only: the two sides' flow noise was not drawn alike (evaluate both with the same "
@@ -58,7 +60,9 @@ def paired_table(a: dict[tuple, bool], b: dict[tuple, bool], group, resolve: flo
     several groups) and a power line per row."""
     common = sorted(set(a) & set(b))
     if not common:
-        raise UserError("the two sides share no (task, condition, seed); compare evaluations of the same scenes")
+        raise UserError(
+            "the two sides share no (task, condition, seed); compare evaluations of the same scenes"
+        )
     names = list(dict.fromkeys(group(k) for k in common))
     rows = [(n, [k for k in common if group(k) == n]) for n in names]
     if len(names) > 1:
@@ -82,9 +86,13 @@ def paired_table(a: dict[tuple, bool], b: dict[tuple, bool], group, resolve: flo
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("compare", help="two evaluations scene by scene: paired difference, McNemar, power")
-    p.add_argument("a", nargs="+", type=existing_path, help="results files of side A (`guidedvla eval --out`)")
+    p.add_argument(
+        "a", nargs="+", type=existing_path, help="results files of side A (`guidedvla eval --out`)"
+    )
     p.add_argument("--vs", nargs="+", required=True, type=existing_path, help="results files of side B")
-    p.add_argument("--by", choices=GROUPS, default="task", help="one row per task (default), condition or none")
+    p.add_argument(
+        "--by", choices=GROUPS, default="task", help="one row per task (default), condition or none"
+    )
     p.add_argument(
         "--resolve", type=float, default=100 * RESOLVE, help="the difference (points) the power line is for"
     )

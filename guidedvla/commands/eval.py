@@ -64,7 +64,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-
 def run(args: argparse.Namespace) -> int:
     from guidedvla import rollout
     from guidedvla.sim.perturb import NONE, parse_conditions

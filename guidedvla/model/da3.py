@@ -119,8 +119,6 @@ def da3_config_from_state(
         raise UserError(f"the DA3 backbone in {source} does not fit GuidedVLA: {e}.") from None
 
 
-
-
 def _rope_angles(positions: torch.Tensor, head_dim: int, frequency: float) -> torch.Tensor:
     """Per-token RoPE angles [T, H] for (row, col) `positions` [T, 2]: the first H/2 features turn with the row,
     the rest with the column, each half with frequencies 1 / frequency^(2k / (H/2)) repeated twice (DA3's

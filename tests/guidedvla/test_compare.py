@@ -32,7 +32,10 @@ def test_rows_per_task_and_a_pooled_row_with_common_random_numbers(tmp_path, cap
     # 1.5 of 6): 0 -+ 1.96 sqrt(3) / 6 = -+0.566
     assert lines[2] == "| push | 4 | 50.0 | 50.0 | +0.0 [-57, +57] | 1 / 1 | 1.000 |"
     assert not any(line.startswith("| pooled") for line in lines)
-    assert lines[-1] == f"paired by scene and by flow noise ({ROLLOUT_NOISE}, noise seed 0): common random numbers"
+    assert (
+        lines[-1]
+        == f"paired by scene and by flow noise ({ROLLOUT_NOISE}, noise seed 0): common random numbers"
+    )
 
 
 def test_other_noise_seeds_pair_by_scene_only(tmp_path, capsys):
@@ -40,10 +43,14 @@ def test_other_noise_seeds_pair_by_scene_only(tmp_path, capsys):
     _write(tmp_path / "b.json", [True, True], noise_seed=1)
     assert main(["compare", str(tmp_path / "a.json"), "--vs", str(tmp_path / "b.json"), "--by", "none"]) == 0
     out = capsys.readouterr().out
-    assert "| all | 2 | 50.0 | 100.0 |" in out and out.strip().splitlines()[-1].startswith("paired by scene only")
+    assert "| all | 2 | 50.0 | 100.0 |" in out and out.strip().splitlines()[-1].startswith(
+        "paired by scene only"
+    )
 
 
-@pytest.mark.parametrize("content", ["{not json", '{"config": {}}', '{"config": {}, "episodes": [{"task": 1}]}'])
+@pytest.mark.parametrize(
+    "content", ["{not json", '{"config": {}}', '{"config": {}, "episodes": [{"task": 1}]}']
+)
 def test_a_file_that_is_not_an_eval_result_is_one_sentence(tmp_path, capsys, content):
     _write(tmp_path / "b.json", [True])
     (tmp_path / "a.json").write_text(content)

@@ -129,10 +129,10 @@ class NoiseRecorder(RandomChunkPolicy):
 
 def test_each_chunk_gets_the_noise_of_its_scene_and_index_whatever_the_batch(processor):
     """Common random numbers: chunk j of the scene with seed s starts from frame_noise(noise seed, s, j),
-    whichever episodes share its batch (2 workers, 3 episodes: the third runs in a batch of one)."""
+    whichever episodes share its batch (3 workers in two groups: two episodes in one batch, one alone)."""
     policy = NoiseRecorder().eval()
     result = evaluate(
-        policy, processor, ["button-press-topdown"], [NONE], 3, workers=2, max_steps=5, replan_every=2,
+        policy, processor, ["button-press-topdown"], [NONE], 3, workers=3, max_steps=5, replan_every=2,
         progress=False, noise_seed=4,
     )  # fmt: skip
     assert result.config["noise_seed"] == 4 and result.config["noise"] == ROLLOUT_NOISE
@@ -212,9 +212,11 @@ def test_interventions_of_eval_act_on_their_heads_and_bad_specs_are_one_sentence
     ]:
         with pytest.raises(UserError, match=re.escape(said)):
             parse_intervention(spec, model)
-    for spec in ("branch-off", "depth-noise:0", "zero:depth"):
+    for spec in ("branch-off", "depth-noise:0", "zero:depth", "zero:object", "zero:skill"):
         with pytest.raises(UserError, match=f"--intervene {spec}: the checkpoint"):
             parse_intervention(spec, plain_pi0)
+    with pytest.raises(UserError, match="the checkpoint has no depth heads"):
+        parse_intervention("zero:depth", guided("object"))
 
 
 def test_tour_eval_with_an_intervention_then_compare_pairs_by_scene_and_noise(tmp_path, capsys):

@@ -372,3 +372,19 @@ def test_the_guided_modules_learn_at_branch_lr_scale_times_the_rate():
     assert sum(len(g["params"]) for g in opt.param_groups) == sum(p.requires_grad for p in model.parameters())
     plain = _optimizer(Pi0Model(MINI), 1e-3, 0.01, branch_lr_scale=5.0)
     assert [g["lr_scale"] for g in plain.param_groups] == [1.0, 1.0]  # pi0 has no guided modules
+
+
+def test_a_training_state_from_before_lr_scale_resumes_with_the_configured_scales(tmp_path):
+    from guidedvla.train import _optimizer, load_state, save_state
+
+    model = guided("all")
+    save_state(tmp_path / "state.safetensors", model, _optimizer(model, 1e-3, 0.01, 5.0), 7, {})
+    tensors = load_file(tmp_path / "state.safetensors")
+    with safe_open(tmp_path / "state.safetensors", "pt") as f:
+        meta = f.metadata()
+    groups = json.loads(meta["param_groups"])
+    meta["param_groups"] = json.dumps([{k: v for k, v in g.items() if k != "lr_scale"} for g in groups])
+    save_file(tensors, tmp_path / "old.safetensors", meta)  # what a state file written before lr_scale holds
+    opt = _optimizer(model, 1e-3, 0.01, 5.0)
+    assert load_state(tmp_path / "old.safetensors", model, opt) == 7
+    assert [g["lr_scale"] for g in opt.param_groups] == [g["lr_scale"] for g in groups]

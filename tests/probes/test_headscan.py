@@ -164,13 +164,19 @@ def test_closed_loop_arms_on_one_noise_differ_only_by_the_knockout(setup):
     obs = random_observation(model.config, batch=1)
     noise = frame_noise(0, 7, 0, model.config.action_horizon, model.config.action_dim)[None]
     chunks = []
-    for cell in [None, Cell((LAYER,), (UNUSED,)), Cell((LAYER,), (USED,))]:  # each arm on the scene with seed 7
+    for cell in [
+        None,
+        Cell((LAYER,), (UNUSED,)),
+        Cell((LAYER,), (USED,)),
+    ]:  # each arm on the scene with seed 7
         policy = ScanPolicy(model, cell, mode="zero", num_steps=2)
         policy.on_batch([EpisodeSpec(0, "push", "none", 7)])
         chunks.append(policy.sample_actions(obs, noise=noise))
     assert torch.equal(chunks[0], chunks[1]) and not torch.allclose(chunks[0], chunks[2], atol=1e-3)
     # the unknocked arm is the model itself (to float32 rounding: the arm's attention runs with a site)
-    torch.testing.assert_close(chunks[0], model.sample_actions(obs, noise=noise, num_steps=2), atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(
+        chunks[0], model.sample_actions(obs, noise=noise, num_steps=2), atol=1e-4, rtol=1e-4
+    )
 
 
 def test_cli_scans_and_rolls_out_in_a_pool_as_in_process_and_reads_everything_back(setup, tmp_path, capsys):

@@ -100,9 +100,10 @@ def test_slope_of_success_on_quality_is_least_squares_with_a_paired_bootstrap_in
 
 def test_slope_needs_paired_cells_with_outcomes():
     rows = _cells([0.2, 0.8], [1, 2], 4)
-    rows[1]["scenes"] = rows[1]["scenes"][::-1]
-    with pytest.raises(RuntimeError, match="pairing is broken"):
-        slope_test(rows)
+    rows[1]["scenes"] = rows[1]["scenes"][::-1]  # another run's scenes: nothing pairs
+    assert slope_test(rows)["verdict"].startswith("no slope: fewer than two done cells")
+    rerun = _cells([0.2, 0.5, 0.8], [1, 2, 3], 6)  # the sweep rerun with more scenes into the same session
+    assert slope_test(rows + rerun)["cells"] == 3 and slope_test(rows + rerun)["scenes"] == 6
     assert slope_test(_cells([0.5, 0.5], [1, 2], 4))["verdict"].startswith("no slope: the measured quality")
     old = [{k: v for k, v in r.items() if k != "outcomes"} for r in _cells([0.2, 0.8], [1, 2], 4)]
     assert slope_test(old)["slope"] is None

@@ -41,7 +41,9 @@ def test_pairs_by_scene_and_counts_discordant_pairs(tmp_path):
         "pi0: at the observed discordance (5 of 6 scenes), a 20-point difference needs 162 scenes to resolve "
         "(McNemar, alpha 0.05, power 0.8)"
     )
-    assert lines[5].startswith("paired by scene only")  # these files drew their flow noise from the global RNG
+    assert lines[5].startswith(
+        "paired by scene only"
+    )  # these files drew their flow noise from the global RNG
 
 
 def test_sides_without_a_shared_scene_are_refused(tmp_path):

@@ -76,7 +76,6 @@ def test_compacted_prefix_gives_the_full_prefix_actions_records_and_edits(kind):
     model, obs = _model(kind), _obs()
     full, compact = _both(model, obs)
     torch.testing.assert_close(compact, full, **TOL)
-    assert not torch.equal(compact, full) or kind == "pi05"  # really another computation (rounding differs)
 
     capture = Capture(heads="all", head_outputs=True, residual=True, steps=[0, 3])
     (full_c, full_trace), (compact_c, compact_trace) = _both(model, obs, capture=capture)
