@@ -5,7 +5,7 @@ worker count (a chunk replanned every 2 steps) and path, and where the time goes
            ~1.09x on its own);
   compact  the prefix tokens no row attends (the empty third camera slot, the language pad) left out;
   overlap  compact, with evaluate's two worker groups taking turns, one executing its chunk while the other's
-           policy call runs (the default of `guidedvla eval`).
+           policy call runs (`evaluate(overlap=True)`, off by default).
 Runs are interleaved so load from other processes hits every setting alike; medians are printed with the ratio
 of each path to full in env steps/s, policy vs env seconds, and the ratio to the first worker count. A
 policy-only line times `sample_actions` alone on an eval-like batch (8 rows of the 4 tasks' instructions, the

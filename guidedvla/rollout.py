@@ -3,10 +3,12 @@
 The loop: worker processes each hold one `SuiteEnv`; the parent batches the current frames of a group of running
 episodes through the checkpoint's `guidedvla.processor.Processor` into one `Observation`, calls
 `policy.sample_actions` once, turns the normalised chunk [B, horizon, 32] back into env actions [B, horizon, 4],
-and sends each worker the first `replan_every` of them. The workers form two groups that take turns (`overlap`):
-while one group executes its chunk, the parent runs the other's policy call, so the envs and the policy work at
-the same time (`overlap=False`: one group, in lockstep, as before). Workers render only at replanning points (the
-policy sees no other frame), and no depth or masks.
+and sends each worker the first `replan_every` of them: every running episode in one batch, in lockstep. With
+`overlap` the workers form two groups that take turns: while one group executes its chunk, the parent runs the
+other's policy call, so the envs and the policy work at the same time, in batches of half the size. On this 2-core
+machine under load it was slower (`benchmarks/bench_eval.py`: 0.89x the lockstep loop's env steps/s, policy
+calls at batch 4 cost 80% of batch 8's), so it is off by default; it is for machines with cores to spare.
+Workers render only at replanning points (the policy sees no other frame), and no depth or masks.
 
 Episode i of a task uses seed `seed + i` under every condition, so conditions are compared on the same scenes.
 Eval seeds start at 100000 by default, apart from collection's (0, 1, ...). With `noise_seed`, chunk j of the scene
@@ -253,7 +255,7 @@ def evaluate(
     progress: bool = True,
     on_episode: Callable[[int, int], None] | None = None,
     noise_seed: int | None = None,
-    overlap: bool = True,
+    overlap: bool = False,
 ) -> EvalResult:
     """Run `episodes` closed-loop episodes per task and condition; returns every outcome and the summary.
 

@@ -564,8 +564,6 @@ def arm_params(session: Session, model: Pi0Model, frames, result: dict, cell: Ce
         "max_steps": max_steps,
         # the policy's batch is the env workers' episodes: another batch rounds alike only to float32
         "env_workers": min(env_workers, len(tasks) * episodes),
-        # evaluate's default: two worker groups take turns (batched otherwise than the lockstep loop)
-        "overlap": min(env_workers, len(tasks) * episodes) > 1,
         "cell": "original" if cell is None else cell.key,
         **({"dtype": str(model.compute_dtype)} if model.compute_dtype != torch.float32 else {}),
     }

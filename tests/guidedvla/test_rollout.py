@@ -71,13 +71,14 @@ def test_processor_builds_the_model_observation_and_inverts_action_normalisation
 
 
 def test_expert_replay_through_the_eval_loop_reaches_the_expert_success(processor, tmp_path):
-    """The eval loop (2 worker envs, batched policy, chunks replanned every 5 steps) with a policy that replays
+    """The eval loop (2 worker envs taking turns, chunks replanned every 5 steps) with a policy that replays
     the scripted expert from its own copy of each scene gives exactly the expert's outcomes and lengths."""
     conditions = [NONE, Perturbation.parse("robot_init:1")]
     policy = ExpertReplayPolicy(processor, replan_every=5)
     result = evaluate(
-        policy, processor, TASK_PAIR, conditions, 1, seed=100, replan_every=5, workers=2, progress=False
-    )
+        policy, processor, TASK_PAIR, conditions, 1, seed=100, replan_every=5, workers=2, progress=False,
+        overlap=True,
+    )  # fmt: skip
     policy.close()
     assert len(result.episodes) == 4 and result.config["workers"] == 2
     for ep in result.episodes:
@@ -133,7 +134,7 @@ def test_each_chunk_gets_the_noise_of_its_scene_and_index_whatever_the_batch(pro
     policy = NoiseRecorder().eval()
     result = evaluate(
         policy, processor, ["button-press-topdown"], [NONE], 3, workers=3, max_steps=5, replan_every=2,
-        progress=False, noise_seed=4,
+        progress=False, noise_seed=4, overlap=True,
     )  # fmt: skip
     assert result.config["noise_seed"] == 4 and result.config["noise"] == ROLLOUT_NOISE
     assert sorted(policy.given) == [100_000, 100_001, 100_002]
