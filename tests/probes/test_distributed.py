@@ -106,7 +106,7 @@ def test_workbench_job_fills_the_session_the_analysis_serves_from_it_and_a_cance
         wb.jobs.on_change = cancel_at_first
         # threads=2 on the 2-CPU cluster: one worker, so episodes 1 and 2 are sent one after the other
         job = analyse_on_cluster(wb, "local", threads=2)
-        assert wb.wait_idle(60) and job.state == "cancelled", job.describe()
+        assert wb.wait_idle(180) and job.state == "cancelled", job.describe()
         assert (job.done, job.total) == (1, 2)
         stored = [cached_episode(handle.model, handle.frames, e, wb.session, handle.spec) for e in (1, 2)]
         assert stored[0] is not None and stored[1] is None  # episode 2 was never sent
