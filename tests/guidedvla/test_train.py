@@ -388,3 +388,15 @@ def test_a_training_state_from_before_lr_scale_resumes_with_the_configured_scale
     opt = _optimizer(model, 1e-3, 0.01, 5.0)
     assert load_state(tmp_path / "old.safetensors", model, opt) == 7
     assert [g["lr_scale"] for g in opt.param_groups] == [g["lr_scale"] for g in groups]
+
+
+def test_the_stage2_configs_of_the_results_page_load():
+    """docs/results.md trains its issue-16 runs from docs/stage2/*.json: each is a valid TrainConfig."""
+    from tests.fixture_paths import REPO
+
+    configs = sorted((REPO / "docs" / "stage2").glob("*.json"))
+    assert [p.stem for p in configs] == ["pi0_600", "w1", "w1_detach", "w1_lr1e-3"]
+    for path in configs:
+        cfg = load_train_config(str(path))
+        assert cfg.stage2_steps in (600, 1000)
+        GuidanceConfig(**cfg.guidance)  # the overrides are GuidanceConfig fields
