@@ -109,17 +109,22 @@ def test_gaussian_prior_is_centred_on_the_mask_and_kl_is_zero_when_attention_mat
     torch.testing.assert_close(object_gaussian_kl(probs, prior, LAYOUT), torch.tensor(0.0), atol=1e-6, rtol=0)
 
 
-def test_training_loss_adds_the_weighted_guidance_terms_and_trains_the_branch():
-    model = guided("all", object_weight=0.5, skill_weight=0.25)
-    model.train()
-    obs = random_observation()
+def _targets(model) -> GuidanceTargets:
+    """Object maps on camera 0's first 3 patches and soft skill labels, for a batch of 2."""
     maps = torch.zeros(2, 3, model.config.tokens_per_view)
     maps[:, 0, :3] = 1
-    targets = GuidanceTargets(
+    return GuidanceTargets(
         object_maps=maps,
         object_valid=torch.ones(2, 3, dtype=torch.bool),
         skill_soft=torch.tensor([[0.5, 0.5, 0, 0], [0, 0, 0, 1.0]]),
     )
+
+
+def test_training_loss_adds_the_weighted_guidance_terms_and_trains_the_branch():
+    model = guided("all", object_weight=0.5, skill_weight=0.25)
+    model.train()
+    obs = random_observation()
+    targets = _targets(model)
     actions = torch.randn(2, model.config.action_horizon, 32)
     terms = training_loss(model, obs, actions, targets, action_dims=4)
     torch.testing.assert_close(terms.total, terms.fm + 0.5 * terms.object + 0.25 * terms.skill)
@@ -172,13 +177,7 @@ def test_a_detached_branch_input_keeps_the_guidance_losses_out_of_the_shared_exp
     perturb_weights(model)
     model.train()
     obs = random_observation()
-    maps = torch.zeros(2, 3, model.config.tokens_per_view)
-    maps[:, 0, :3] = 1
-    targets = GuidanceTargets(
-        object_maps=maps,
-        object_valid=torch.ones(2, 3, dtype=torch.bool),
-        skill_soft=torch.tensor([[0.5, 0.5, 0, 0], [0, 0, 0, 1.0]]),
-    )
+    targets = _targets(model)
     terms = training_loss(model, obs, torch.randn(2, model.config.action_horizon, 32), targets, action_dims=4)
     (terms.object + terms.skill).backward()
     below = model.expert_layers[0].mlp.gate_proj.weight.grad
